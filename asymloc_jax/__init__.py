@@ -1,0 +1,1 @@
+"""AsymLoc in JAX."""

@@ -1,0 +1,294 @@
+"""Homographies: sampling, composition, point and image warps, correspondences, errors.
+
+Coordinate convention (the one convention of the whole package):
+    Points are (x, y) in pixels, and the centre of the top-left pixel is (0, 0)
+    (OpenCV / hloc / LightGlue). Pixel (row r, col c) covers [c-0.5, c+0.5] x
+    [r-0.5, r+0.5]. A dense map with stride s and offset o has cell (r, c) centred at
+    image point (s*c + o, s*r + o); see `asymloc_jax.sampling`.
+
+Everything here is written for ONE image or pair, is jittable and `jax.vmap`-able; the
+only host-side function is `check_homography`, which raises a clear error.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asymloc_jax import sampling
+
+
+# ----------------------------------------------------------------------------- basics
+def to_homogeneous(pts):
+    """[..., 2] -> [..., 3]."""
+    return jnp.concatenate([pts, jnp.ones_like(pts[..., :1])], axis=-1)
+
+
+def apply_homography(H, pts):
+    """Warps points. H: [3, 3]; pts: [N, 2] (x, y) -> [N, 2].
+
+    Points that land at infinity (w ~ 0) come back as NaN-free large values; use
+    `points_in_front` to mask them.
+    """
+    p = to_homogeneous(pts) @ H.T
+    w = p[..., 2:3]
+    w = jnp.where(jnp.abs(w) < 1e-12, jnp.where(w < 0, -1e-12, 1e-12), w)
+    return p[..., :2] / w
+
+
+def points_in_front(H, pts):
+    """[N] bool: the warped homogeneous coordinate is positive (not behind the camera)."""
+    return (to_homogeneous(pts) @ H.T)[..., 2] > 1e-12
+
+
+def compose(H_1to2, H_0to1):
+    """H_0to2 = H_1to2 @ H_0to1, normalised so that H[2, 2] = 1 where possible."""
+    return normalize(H_1to2 @ H_0to1)
+
+
+def invert(H):
+    """Inverse homography, normalised."""
+    return normalize(jnp.linalg.inv(H))
+
+
+def normalize(H):
+    s = H[..., 2:3, 2:3]
+    s = jnp.where(jnp.abs(s) < 1e-12, 1.0, s)
+    return H / s
+
+
+def homography_valid(H, *, min_abs_det=1e-8, max_cond=1e8):
+    """Jittable validity mask for one H [3, 3]: finite, non-singular, well conditioned."""
+    finite = jnp.all(jnp.isfinite(H))
+    Hs = jnp.where(finite, H, jnp.eye(3))
+    Hs = Hs / jnp.maximum(jnp.max(jnp.abs(Hs)), 1e-30)
+    det = jnp.linalg.det(Hs)
+    sv = jnp.linalg.svd(Hs, compute_uv=False)
+    cond = sv[0] / jnp.maximum(sv[-1], 1e-30)
+    return finite & (jnp.abs(det) > min_abs_det) & (cond < max_cond)
+
+
+def check_homography(H, name="homography"):
+    """Host-side check: returns H as float64 [3, 3] or raises ValueError naming the problem."""
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3), got {H.shape}")
+    if not np.all(np.isfinite(H)):
+        raise ValueError(f"{name} has non-finite entries (NaN or Inf): {H.tolist()}")
+    Hn = H / np.max(np.abs(H))
+    if abs(np.linalg.det(Hn)) < 1e-8:
+        raise ValueError(f"{name} is degenerate (determinant ~ 0): {H.tolist()}")
+    sv = np.linalg.svd(Hn, compute_uv=False)
+    if sv[0] / sv[-1] > 1e8:
+        raise ValueError(f"{name} is ill-conditioned (condition number {sv[0] / sv[-1]:.3g})")
+    return H
+
+
+# ----------------------------------------------------------------------------- sampling H
+def _normalizer(width, height):
+    """Pixel (x, y) -> normalised [-1, 1] coordinates (pixel edges map to +-1)."""
+    return jnp.array(
+        [[2.0 / width, 0.0, 1.0 / width - 1.0], [0.0, 2.0 / height, 1.0 / height - 1.0],
+         [0.0, 0.0, 1.0]], jnp.float32)
+
+
+def homography_from_corners(src, dst):
+    """DLT from 4 correspondences. src, dst: [4, 2] -> H [3, 3] with dst ~ H src, H33 = 1."""
+    x, y = src[:, 0], src[:, 1]
+    u, v = dst[:, 0], dst[:, 1]
+    z, o = jnp.zeros_like(x), jnp.ones_like(x)
+    rows_u = jnp.stack([x, y, o, z, z, z, -u * x, -u * y], axis=1)
+    rows_v = jnp.stack([z, z, z, x, y, o, -v * x, -v * y], axis=1)
+    A = jnp.concatenate([rows_u, rows_v], axis=0)
+    b = jnp.concatenate([u, v], axis=0)
+    h = jnp.linalg.solve(A, b)
+    return jnp.concatenate([h, jnp.ones((1,), h.dtype)]).reshape(3, 3)
+
+
+def _rot(axis, angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    if axis == "x":
+        m = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif axis == "y":
+        m = [[c, z, s], [z, o, z], [-s, z, c]]
+    else:
+        m = [[c, -s, z], [s, c, z], [z, z, o]]
+    return jnp.stack([jnp.stack(r) for r in m])
+
+
+def sample_homography(key, image_size, *, scale=(0.6, 0.9), tilt=0.78, rotation=0.39,
+                      translation=0.0):
+    """Random H_0to1 mapping pixels of an image of `image_size` to its warped view.
+
+    SiLK's virtual-crop model (docs/silk.md 4.1): the corners of the output view, in
+    normalised coordinates, are scaled by s ~ U(scale), tilted about x and y by
+    U(-tilt, tilt) rad (a perspective rotation of the crop plane at unit focal length),
+    rotated in-plane by U(-rotation, rotation) and, optionally, translated by
+    U(-translation, translation) (normalised units). The result maps the view onto the
+    source image; H_0to1 is its inverse, in pixels of the (h, w) image.
+
+    Args:
+      key: PRNG key.
+      image_size: (height, width), static.
+    Returns:
+      H_0to1: [3, 3] float32.
+    """
+    h, w = image_size
+    ks = jax.random.split(key, 6)
+    s = jax.random.uniform(ks[0], (), minval=scale[0], maxval=scale[1])
+    ax = jax.random.uniform(ks[1], (), minval=-tilt, maxval=tilt)
+    ay = jax.random.uniform(ks[2], (), minval=-tilt, maxval=tilt)
+    az = jax.random.uniform(ks[3], (), minval=-rotation, maxval=rotation)
+    t = jax.random.uniform(ks[4], (2,), minval=-translation, maxval=translation)
+    corners = jnp.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]])
+    c = corners * s
+    # Tilt: points on the plane z = 1 rotated about the origin of that plane, then projected.
+    p3 = jnp.concatenate([c, jnp.zeros((4, 1))], axis=1)
+    R = _rot("y", ay) @ _rot("x", ax)
+    p3 = p3 @ R.T
+    p3 = p3.at[:, 2].add(1.0)
+    c = p3[:, :2] / p3[:, 2:3]
+    c = c @ _rot("z", az)[:2, :2].T + t
+    Hn_view_to_src = homography_from_corners(corners, c)
+    N = _normalizer(w, h)
+    H_1to0 = jnp.linalg.inv(N) @ Hn_view_to_src @ N
+    return normalize(jnp.linalg.inv(H_1to0))
+
+
+# ----------------------------------------------------------------------------- image warp
+def pixel_grid(height, width):
+    """[H*W, 2] (x, y) pixel centres in row-major order."""
+    ys, xs = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
+                          jnp.arange(width, dtype=jnp.float32), indexing="ij")
+    return jnp.stack([xs.ravel(), ys.ravel()], axis=-1)
+
+
+def warp_image(image, H_0to1, out_size):
+    """Renders image 1 = image 0 warped by H_0to1 (bilinear, zeros outside).
+
+    Args:
+      image: [H0, W0, C] float.
+      H_0to1: [3, 3] maps image-0 pixels to output pixels.
+      out_size: (H1, W1), static.
+    Returns:
+      (warped [H1, W1, C], valid [H1, W1] bool: the source point lies inside image 0).
+    """
+    h1, w1 = out_size
+    h0, w0 = image.shape[:2]
+    grid = pixel_grid(h1, w1)
+    H_1to0 = jnp.linalg.inv(H_0to1)
+    src = apply_homography(H_1to0, grid)
+    front = points_in_front(H_1to0, grid)
+    vals = sampling.bilinear(image, src)
+    inside = ((src[:, 0] >= -0.5) & (src[:, 0] <= w0 - 0.5) & (src[:, 1] >= -0.5)
+              & (src[:, 1] <= h0 - 0.5) & front)
+    vals = jnp.where(inside[:, None], vals, 0.0)
+    return vals.reshape(h1, w1, -1), inside.reshape(h1, w1)
+
+
+def resize_homography(H_0to1, scale0, scale1):
+    """Adapts H to images resized by (sx, sy) factors with the pixel-centre convention.
+
+    A point x in the original image is (x + 0.5) * s - 0.5 in the resized one.
+    """
+    def S(s):
+        sx, sy = s
+        return jnp.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+    return normalize(S(scale1) @ H_0to1 @ jnp.linalg.inv(S(scale0)))
+
+
+# ----------------------------------------------------------------------------- errors
+def image_corners(width, height, convention="superpoint"):
+    """[4, 2] corners: (w-1, h-1) convention (SuperPoint/SiLK) or (w, h) (glue-factory)."""
+    if convention == "superpoint":
+        W, Hh = width - 1.0, height - 1.0
+    elif convention == "gluefactory":
+        W, Hh = float(width), float(height)
+    else:
+        raise ValueError(f"unknown corner convention {convention!r}")
+    return jnp.array([[0.0, 0.0], [W, 0.0], [0.0, Hh], [W, Hh]])
+
+
+def mean_corner_error(H_est, H_gt, width, height, convention="superpoint"):
+    """Mean over the 4 image corners of |H_est c - H_gt c| (pixels); inf if H_est invalid."""
+    c = image_corners(width, height, convention)
+    err = jnp.linalg.norm(apply_homography(H_est, c) - apply_homography(H_gt, c), axis=-1)
+    return jnp.where(homography_valid(H_est), jnp.mean(err), jnp.inf)
+
+
+# ----------------------------------------------------------------------------- correspondences
+def reprojection_correspondences(kpts0, kpts1, H_0to1, threshold, mask0=None, mask1=None):
+    """Ground-truth matches between two keypoint sets under H (mutual nearest, thresholded).
+
+    i <-> j is a correspondence if j is the nearest (in image 1) to H(kpts0[i]), i is the
+    nearest (in image 0) to H^-1(kpts1[j]), and both reprojection distances are
+    <= threshold.
+
+    Args:
+      kpts0: [N, 2]; kpts1: [M, 2] (x, y).
+      H_0to1: [3, 3].
+      threshold: pixels.
+      mask0: [N] bool or None; mask1: [M] bool or None.
+    Returns:
+      matches0: [N] int32 index into kpts1 or -1.
+    """
+    n, m = kpts0.shape[0], kpts1.shape[0]
+    mask0 = jnp.ones((n,), bool) if mask0 is None else mask0
+    mask1 = jnp.ones((m,), bool) if mask1 is None else mask1
+    p01 = apply_homography(H_0to1, kpts0)
+    p10 = apply_homography(jnp.linalg.inv(H_0to1), kpts1)
+    d01 = jnp.sum((p01[:, None] - kpts1[None]) ** 2, -1)  # [N, M] distance in image 1
+    d10 = jnp.sum((kpts0[:, None] - p10[None]) ** 2, -1)  # [N, M] distance in image 0
+    big = jnp.inf
+    d01 = jnp.where(mask0[:, None] & mask1[None], d01, big)
+    d10 = jnp.where(mask0[:, None] & mask1[None], d10, big)
+    nn01 = jnp.argmin(d01, axis=1)
+    nn10 = jnp.argmin(d10, axis=0)
+    mutual = nn10[nn01] == jnp.arange(n)
+    t2 = threshold ** 2
+    ok = (mutual & (jnp.take_along_axis(d01, nn01[:, None], 1)[:, 0] <= t2)
+          & (jnp.take_along_axis(d10, nn01[:, None], 1)[:, 0] <= t2) & mask0)
+    return jnp.where(ok, nn01, -1).astype(jnp.int32)
+
+
+def dense_mutual_correspondences(shape0, shape1, H_0to1, *, stride=1.0, offset=0.0,
+                                 valid1=None):
+    """SiLK-style bijective cell correspondences between two dense maps.
+
+    Cell (r, c) of map k is centred at image point (stride*c + offset, stride*r + offset).
+    Cell centres of map 0 are warped by H_0to1 into image 1, converted back to cell units
+    and rounded to the nearest cell; the same backwards. A pair is kept only when both
+    directions agree (bijective) and the target cell exists.
+
+    Args:
+      shape0, shape1: (h, w) of the two dense maps, static.
+      H_0to1: [3, 3] in image pixels.
+      valid1: optional [h1, w1] bool, cells of map 1 that are valid (e.g. not black
+        padding).
+    Returns:
+      (corr0 [h0*w0] int32 index into map 1 (row-major) or -1,
+       corr1 [h1*w1] int32 index into map 0 or -1).
+    """
+    def one_way(H, shape_src, shape_dst):
+        hs, ws = shape_src
+        hd, wd = shape_dst
+        cells = pixel_grid(hs, ws)
+        pts = cells * stride + offset
+        q = (apply_homography(H, pts) - offset) / stride
+        ok = points_in_front(H, pts)
+        qi = jnp.floor(q + 0.5).astype(jnp.int32)
+        inside = (qi[:, 0] >= 0) & (qi[:, 0] < wd) & (qi[:, 1] >= 0) & (qi[:, 1] < hd) & ok
+        return jnp.where(inside, qi[:, 1] * wd + qi[:, 0], -1)
+
+    fwd = one_way(H_0to1, shape0, shape1)
+    bwd = one_way(jnp.linalg.inv(H_0to1), shape1, shape0)
+    if valid1 is not None:
+        bwd = jnp.where(valid1.ravel(), bwd, -1)
+    n0 = fwd.shape[0]
+    back = jnp.where(fwd >= 0, bwd[jnp.clip(fwd, 0)], -2)
+    corr0 = jnp.where(back == jnp.arange(n0), fwd, -1).astype(jnp.int32)
+    fwd_of_bwd = jnp.where(bwd >= 0, fwd[jnp.clip(bwd, 0)], -2)
+    corr1 = jnp.where(fwd_of_bwd == jnp.arange(bwd.shape[0]), bwd, -1).astype(jnp.int32)
+    return corr0, corr1

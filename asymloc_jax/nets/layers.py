@@ -1,0 +1,81 @@
+"""Shared Flax (Linen) building blocks and the analytic MAC counter.
+
+Why Linen and not NNX: every network here is used as a pure function
+`apply(variables, images)` at the jit boundary (teacher as frozen data, student params
+as the differentiated argument, BatchNorm statistics as an explicit collection), which is
+exactly Linen's calling convention; the torch weight mapping is also stated for Linen
+in docs/xfeat.md. NNX would need split/merge around every call for the same result.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def conv(features, kernel, stride=1, padding=0, bias=True, name=None):
+    """Conv with explicit symmetric padding (never XLA 'SAME', which pads (0, 1))."""
+    p = ((padding, padding), (padding, padding))
+    return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=p,
+                   use_bias=bias, name=name)
+
+
+def batch_norm(train, affine=True, name=None):
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                        use_scale=affine, use_bias=affine, name=name)
+
+
+def space_to_depth(x, block=8):
+    """[B, H, W, C] -> [B, H/b, W/b, b*b*C], channel = (dy * b + dx) * C + c."""
+    b, h, w, c = x.shape
+    x = x.reshape(b, h // block, block, w // block, block, c)
+    x = x.transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h // block, w // block, block * block * c)
+
+
+def depth_to_space(x, block=8):
+    """[B, h, w, b*b] -> [B, h*b, w*b] with channel = dy * b + dx."""
+    bsz, h, w, _ = x.shape
+    x = x.reshape(bsz, h, w, block, block).transpose(0, 1, 3, 2, 4)
+    return x.reshape(bsz, h * block, w * block)
+
+
+def cell_scores(cell_logits, block=8):
+    """65-way cell logits [B, h, w, b*b+1] -> full-res keypoint probability [B, H, W]."""
+    p = jax.nn.softmax(cell_logits, axis=-1)[..., :-1]
+    return depth_to_space(p, block)
+
+
+def count_macs(module, variables, input_shape):
+    """Analytic multiply-accumulates of every nn.Conv / nn.Dense in a forward pass.
+
+    Traces the network with `jax.eval_shape` (nothing is computed) and sums
+    out_h * out_w * out_c * in_c * kh * kw / groups over the convolutions it meets.
+    """
+    total = [0]
+
+    def interceptor(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        mod = context.module
+        if context.method_name == "__call__" and isinstance(mod, (nn.Conv, nn.Dense)):
+            x = args[0]
+            if isinstance(mod, nn.Conv):
+                kh, kw = mod.kernel_size
+                cin = x.shape[-1] // mod.feature_group_count
+                total[0] += int(np.prod(out.shape[:-1])) * out.shape[-1] * cin * kh * kw
+            else:
+                total[0] += int(np.prod(out.shape[:-1])) * out.shape[-1] * x.shape[-1]
+        return out
+
+    def run(v, x):
+        with nn.intercept_methods(interceptor):
+            return module.apply(v, x)
+
+    jax.eval_shape(run, variables, jax.ShapeDtypeStruct(input_shape, jnp.float32))
+    return total[0]
+
+
+def param_count(params):
+    return int(sum(np.prod(p.shape) for p in jax.tree.leaves(params)))

@@ -1,0 +1,136 @@
+"""XFeat family (Potje et al. 2024), the exact sparse-path architecture of docs/xfeat.md 2.
+
+Default widths give the official 657,910-parameter model; students shrink the widths and
+keep the 64-D descriptor so they match the teacher with MNN. BasicLayer = conv (no bias)
+-> BatchNorm (affine=False) -> ReLU. Input H, W must be multiples of 32.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from asymloc_jax.nets.layers import batch_norm, conv, space_to_depth
+
+
+def instance_norm(x, eps=1e-5):
+    """Per-image, per-channel normalisation over (H, W), biased variance, no affine."""
+    mean = jnp.mean(x, axis=(1, 2), keepdims=True)
+    var = jnp.mean((x - mean) ** 2, axis=(1, 2), keepdims=True)
+    return (x - mean) / jnp.sqrt(var + eps)
+
+
+def upsample_bilinear(x, size):
+    """align_corners=False bilinear resize of [B, h, w, C] to (H, W) (no antialias)."""
+    b, _, _, c = x.shape
+    return jax.image.resize(x, (b, size[0], size[1], c), "bilinear", antialias=False)
+
+
+class BasicLayer(nn.Module):
+    features: int
+    kernel: int = 3
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x, train=False):
+        pad = 1 if self.kernel == 3 else 0
+        x = conv(self.features, self.kernel, self.stride, pad, bias=False, name="conv")(x)
+        x = batch_norm(train, affine=False, name="bn")(x)
+        return nn.relu(x)
+
+
+class XFeatNet(nn.Module):
+    """Call: images [B, H, W, C] (C = 1 or 3, any scale) ->
+    {"feats": [B, H/8, W/8, D] not normalised,
+     "descriptors": [B, H/8, W/8, D] L2-normalised,
+     "cell_logits": [B, H/8, W/8, 65] (dustbin last),
+     "reliability": [B, H/8, W/8] sigmoid heatmap}.
+    """
+
+    block1: tuple = (4, 8, 8, 24)
+    block2: int = 24
+    block3: int = 64
+    block4: int = 64
+    block5: int = 128
+    fusion: int = 64
+    head: int = 64
+    kpt_head: int = 64
+    desc_dim: int = 64
+
+    @nn.compact
+    def __call__(self, images, train: bool = False):
+        x = jnp.mean(images, axis=-1, keepdims=True)
+        x = jax.lax.stop_gradient(instance_norm(x))
+        b1 = self.block1
+        y = x
+        for i, (ch, st) in enumerate(zip(b1, (1, 2, 1, 2))):
+            y = BasicLayer(ch, 3, st, name=f"block1_{i}")(y, train)
+        s = nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4))
+        s = conv(b1[-1], 1, name="skip1")(s)
+        x2 = y + s
+        for i in range(2):
+            x2 = BasicLayer(self.block2, 3, 1, name=f"block2_{i}")(x2, train)
+        x3 = BasicLayer(self.block3, 3, 2, name="block3_0")(x2, train)
+        x3 = BasicLayer(self.block3, 3, 1, name="block3_1")(x3, train)
+        x3 = BasicLayer(self.block3, 1, 1, name="block3_2")(x3, train)
+        x4 = BasicLayer(self.block4, 3, 2, name="block4_0")(x3, train)
+        for i in (1, 2):
+            x4 = BasicLayer(self.block4, 3, 1, name=f"block4_{i}")(x4, train)
+        x5 = BasicLayer(self.block5, 3, 2, name="block5_0")(x4, train)
+        for i in (1, 2):
+            x5 = BasicLayer(self.block5, 3, 1, name=f"block5_{i}")(x5, train)
+        x5 = BasicLayer(self.block3, 1, 1, name="block5_3")(x5, train)
+        size = x3.shape[1:3]
+        f = x3 + upsample_bilinear(x4, size) + upsample_bilinear(x5, size)
+        for i in range(2):
+            f = BasicLayer(self.fusion, 3, 1, name=f"fusion_{i}")(f, train)
+        feats = conv(self.desc_dim, 1, name="fusion_2")(f)
+        h = feats
+        for i in range(2):
+            h = BasicLayer(self.head, 1, 1, name=f"heatmap_{i}")(h, train)
+        reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2")(h))[..., 0]
+        k = space_to_depth(x, 8)
+        for i in range(3):
+            k = BasicLayer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
+        cell_logits = conv(65, 1, name="keypoint_3")(k)
+        desc = feats / jnp.maximum(jnp.linalg.norm(feats, axis=-1, keepdims=True), 1e-12)
+        return {"feats": feats, "descriptors": desc, "cell_logits": cell_logits,
+                "reliability": reliability}
+
+
+# torch state-dict prefix -> (flax module path, kind); see docs/xfeat.md 5.
+def torch_key_map(net: XFeatNet):
+    """[(torch_prefix, flax_name, kind)] with kind 'basic' (conv+BN) or 'conv' (biased)."""
+    m = [("skip1.1", "skip1", "conv")]
+    m += [(f"block1.{i}", f"block1_{i}", "basic") for i in range(4)]
+    m += [(f"block2.{i}", f"block2_{i}", "basic") for i in range(2)]
+    m += [(f"block3.{i}", f"block3_{i}", "basic") for i in range(3)]
+    m += [(f"block4.{i}", f"block4_{i}", "basic") for i in range(3)]
+    m += [(f"block5.{i}", f"block5_{i}", "basic") for i in range(4)]
+    m += [(f"block_fusion.{i}", f"fusion_{i}", "basic") for i in range(2)]
+    m += [("block_fusion.2", "fusion_2", "conv")]
+    m += [(f"heatmap_head.{i}", f"heatmap_{i}", "basic") for i in range(2)]
+    m += [("heatmap_head.2", "heatmap_2", "conv")]
+    m += [(f"keypoint_head.{i}", f"keypoint_{i}", "basic") for i in range(3)]
+    m += [("keypoint_head.3", "keypoint_3", "conv")]
+    return m
+
+
+def variables_from_state_dict(sd, net: XFeatNet | None = None):
+    """numpy state dict (torch layout) -> Flax variables {'params', 'batch_stats'}."""
+    import numpy as np
+
+    net = net or XFeatNet()
+    params, stats = {}, {}
+    for tkey, fname, kind in torch_key_map(net):
+        if kind == "conv":
+            params[fname] = {"kernel": np.transpose(sd[f"{tkey}.weight"], (2, 3, 1, 0)),
+                             "bias": sd[f"{tkey}.bias"]}
+        else:
+            params[fname] = {"conv": {"kernel": np.transpose(
+                sd[f"{tkey}.layer.0.weight"], (2, 3, 1, 0))}}
+            stats[fname] = {"bn": {"mean": sd[f"{tkey}.layer.1.running_mean"],
+                                   "var": sd[f"{tkey}.layer.1.running_var"]}}
+    to_j = lambda t: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), t)
+    return {"params": to_j(params), "batch_stats": to_j(stats)}

@@ -1,0 +1,84 @@
+"""Sampling dense maps at sub-pixel positions (bilinear, bicubic, nearest), zero padding.
+
+All samplers take positions in the MAP's own pixel-centre coordinates: (u, v) = (0, 0) is
+the centre of map cell [0, 0], (w-1, h-1) the centre of the last cell. Taps that fall
+outside the map count as zero (PyTorch grid_sample padding_mode='zeros'). Mapping image
+points to map coordinates is `image_to_map` (stride s, offset o: u = (x - o) / s).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def image_to_map(xy, stride, offset):
+    """Image (x, y) [N, 2] -> map coordinates of a map whose cell c is at s*c + o."""
+    return (xy - offset) / stride
+
+
+def map_to_image(uv, stride, offset):
+    return uv * stride + offset
+
+
+def _gather(fmap, xi, yi):
+    """fmap [h, w, C]; integer xi, yi [N, T] -> values [N, T, C], zero outside."""
+    h, w = fmap.shape[:2]
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    v = fmap[jnp.clip(yi, 0, h - 1), jnp.clip(xi, 0, w - 1)]
+    return jnp.where(inside[..., None], v, 0.0)
+
+
+def bilinear(fmap, uv):
+    """fmap: [h, w, C]; uv: [N, 2] map coordinates -> [N, C]."""
+    u, v = uv[:, 0], uv[:, 1]
+    x0, y0 = jnp.floor(u), jnp.floor(v)
+    fx, fy = u - x0, v - y0
+    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    xi = jnp.stack([x0, x0 + 1, x0, x0 + 1], axis=1)
+    yi = jnp.stack([y0, y0, y0 + 1, y0 + 1], axis=1)
+    wts = jnp.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    return jnp.sum(_gather(fmap, xi, yi) * wts[..., None], axis=1)
+
+
+def _cubic_weights(t, A=-0.75):
+    """Keys cubic-convolution weights for taps at offsets -1, 0, 1, 2 (t in [0, 1))."""
+    def near(x):  # |x| <= 1
+        return ((A + 2) * x - (A + 3)) * x * x + 1
+
+    def far(x):  # 1 < |x| < 2
+        return ((A * x - 5 * A) * x + 8 * A) * x - 4 * A
+
+    return jnp.stack([far(t + 1), near(t), near(1 - t), far(2 - t)], axis=-1)
+
+
+def bicubic(fmap, uv, A=-0.75):
+    """Bicubic (PyTorch's A = -0.75 convolution) sampling, zero padding. [N, C]."""
+    u, v = uv[:, 0], uv[:, 1]
+    x0, y0 = jnp.floor(u), jnp.floor(v)
+    wx, wy = _cubic_weights(u - x0, A), _cubic_weights(v - y0, A)  # [N, 4]
+    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    offs = jnp.arange(-1, 3)
+    xi = (x0[:, None] + offs)[:, None, :].repeat(4, axis=1).reshape(-1, 16)
+    yi = (y0[:, None] + offs)[:, :, None].repeat(4, axis=2).reshape(-1, 16)
+    w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
+    return jnp.sum(_gather(fmap, xi, yi) * w[..., None], axis=1)
+
+
+def nearest(fmap, uv):
+    """Nearest-cell sampling (round half to even, as torch's nearbyint). [N, C]."""
+    xi = jnp.round(uv[:, 0]).astype(jnp.int32)[:, None]
+    yi = jnp.round(uv[:, 1]).astype(jnp.int32)[:, None]
+    return _gather(fmap, xi, yi)[:, 0]
+
+
+SAMPLERS = {"bilinear": bilinear, "bicubic": bicubic, "nearest": nearest}
+
+
+def sample(fmap, uv, mode="bilinear"):
+    if mode not in SAMPLERS:
+        raise ValueError(f"unknown sampling mode {mode!r}; choose from {sorted(SAMPLERS)}")
+    return SAMPLERS[mode](fmap, uv)
+
+
+def l2_normalize(x, axis=-1, eps=1e-12):
+    return x / jnp.maximum(jnp.linalg.norm(x, axis=axis, keepdims=True), eps)
