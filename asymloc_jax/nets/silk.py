@@ -28,10 +28,11 @@ class SiLKNet(nn.Module):
     desc_channels: int = 128
     desc_dim: int = 128
     residual: bool = False
+    padding: int = 0  # 0: VALID (released SiLK); 1: same-size maps (the padded variant)
 
     @property
     def offset(self) -> int:
-        return len(self.channels) * self.convs_per_block + 1
+        return 0 if self.padding else len(self.channels) * self.convs_per_block + 1
 
     @nn.compact
     def __call__(self, images, train: bool = False):
@@ -39,16 +40,16 @@ class SiLKNet(nn.Module):
         for bi, ch in enumerate(self.channels):
             block_in = x
             for ci in range(self.convs_per_block):
-                x = conv(ch, 3, name=f"b{bi}_{ci}_conv")(x)
+                x = conv(ch, 3, padding=self.padding, name=f"b{bi}_{ci}_conv")(x)
                 x = nn.relu(x)
                 x = batch_norm(train, name=f"b{bi}_{ci}_bn")(x)
             if self.residual and block_in.shape[-1] == ch:
-                k = self.convs_per_block
-                x = x + block_in[:, k:-k, k:-k]
-        d = conv(self.lat_channels, 3, name="det1_conv")(x)
+                k = 0 if self.padding else self.convs_per_block
+                x = x + (block_in[:, k:-k, k:-k] if k else block_in)
+        d = conv(self.lat_channels, 3, padding=self.padding, name="det1_conv")(x)
         d = batch_norm(train, name="det1_bn")(nn.relu(d))
         d = batch_norm(train, name="det2_bn")(conv(1, 1, name="det2_conv")(d))
-        e = conv(self.desc_channels, 3, name="desc1_conv")(x)
+        e = conv(self.desc_channels, 3, padding=self.padding, name="desc1_conv")(x)
         e = batch_norm(train, name="desc1_bn")(nn.relu(e))
         e = batch_norm(train, name="desc2_bn")(conv(self.desc_dim, 1, name="desc2_conv")(e))
         desc = e / jnp.maximum(jnp.linalg.norm(e, axis=-1, keepdims=True), 1e-12)

@@ -1,6 +1,6 @@
 """XFeat family (Potje et al. 2024), the exact sparse-path architecture of docs/xfeat.md 2.
 
-Default widths give the official 657,910-parameter model; students shrink the widths and
+block4 has block3's width (the fusion sums x3, x4 and x5). Default widths give the official 657,910-parameter model; students shrink the widths and
 keep the 64-D descriptor so they match the teacher with MNN. BasicLayer = conv (no bias)
 -> BatchNorm (affine=False) -> ReLU. Input H, W must be multiples of 32.
 """
@@ -51,7 +51,6 @@ class XFeatNet(nn.Module):
     block1: tuple = (4, 8, 8, 24)
     block2: int = 24
     block3: int = 64
-    block4: int = 64
     block5: int = 128
     fusion: int = 64
     head: int = 64
@@ -74,9 +73,9 @@ class XFeatNet(nn.Module):
         x3 = BasicLayer(self.block3, 3, 2, name="block3_0")(x2, train)
         x3 = BasicLayer(self.block3, 3, 1, name="block3_1")(x3, train)
         x3 = BasicLayer(self.block3, 1, 1, name="block3_2")(x3, train)
-        x4 = BasicLayer(self.block4, 3, 2, name="block4_0")(x3, train)
+        x4 = BasicLayer(self.block3, 3, 2, name="block4_0")(x3, train)
         for i in (1, 2):
-            x4 = BasicLayer(self.block4, 3, 1, name=f"block4_{i}")(x4, train)
+            x4 = BasicLayer(self.block3, 3, 1, name=f"block4_{i}")(x4, train)
         x5 = BasicLayer(self.block5, 3, 2, name="block5_0")(x4, train)
         for i in (1, 2):
             x5 = BasicLayer(self.block5, 3, 1, name=f"block5_{i}")(x5, train)

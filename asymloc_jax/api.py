@@ -1,0 +1,211 @@
+"""Public API: `load_extractor(name_or_workdir, **options).extract(image)`.
+
+Output dict (NumPy; LightGlue-style keys):
+    keypoints        [K, 2] float32 (x, y) in INPUT-image pixels, pixel-centre convention
+                     (centre of the top-left pixel = (0, 0))
+    keypoint_scores  [K] float32
+    descriptors      [K, D] float32, L2-normalised
+    image_size       [2] int64 (w, h) of the input image
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asymloc_jax import extraction, models, shipped
+from asymloc_jax import xfeat as xfeat_lib
+
+_RAISE = object()
+WORKDIR_EXPORT = "export"
+
+
+def _to_gray_float(image, name="image"):
+    """HxW / HxWx{1,3,4} uint8|uint16|float -> HxW float32 in [0, 1] (host)."""
+    if not isinstance(image, np.ndarray):
+        image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (3, 4)):
+        raise ValueError(f"{name} must be HxW or HxWx3 (got shape {image.shape})")
+    if image.size == 0 or min(image.shape[:2]) < 1:
+        raise ValueError(f"{name} is empty (shape {image.shape})")
+    if image.dtype == np.uint8:
+        x = image.astype(np.float32) / 255.0
+    elif image.dtype == np.uint16:
+        x = image.astype(np.float32) / 65535.0
+    elif np.issubdtype(image.dtype, np.floating):
+        x = image.astype(np.float32)
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} contains NaN or Inf values")
+    else:
+        raise ValueError(f"{name} has unsupported dtype {image.dtype}; use uint8 or float")
+    if x.ndim == 3:
+        x = x[..., :3] @ np.array([0.2125, 0.7154, 0.0721], np.float32)
+    return x
+
+
+class Extractor:
+    """Keypoints + descriptors for any preset, shipped student or trained workdir."""
+
+    def __init__(self, name, variables, *, max_num_keypoints=4096, resize=None,
+                 nms_radius=None, border=None, threshold=_RAISE, subpixel=None,
+                 dense_fn=None, info=None):
+        self.name = name
+        self.preset = models.get_preset(name) if name in models.PRESETS else None
+        self.net, self.family = models.build(info["preset"] if info else name)
+        self.variables = variables
+        self.max_num_keypoints = max_num_keypoints
+        self.resize = resize
+        fam = self.family
+        self.nms_radius = fam.nms_radius if nms_radius is None else nms_radius
+        self.border = fam.border if border is None else border
+        self.threshold = fam.threshold if threshold is _RAISE else threshold
+        self.subpixel = (fam.name != "xfeat") if subpixel is None else subpixel
+        self.info = info or {}
+        self._dense_fn = dense_fn
+        self._fns = {}
+
+    @property
+    def descriptor_dim(self):
+        return self.net.desc_dim
+
+    # -- the jitted per-shape batch function ----------------------------------------
+    def _batch_fn(self, k):
+        if k in self._fns:
+            return self._fns[k]
+        fam, net = self.family, self.net
+        if fam.name == "xfeat" and self._dense_fn is None:
+            def one(v, img):
+                return xfeat_lib.detect_and_compute(v, img[..., None], top_k=k,
+                                                    threshold=self.threshold, net=net)
+
+            fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+        else:
+            dense_fn = self._dense_fn or (lambda v, x: fam.dense(net, net.apply(v, x)))
+
+            def batch(v, imgs):
+                dense = dense_fn(v, imgs[..., None])
+                per = {key: val for key, val in dense.items() if not isinstance(val, float)}
+                consts = {key: val for key, val in dense.items() if isinstance(val, float)}
+
+                def one(d):
+                    return extraction.sparse_from_dense(
+                        {**d, **consts}, k=k, nms_radius=self.nms_radius,
+                        border=self.border, threshold=self.threshold,
+                        desc_sampling=fam.desc_sampling, subpixel=self.subpixel)
+
+                return jax.vmap(one)(per)
+
+            fn = jax.jit(batch)
+        self._fns[k] = fn
+        return fn
+
+    def _prepare(self, image):
+        x = _to_gray_float(image)
+        h, w = x.shape
+        s = 1.0
+        if self.resize:
+            s = self.resize / max(h, w)
+        m = self.family.input_multiple
+        h2 = max(m, int(round(h * s / m)) * m) if m > 1 else max(1, int(round(h * s)))
+        w2 = max(m, int(round(w * s / m)) * m) if m > 1 else max(1, int(round(w * s)))
+        if self.family.name == "silk":
+            min_side = 2 * self.net.offset + 1
+            if min(h2, w2) < min_side:
+                raise ValueError(f"image {h}x{w} is too small for {self.name} (needs at "
+                                 f"least {min_side}x{min_side} pixels)")
+        if (h2, w2) != (h, w):
+            interp = cv2.INTER_AREA if h2 < h else cv2.INTER_LINEAR
+            x = cv2.resize(x, (w2, h2), interpolation=interp)
+        return x, (w / w2, h / h2), (w, h)
+
+    def extract_batch(self, images, max_num_keypoints=None):
+        """Several images (any sizes; same-size ones share one compiled call)."""
+        k = int(max_num_keypoints or self.max_num_keypoints)
+        if k <= 0:
+            raise ValueError(f"max_num_keypoints must be positive, got {k}")
+        prepared = [self._prepare(im) for im in images]
+        results = [None] * len(images)
+        groups = {}
+        for i, (x, _, _) in enumerate(prepared):
+            groups.setdefault(x.shape, []).append(i)
+        fn = self._batch_fn(k)
+        for shape, idx in groups.items():
+            batch = jnp.asarray(np.stack([prepared[i][0] for i in idx]))
+            out = jax.device_get(fn(self.variables, batch))
+            for j, i in enumerate(idx):
+                _, (sx, sy), (w, h) = prepared[i]
+                m = out["mask"][j]
+                kp = out["keypoints"][j][m]
+                # pixel-centre rescale back to the input image
+                kp = (kp + 0.5) * np.array([sx, sy], np.float32) - 0.5
+                results[i] = {"keypoints": kp.astype(np.float32),
+                              "keypoint_scores": out["scores"][j][m].astype(np.float32),
+                              "descriptors": out["descriptors"][j][m].astype(np.float32),
+                              "image_size": np.array([w, h], np.int64)}
+        return results
+
+    def extract(self, image, max_num_keypoints=None):
+        """One HxW or HxWx3 NumPy image -> features dict (see module docstring)."""
+        return self.extract_batch([image], max_num_keypoints)[0]
+
+    __call__ = extract
+
+
+def _load_workdir(path):
+    d = os.path.join(path, WORKDIR_EXPORT)
+    card_path = os.path.join(d, "student.json")
+    if not os.path.exists(card_path):
+        raise FileNotFoundError(
+            f"{path} is not a finished training workdir: {card_path} is missing "
+            "(training writes it at the end of the student stage)")
+    from flax import serialization
+
+    with open(card_path) as f:
+        card = json.load(f)
+    with open(os.path.join(d, "student.msgpack"), "rb") as f:
+        variables = serialization.msgpack_restore(f.read())
+    return card, variables
+
+
+def load_extractor(name_or_workdir, weights=_RAISE, **options):
+    """Returns an `Extractor`.
+
+    Args:
+      name_or_workdir: a preset name (`python -m asymloc_jax.models`), a shipped student
+        name, or a training workdir.
+      weights: for presets without shipped weights: a path to official weights
+        (SiLK .ckpt, SuperPoint .pth, XFeat .pt) or None for RANDOM weights (explicit
+        only, never silent).
+      **options: max_num_keypoints, resize, nms_radius, border, threshold, subpixel.
+    """
+    n = name_or_workdir
+    if isinstance(n, (str, os.PathLike)) and os.path.isdir(n):
+        card, variables = _load_workdir(n)
+        return Extractor(card["preset"], variables, info=card, **options)
+    if n in shipped.names():
+        card = shipped.card(n)
+        return Extractor(card["preset"], shipped.load_variables(n), info=card, **options)
+    if n not in models.PRESETS:
+        raise KeyError(f"{n!r} is neither a preset, a shipped model nor a workdir; presets: "
+                       f"{', '.join(sorted(models.PRESETS))}; shipped: {shipped.names()}")
+    if weights is None:
+        return Extractor(n, models.init_variables(n), info={"preset": n, "random": True},
+                         **options)
+    if weights is _RAISE:
+        if n == "xfeat":
+            return Extractor(n, xfeat_lib.pretrained_variables(), info={"preset": n},
+                             **options)
+        raise ValueError(
+            f"no pretrained weights ship for {n!r}: pass weights='path/to/file' (official "
+            "SiLK .ckpt / SuperPoint .pth) or weights=None for random initialisation")
+    from asymloc_jax import weight_import
+
+    variables = weight_import.load(n, str(weights))
+    return Extractor(n, variables, info={"preset": n, "weights": str(weights)}, **options)

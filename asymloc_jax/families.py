@@ -1,0 +1,64 @@
+"""Network families: how each one's raw output becomes a score map and a descriptor map.
+
+Every family exposes the same view of a forward pass (`dense`), which is what extraction,
+the losses and evaluation use:
+    score   [B, Hs, Ws] keypoint probability in (0, 1), cell (r, c) at image pixel
+            (c + score_offset, r + score_offset) (stride 1 for all families);
+    logits  the detector logits in the family's own form (SiLK: [B, Hs, Ws] sigmoid
+            logits; cell families: [B, Hs/8, Ws/8, 65] softmax logits, dustbin last);
+    desc    [B, Hd, Wd, D] L2-normalised, cell (r, c) at image pixel
+            (desc_stride * c + desc_offset, ...), pixel-centre convention (geometry.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from asymloc_jax.nets import layers
+from asymloc_jax.nets.silk import SiLKNet
+from asymloc_jax.nets.superpoint import SuperPointNet
+from asymloc_jax.nets.xfeat import XFeatNet
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    name: str
+    make: Callable
+    input_multiple: int  # H and W must be multiples of this
+    detector: str  # "sigmoid" or "cell"
+    desc_stride: int
+    desc_sampling: str  # default sampler for descriptors
+    nms_radius: int
+    threshold: float | None
+    border: int
+
+    def offsets(self, net):
+        """(score_offset, desc_offset) in image pixels."""
+        if self.name == "silk":
+            return float(net.offset), float(net.offset)
+        return 0.0, (self.desc_stride - 1) / 2.0
+
+    def dense(self, net, out):
+        score_off, desc_off = self.offsets(net)
+        if self.detector == "sigmoid":
+            score, logits = jax.nn.sigmoid(out["logits"]), out["logits"]
+        else:
+            logits = out["cell_logits"]
+            score = layers.cell_scores(logits)
+            if "reliability" in out:  # XFeat: keypoint probability x reliability
+                rel = jnp.repeat(jnp.repeat(out["reliability"], 8, axis=1), 8, axis=2)
+                score = score * rel
+        return {"score": score, "logits": logits, "desc": out["descriptors"],
+                "score_offset": score_off, "desc_offset": desc_off,
+                "desc_stride": float(self.desc_stride)}
+
+
+FAMILIES = {
+    "silk": Family("silk", SiLKNet, 1, "sigmoid", 1, "bilinear", 0, None, 0),
+    "superpoint": Family("superpoint", SuperPointNet, 8, "cell", 8, "bilinear", 4, 0.005, 4),
+    "xfeat": Family("xfeat", XFeatNet, 32, "cell", 8, "bicubic", 2, 0.05, 0),
+}

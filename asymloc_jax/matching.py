@@ -1,0 +1,112 @@
+"""Mutual nearest-neighbour matching (parameter-free, as AsymLoc matches student and teacher).
+
+`match_mnn` is jittable, written for one pair, and computes the similarity in row blocks
+with `lax.scan` so memory stays O(block * M): N = M = 20000 never holds the 400M-entry
+matrix. Ties resolve to the lowest index in both directions (as argmax does).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DEFAULT_BLOCK = 2048
+
+
+def _block_size(n, block):
+    return max(1, min(block, n))
+
+
+def match_mnn(desc0, desc1, mask0=None, mask1=None, min_similarity=None, *,
+              block_size=DEFAULT_BLOCK, return_scores=False):
+    """Mutual nearest neighbours by dot-product similarity.
+
+    Args:
+      desc0: [N, D]; desc1: [M, D] (L2-normalised for cosine similarity).
+      mask0: [N] bool or None; mask1: [M] bool or None (False entries never match).
+      min_similarity: optional scalar; matches with a lower similarity become -1.
+      block_size: rows per block (static).
+      return_scores: also return the similarity of each match.
+    Returns:
+      matches0 [N] int32, index into desc1 or -1 (and scores0 [N] if asked).
+    """
+    n, m = desc0.shape[0], desc1.shape[0]
+    if n == 0 or m == 0:
+        out = jnp.full((n,), -1, jnp.int32)
+        return (out, jnp.zeros((n,), jnp.float32)) if return_scores else out
+    mask0 = jnp.ones((n,), bool) if mask0 is None else jnp.asarray(mask0, bool)
+    mask1 = jnp.ones((m,), bool) if mask1 is None else jnp.asarray(mask1, bool)
+    # NaN descriptors never match.
+    mask0 = mask0 & jnp.all(jnp.isfinite(desc0), axis=-1)
+    mask1 = mask1 & jnp.all(jnp.isfinite(desc1), axis=-1)
+    d0 = jnp.where(mask0[:, None], desc0, 0.0)
+    d1 = jnp.where(mask1[:, None], desc1, 0.0)
+    b = _block_size(n, block_size)
+    nb = -(-n // b)
+    pad = nb * b - n
+    d0p = jnp.pad(d0, ((0, pad), (0, 0))).reshape(nb, b, -1)
+    m0p = jnp.pad(mask0, (0, pad)).reshape(nb, b)
+    neg = jnp.asarray(-jnp.inf, jnp.float32)
+
+    def body(carry, xs):
+        col_max, col_arg = carry
+        blk, bmask, start = xs
+        sim = jnp.dot(blk, d1.T, preferred_element_type=jnp.float32)
+        sim = jnp.where(bmask[:, None] & mask1[None, :], sim, neg)
+        row_arg = jnp.argmax(sim, axis=1).astype(jnp.int32)
+        row_max = jnp.max(sim, axis=1)
+        bcol_arg = jnp.argmax(sim, axis=0).astype(jnp.int32)
+        bcol_max = jnp.max(sim, axis=0)
+        better = bcol_max > col_max  # strict: earlier blocks win ties (lowest index)
+        col_arg = jnp.where(better, bcol_arg + start, col_arg)
+        col_max = jnp.where(better, bcol_max, col_max)
+        return (col_max, col_arg), (row_arg, row_max)
+
+    starts = jnp.arange(nb, dtype=jnp.int32) * b
+    init = (jnp.full((m,), -jnp.inf, jnp.float32), jnp.zeros((m,), jnp.int32))
+    (_, col_arg), (row_arg, row_max) = jax.lax.scan(body, init, (d0p, m0p, starts))
+    row_arg, row_max = row_arg.reshape(-1)[:n], row_max.reshape(-1)[:n]
+    mutual = col_arg[row_arg] == jnp.arange(n, dtype=jnp.int32)
+    ok = mutual & mask0 & jnp.isfinite(row_max)
+    if min_similarity is not None:
+        ok = ok & (row_max >= min_similarity)
+    matches0 = jnp.where(ok, row_arg, -1).astype(jnp.int32)
+    if return_scores:
+        return matches0, jnp.where(ok, row_max, 0.0)
+    return matches0
+
+
+@functools.partial(jax.jit, static_argnames=("block_size",))
+def _jit_match(desc0, desc1, min_similarity, block_size):
+    return match_mnn(desc0, desc1, min_similarity=min_similarity, block_size=block_size,
+                     return_scores=True)
+
+
+def matches_to_pairs(matches0):
+    """matches0 [N] (-1 unmatched) -> [K, 2] int64 (i, j) pairs (host)."""
+    matches0 = np.asarray(matches0)
+    i = np.nonzero(matches0 >= 0)[0]
+    return np.stack([i, matches0[i]], axis=-1).astype(np.int64)
+
+
+def match_mnn_numpy(desc0, desc1, min_similarity=None, block_size=DEFAULT_BLOCK,
+                    return_scores=False):
+    """Host helper: NumPy [N, D], [M, D] -> [K, 2] int64 index pairs (and [K] scores)."""
+    desc0 = np.asarray(desc0, np.float32)
+    desc1 = np.asarray(desc1, np.float32)
+    for name, d in (("desc0", desc0), ("desc1", desc1)):
+        if d.ndim != 2:
+            raise ValueError(f"{name} must be [N, D], got shape {d.shape}")
+    if desc0.shape[1] != desc1.shape[1]:
+        raise ValueError(f"descriptor dimensions differ: {desc0.shape[1]} vs "
+                         f"{desc1.shape[1]} (a student must emit its teacher's D)")
+    if len(desc0) == 0 or len(desc1) == 0:
+        pairs = np.zeros((0, 2), np.int64)
+        return (pairs, np.zeros((0,), np.float32)) if return_scores else pairs
+    ms = -np.inf if min_similarity is None else float(min_similarity)
+    m0, s0 = jax.device_get(_jit_match(desc0, desc1, ms, block_size))
+    pairs = matches_to_pairs(m0)
+    return (pairs, s0[pairs[:, 0]]) if return_scores else pairs
