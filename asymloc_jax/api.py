@@ -83,7 +83,8 @@ class Extractor:
         if fam.name == "xfeat" and self._dense_fn is None:
             def one(v, img):
                 return xfeat_lib.detect_and_compute(v, img[..., None], top_k=k,
-                                                    threshold=self.threshold, net=net)
+                                                    threshold=self.threshold, net=net,
+                                                    pixel_centre=True)
 
             fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
         else:
@@ -113,8 +114,11 @@ class Extractor:
         if self.resize:
             s = self.resize / max(h, w)
         m = self.family.input_multiple
-        h2 = max(m, int(round(h * s / m)) * m) if m > 1 else max(1, int(round(h * s)))
-        w2 = max(m, int(round(w * s / m)) * m) if m > 1 else max(1, int(round(w * s)))
+        if self.family.name == "xfeat" and self._dense_fn is None:
+            m = 1  # XFeat resizes to multiples of 32 itself (bilinear, floor), as upstream
+        # Floor to the family's multiple, as XFeat itself does (400x600 -> 384x576).
+        h2 = max(m, int(h * s) // m * m) if m > 1 else max(1, int(round(h * s)))
+        w2 = max(m, int(w * s) // m * m) if m > 1 else max(1, int(round(w * s)))
         if self.family.name == "silk":
             min_side = 2 * self.net.offset + 1
             if min(h2, w2) < min_side:

@@ -98,11 +98,15 @@ def dense_scores(out, shape):
     return K, score
 
 
-def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None):
+def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None,
+                       pixel_centre=False):
     """XFeat detectAndCompute for ONE image (jittable; vmap for batches).
 
     Args:
       image: [H, W, C] float (C = 1 or 3; [0, 1] or any scale).
+      pixel_centre: False reproduces XFeat's rescale x * r exactly (parity); True maps
+        back with the package convention (x + 0.5) * r - 0.5 (differs only when the
+        image is resized, by 0.5 * (r - 1) px).
     Returns:
       dict keypoints [K, 2] float32 (x, y) input pixels, scores [K], descriptors [K, 64]
       L2-normalised, mask [K] bool (False for padded entries).
@@ -118,7 +122,10 @@ def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None
     h, w = out["descriptors"].shape[:2]
     uv = xy.astype(jnp.float32) * jnp.array([w / (W - 1), h / (H - 1)]) - 0.5
     desc = sampling.l2_normalize(sampling.bicubic(out["descriptors"], uv))
-    kpts = xy.astype(jnp.float32) * jnp.array([rw, rh], jnp.float32)
+    r = jnp.array([rw, rh], jnp.float32)
+    kpts = xy.astype(jnp.float32) * r
+    if pixel_centre:
+        kpts = kpts + 0.5 * (r - 1.0)
     return {"keypoints": jnp.where(mask[:, None], kpts, 0.0),
             "scores": jnp.where(mask, vals, 0.0),
             "descriptors": jnp.where(mask[:, None], desc, 0.0), "mask": mask}
