@@ -20,6 +20,7 @@ import numpy as np
 
 from asymloc_jax import extraction, models, shipped
 from asymloc_jax import xfeat as xfeat_lib
+from asymloc_jax.train_step import split_dense
 
 _RAISE = object()
 WORKDIR_EXPORT = "export"
@@ -91,9 +92,7 @@ class Extractor:
             dense_fn = self._dense_fn or (lambda v, x: fam.dense(net, net.apply(v, x)))
 
             def batch(v, imgs):
-                dense = dense_fn(v, imgs[..., None])
-                per = {key: val for key, val in dense.items() if not isinstance(val, float)}
-                consts = {key: val for key, val in dense.items() if isinstance(val, float)}
+                per, consts = split_dense(dense_fn(v, imgs[..., None]))
 
                 def one(d):
                     return extraction.sparse_from_dense(

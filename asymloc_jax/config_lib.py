@@ -1,0 +1,74 @@
+"""Helpers shared by experiments/*.py: the `:variant,key=value` argument and defaults."""
+
+from __future__ import annotations
+
+import ml_collections as mlc
+
+
+def parse_arg(arg, **defaults):
+    """'smoke,student=silk-s40k,method=csd' -> ConfigDict of defaults updated.
+
+    Bare words are booleans set to True; unknown keys raise naming the key.
+    """
+    out = dict(defaults)
+    for part in (arg or "").split(","):
+        part = part.strip()
+        if not part:
+            continue
+        k, _, v = part.partition("=")
+        if k not in out:
+            raise KeyError(f"unknown config variant {k!r}; known: {sorted(out)}")
+        if not _:
+            out[k] = True
+        elif isinstance(out[k], bool):
+            out[k] = v.lower() in ("1", "true", "yes")
+        elif isinstance(out[k], int):
+            out[k] = int(v)
+        elif isinstance(out[k], float):
+            out[k] = float(v)
+        else:
+            out[k] = v
+    return mlc.ConfigDict(out)
+
+
+def base_config(*, name, teacher, student, method, crop, batch_size, steps, stages):
+    """The paper's defaults (Adam 1e-3, tau_d 0.65, lambda_KD 2, tau_s = tau_t = 0.5)."""
+    c = mlc.ConfigDict()
+    c.name = name
+    c.seed = 0
+    c.progress = True
+    c.stages = stages
+    c.teacher = dict(preset=teacher, checkpoint="")
+    c.student = dict(preset=student)
+    c.data = dict(
+        folder="", crop=crop, batch_size=batch_size, workers=2,
+        homography=dict(scale=(0.6, 0.9), tilt=0.78, rotation=0.39, translation=0.0),
+        augment=dict(enabled=True, p_any=0.95, p_gamma=0.1, gamma=(0.15, 0.65), p_hsv=0.1,
+                     value_shift=(-100.0, -40.0), p_blur=0.1, blur=(3, 9),
+                     p_motion_blur=0.2, motion_blur=(3, 9), p_brightness_contrast=0.5,
+                     brightness=(-0.3, 0.0), contrast=(-0.5, 0.3), p_noise=0.5,
+                     noise_var=(10.0, 50.0)))
+    c.loss = dict(method=method, temperature=0.05, tau_d=0.65, tau_s=0.5, tau_t=0.5,
+                  lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
+                  num_positions=512, block_size=1024)
+    c.opt = dict(lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
+    c.teacher_opt = dict(lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
+    c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
+    c.teacher_train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
+    c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024)
+    return c
+
+
+def apply_smoke(c):
+    """Tiny sizes for tests: a few steps on small crops, 2 validation pairs."""
+    c.data.batch_size = 4
+    c.data.workers = 1
+    c.loss.num_positions = 64
+    c.train.steps = c.teacher_train.steps = 2
+    c.train.log_every = c.teacher_train.log_every = 1
+    c.train.ckpt_every = c.teacher_train.ckpt_every = 1
+    c.eval.num_pairs = 2
+    c.eval.size = (96, 128)
+    c.eval.max_keypoints = 128
+    c.progress = False
+    return c

@@ -1,0 +1,250 @@
+"""Training data on the host: images, crops, homographic pairs, photometric augmentation.
+
+A batch is a dict of NumPy arrays:
+    image_a [B, h, w, 1] float32 in [0, 1]   the crop
+    image_b [B, h, w, 1] float32             the crop warped by H_ab, then augmented
+    H_ab    [B, 3, 3] float32                maps A pixels to B pixels
+    valid_b [B, h, w] bool                   B pixels whose source lies inside A
+
+Sample i of step s is generated from a NumPy Generator seeded by (seed, s, i) and a
+JAX key folded the same way, so a run resumed at step s sees exactly the batches it
+would have seen (the iterator's whole state is the step number).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import os
+import threading
+
+import cv2
+import jax
+import numpy as np
+
+from asymloc_jax import geometry
+
+log = logging.getLogger(__name__)
+IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
+
+BUILTIN_TRAIN = ("astronaut", "chelsea", "hubble_deep_field", "immunohistochemistry",
+                 "brick", "grass", "gravel", "camera", "motorcycle_left", "retina",
+                 "china", "moon", "coins", "page", "text", "clock")
+BUILTIN_HELDOUT = ("coffee", "rocket", "flower")
+
+
+def builtin_image(name):
+    """RGB uint8 photo shipped inside the scikit-image / scikit-learn wheels."""
+    import skimage.data
+
+    if name in ("china", "flower"):
+        from sklearn.datasets import load_sample_image
+
+        return load_sample_image(f"{name}.jpg")
+    if name == "motorcycle_left":
+        return skimage.data.stereo_motorcycle()[0]
+    img = getattr(skimage.data, name)()
+    return img
+
+
+def builtin_images(split):
+    names = {"train": BUILTIN_TRAIN, "heldout": BUILTIN_HELDOUT}[split]
+    return [to_gray(builtin_image(n)) for n in names], list(names)
+
+
+def to_gray(img):
+    """Any HxW / HxWxC uint8|uint16|float image -> HxW float32 in [0, 1]."""
+    img = np.asarray(img)
+    if img.dtype == np.uint8:
+        x = img.astype(np.float32) / 255.0
+    elif img.dtype == np.uint16:
+        x = img.astype(np.float32) / 65535.0
+    else:
+        x = img.astype(np.float32)
+        if x.max() > 1.5:
+            x = x / 255.0
+    if x.ndim == 3:
+        if x.shape[2] == 4:
+            x = x[..., :3]
+        x = x @ np.array([0.2125, 0.7154, 0.0721], np.float32) if x.shape[2] == 3 else x[..., 0]
+    return np.clip(x, 0.0, 1.0)
+
+
+def list_images(root):
+    """All image files below `root` (recursive, sorted)."""
+    if not os.path.isdir(root):
+        raise FileNotFoundError(f"image folder {root!r} does not exist")
+    out = []
+    for d, _, files in os.walk(root):
+        out += [os.path.join(d, f) for f in files if f.lower().endswith(IMAGE_EXTS)]
+    return sorted(out)
+
+
+def read_image(path):
+    """Reads a file as grey float [0, 1]; raises ValueError naming it if unreadable."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"image {path!r} not found")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"image {path!r} is empty (0 bytes)")
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"image {path!r} is unreadable or corrupt")
+    if img.ndim == 3 and img.shape[2] >= 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return to_gray(img)
+
+
+class ImageSource:
+    """Indexable grey images from a folder (lazy, bad files skipped) or the built-ins."""
+
+    def __init__(self, folder=None, split="train", cache=True):
+        self.bad = 0
+        self._lock = threading.Lock()
+        if folder:
+            self.paths = list_images(folder)
+            if not self.paths:
+                raise ValueError(f"no image files ({', '.join(IMAGE_EXTS)}) below {folder!r}")
+            self._cache = {} if cache else None
+            # Fail at once when nothing is readable.
+            for p in self.paths[:50]:
+                try:
+                    read_image(p)
+                    break
+                except (ValueError, FileNotFoundError):
+                    continue
+            else:
+                raise ValueError(f"none of the first images below {folder!r} is readable")
+        else:
+            imgs, names = builtin_images(split)
+            self.paths = names
+            self._cache = dict(enumerate(imgs))
+
+    def __len__(self):
+        return len(self.paths)
+
+    def get(self, i):
+        """Image i, or the next readable one (a bad file is counted and skipped)."""
+        for t in range(len(self.paths)):
+            j = (i + t) % len(self.paths)
+            if self._cache is not None and j in self._cache:
+                return self._cache[j]
+            try:
+                img = read_image(self.paths[j])
+            except (ValueError, FileNotFoundError) as e:
+                with self._lock:
+                    self.bad += 1
+                    log.warning("skipping bad image (%d so far): %s", self.bad, e)
+                continue
+            if self._cache is not None and len(self._cache) < 2000:
+                self._cache[j] = img
+            return img
+        raise ValueError("no readable image left in the data source")
+
+
+# ----------------------------------------------------------------------------- augmentation
+def random_crop(rng, img, size):
+    """Crop of (h, w); smaller images are reflect-padded first."""
+    h, w = size
+    H, W = img.shape
+    if H < h or W < w:
+        img = cv2.copyMakeBorder(img, 0, max(0, h - H), 0, max(0, w - W), cv2.BORDER_REFLECT)
+        H, W = img.shape
+    y = rng.integers(0, H - h + 1)
+    x = rng.integers(0, W - w + 1)
+    return img[y:y + h, x:x + w]
+
+
+def photometric(rng, img, cfg):
+    """SiLK recipe A on a grey float image (docs/silk.md 4.2), each op with its p."""
+    if rng.random() > cfg.p_any:
+        return img
+    x = img.astype(np.float32)
+    if rng.random() < cfg.p_gamma:
+        x = np.power(np.clip(x, 0, 1), rng.uniform(*cfg.gamma))
+    if rng.random() < cfg.p_hsv:  # value shift (hue / saturation do not survive grey)
+        x = x + rng.uniform(*cfg.value_shift) / 255.0
+    if rng.random() < cfg.p_blur:
+        k = int(rng.integers(cfg.blur[0] // 2, cfg.blur[1] // 2 + 1)) * 2 + 1
+        x = cv2.blur(x, (k, k))
+    if rng.random() < cfg.p_motion_blur:
+        k = int(rng.integers(cfg.motion_blur[0] // 2, cfg.motion_blur[1] // 2 + 1)) * 2 + 1
+        kern = np.zeros((k, k), np.float32)
+        kern[k // 2] = 1.0
+        rot = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), rng.uniform(0, 180), 1.0)
+        kern = cv2.warpAffine(kern, rot, (k, k))
+        x = cv2.filter2D(x, -1, kern / max(kern.sum(), 1e-6))
+    if rng.random() < cfg.p_brightness_contrast:
+        b = rng.uniform(*cfg.brightness)
+        c = 1.0 + rng.uniform(*cfg.contrast)
+        x = (x - 0.5) * c + 0.5 + b
+    if rng.random() < cfg.p_noise:
+        var = rng.uniform(*cfg.noise_var) / 255.0 ** 2
+        x = x + rng.normal(0, np.sqrt(var), x.shape).astype(np.float32)
+    return np.clip(x, 0.0, 1.0)
+
+
+_sample_H = jax.jit(geometry.sample_homography, static_argnames=("image_size", "scale",
+                                                                  "tilt", "rotation",
+                                                                  "translation"))
+
+
+def make_pair(source, seed, step, i, cfg):
+    """One training pair (see module docstring) from (seed, step, i)."""
+    rng = np.random.default_rng([seed, step, i])
+    crop = tuple(cfg.crop)
+    img = source.get(int(rng.integers(len(source))))
+    a = random_crop(rng, img, crop)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), step), i)
+    H = np.asarray(_sample_H(key, crop, scale=tuple(cfg.homography.scale),
+                             tilt=cfg.homography.tilt, rotation=cfg.homography.rotation,
+                             translation=cfg.homography.translation), np.float64)
+    h, w = crop
+    b = cv2.warpPerspective(a, H, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
+    valid = cv2.warpPerspective(np.ones_like(a), H, (w, h), flags=cv2.INTER_NEAREST,
+                                borderValue=0) > 0.5
+    aug = cfg.augment
+    if aug.enabled:
+        a_aug, b = photometric(rng, a, aug), photometric(rng, b, aug)
+    else:
+        a_aug = a
+    return {"image_a": a_aug[..., None], "image_b": b[..., None],
+            "H_ab": H.astype(np.float32), "valid_b": valid}
+
+
+def make_batch(source, seed, step, batch_size, cfg):
+    items = [make_pair(source, seed, step, i, cfg) for i in range(batch_size)]
+    return {k: np.stack([it[k] for it in items]) for k in items[0]}
+
+
+class Prefetcher:
+    """Iterates batches for steps [start, stop) with a thread pool working ahead."""
+
+    def __init__(self, source, seed, batch_size, cfg, start, stop, workers=2, ahead=4):
+        self.args = (source, seed, batch_size, cfg)
+        self.pool = cf.ThreadPoolExecutor(max_workers=workers)
+        self.next_step, self.stop, self.ahead = start, stop, ahead
+        self.futures = {}
+        self._fill(start)
+
+    def _fill(self, step):
+        src, seed, bs, cfg = self.args
+        for s in range(step, min(step + self.ahead, self.stop)):
+            if s not in self.futures:
+                self.futures[s] = self.pool.submit(make_batch, src, seed, s, bs, cfg)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        if self.next_step >= self.stop:
+            self.pool.shutdown(wait=False)
+            raise StopIteration
+        s = self.next_step
+        self._fill(s)
+        batch = self.futures.pop(s).result()
+        self.next_step += 1
+        self._fill(self.next_step)
+        return s, batch
+
+    def close(self):
+        self.pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,73 @@
+"""Homography-estimation metrics and the pair evaluation loop (host side, OpenCV RANSAC).
+
+Protocol (docs/evaluation.md 3.1, SuperPoint/SiLK): MNN matches, cv2.findHomography with
+RANSAC at 3 px, mean corner error over the (w-1, h-1) corners, accuracy@eps = fraction of
+pairs with error <= eps, AUC@eps by the trapezoid rule. A failed estimate counts as a
+failed pair (error = inf), never a crash.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from asymloc_jax import geometry, matching
+
+
+def estimate_homography(kpts0, kpts1, pairs, threshold=3.0):
+    """[3, 3] float64 or None (fewer than 4 matches, or RANSAC failed)."""
+    if len(pairs) < 4:
+        return None
+    H, _ = cv2.findHomography(kpts0[pairs[:, 0]].astype(np.float64),
+                              kpts1[pairs[:, 1]].astype(np.float64), cv2.RANSAC, threshold)
+    if H is None or not np.all(np.isfinite(H)):
+        return None
+    return H
+
+
+def corner_error(H_est, H_gt, width, height, convention="superpoint"):
+    """Mean corner error in pixels (inf for a missing or degenerate estimate)."""
+    if H_est is None:
+        return float("inf")
+    c = np.asarray(geometry.image_corners(width, height, convention), np.float64)
+
+    def warp(H):
+        p = np.concatenate([c, np.ones((4, 1))], 1) @ np.asarray(H, np.float64).T
+        return p[:, :2] / p[:, 2:3]
+
+    with np.errstate(all="ignore"):
+        e = np.linalg.norm(warp(H_est) - warp(H_gt), axis=1).mean()
+    return float(e) if np.isfinite(e) else float("inf")
+
+
+def error_auc(errors, thresholds):
+    """SuperGlue/LoFTR-style AUC of the recall curve up to each threshold."""
+    errors = np.sort(np.asarray(errors, np.float64))
+    n = len(errors)
+    recall = (np.arange(n) + 1) / max(n, 1)
+    errors = np.concatenate([[0.0], errors])
+    recall = np.concatenate([[0.0], recall])
+    out = {}
+    for t in thresholds:
+        last = np.searchsorted(errors, t, side="left")
+        e = np.concatenate([errors[:last], [t]])
+        r = np.concatenate([recall[:last], [recall[last - 1]]])
+        out[t] = float(np.trapezoid(r, x=e) / t)
+    return out
+
+
+def homography_summary(errors, thresholds=(1, 3, 5)):
+    errors = np.asarray(errors, np.float64)
+    out = {f"acc@{t}": float(np.mean(errors <= t)) if len(errors) else 0.0
+           for t in thresholds}
+    out.update({f"auc@{t}": v for t, v in error_auc(errors, thresholds).items()})
+    out["num_pairs"] = int(len(errors))
+    return out
+
+
+def pair_error(feats0, feats1, H_gt, size, ransac_threshold=3.0):
+    """features of image 0 and 1 (api dicts) -> corner error of the MNN+RANSAC estimate."""
+    pairs = matching.match_mnn_numpy(feats0["descriptors"], feats1["descriptors"])
+    H = estimate_homography(feats0["keypoints"], feats1["keypoints"], pairs,
+                            ransac_threshold)
+    return corner_error(H, H_gt, size[0], size[1]), len(pairs)

@@ -1,0 +1,146 @@
+"""The AsymLoc objective (paper Section 3) for ONE image pair; batch with `jax.vmap`.
+
+Notation follows the paper: "TS" = first image by the teacher, second by the student.
+For a pair (A, B) the inputs are N positions with exact correspondences (position i in
+A corresponds to position i in B, see `objectives.py`), so ground truth is the diagonal
+restricted to valid positions. Masked entries take no part in any softmax or mean.
+
+    mutual_matching_matrix  P_ij = w0_i w1_j softmax_row(S)_ij softmax_col(S)_ij
+    match_nll               mean of -log P_ij over GT pairs with teacher conf > tau_d
+    joint_distillation_kl   row + column KL between detector-weighted similarity spaces
+    asymloc_loss            L_match (TS + ST) + lambda_KD * L_KD (ST + TS)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+NEG = -1e30  # finite "minus infinity": fully masked rows give zeros, never NaN
+
+
+def _masks(n, m, mask0, mask1):
+    mask0 = jnp.ones((n,), bool) if mask0 is None else mask0
+    mask1 = jnp.ones((m,), bool) if mask1 is None else mask1
+    return mask0, mask1
+
+
+def log_mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, mask1=None):
+    """log P [N, M] (see `mutual_matching_matrix`); masked entries are NEG."""
+    n, m = desc0.shape[0], desc1.shape[0]
+    mask0, mask1 = _masks(n, m, mask0, mask1)
+    valid = mask0[:, None] & mask1[None, :]
+    S = jnp.where(valid, desc0 @ desc1.T / temperature, NEG)
+    log_r = S - jax.nn.logsumexp(S, axis=1, keepdims=True)
+    log_c = S - jax.nn.logsumexp(S, axis=0, keepdims=True)
+    eps = 1e-12
+    lw = jnp.log(jnp.maximum(w0, eps))[:, None] + jnp.log(jnp.maximum(w1, eps))[None, :]
+    return jnp.where(valid, lw + log_r + log_c, NEG)
+
+
+def mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, mask1=None):
+    """P_ij = w0_i w1_j softmax_row(S)_ij softmax_col(S)_ij, S = desc0 desc1^T / T.
+
+    Args:
+      desc0: [N, D]; desc1: [M, D]; w0: [N], w1: [M] detector confidences in (0, 1).
+      temperature: scalar.
+      mask0, mask1: optional [N], [M] bool valid entries.
+    Returns:
+      P: [N, M] (0 where masked).
+    """
+    logp = log_mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0, mask1)
+    return jnp.exp(logp)
+
+
+def match_nll_from_log(log_p, gt, teacher_conf, tau_d):
+    """`match_nll` on log P directly (the numerically safe path used in training)."""
+    sel = gt & (teacher_conf[:, None] > tau_d)
+    n = jnp.sum(sel)
+    return jnp.where(n > 0, -jnp.sum(jnp.where(sel, log_p, 0.0)) / jnp.maximum(n, 1), 0.0)
+
+
+def match_nll(P, gt, teacher_conf, tau_d):
+    """Mean of -log P_ij over (i, j) with gt_ij and teacher_conf_i > tau_d (0 if none).
+
+    Args:
+      P: [N, M] matching probabilities; gt: [N, M] bool; teacher_conf: [N]; tau_d: scalar.
+    """
+    log_p = jnp.log(jnp.maximum(P, 1e-30))
+    return match_nll_from_log(log_p, gt, teacher_conf, tau_d)
+
+
+def _kl_rows(logits_t, logits_s, valid, row_mask):
+    """Mean over valid rows of KL(softmax(t) || softmax(s)) along axis 1."""
+    lt = jax.nn.log_softmax(jnp.where(valid, logits_t, NEG), axis=1)
+    ls = jax.nn.log_softmax(jnp.where(valid, logits_s, NEG), axis=1)
+    kl = jnp.sum(jnp.where(valid, jnp.exp(lt) * (lt - ls), 0.0), axis=1)
+    n = jnp.sum(row_mask)
+    return jnp.sum(jnp.where(row_mask, kl, 0.0)) / jnp.maximum(n, 1)
+
+
+def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
+                          mask_rows=None, mask_cols=None):
+    """Row and column KL between the teacher's and the student's joint spaces.
+
+    S_bar_st = (w_s / tau_s)_i sim_st_ij (w_t_cols / tau_t)_j,
+    S_bar_tt = (w_t_rows / tau_t)_i sim_tt_ij (w_t_cols / tau_t)_j;
+    returns mean_rows KL(row_softmax(S_bar_tt) || row_softmax(S_bar_st))
+          + mean_cols KL(col_softmax(S_bar_tt) || col_softmax(S_bar_st)).
+
+    Args:
+      sim_st, sim_tt: [N, M]; w_s, w_t_rows: [N]; w_t_cols: [M]; tau_s, tau_t: scalars.
+      mask_rows: [N] bool; mask_cols: [M] bool (optional).
+    """
+    n, m = sim_st.shape
+    mask_rows, mask_cols = _masks(n, m, mask_rows, mask_cols)
+    valid = mask_rows[:, None] & mask_cols[None, :]
+    col = (w_t_cols / tau_t)[None, :]
+    sb_st = (w_s / tau_s)[:, None] * sim_st * col
+    sb_tt = (w_t_rows / tau_t)[:, None] * sim_tt * col
+    rows = _kl_rows(sb_tt, sb_st, valid, mask_rows)
+    cols = _kl_rows(sb_tt.T, sb_st.T, valid.T, mask_cols)
+    return rows + cols
+
+
+def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperature=0.05,
+                 tau_d=0.65, tau_s=0.5, tau_t=0.5, lambda_kd=2.0, use_match=True,
+                 use_kd=True, one_sided=False):
+    """L_AsymLoc for one pair at N corresponding positions.
+
+    Args:
+      teacher_a, teacher_b, student_a, student_b: dicts with "desc" [N, D]
+        (L2-normalised) and "w" [N] detector confidence in (0, 1), sampled at the same
+        N positions (position i of A corresponds to position i of B).
+      mask: [N] bool, the correspondence is valid in both images.
+      temperature: descriptor temperature (SiLK: 0.05 on cosine).
+      one_sided: Figure 2's variant, student on B only (TS terms).
+    Returns:
+      dict with "total", "match_ts", "match_st", "kd_st", "kd_ts".
+    """
+    n = mask.shape[0]
+    gt = jnp.eye(n, dtype=bool) & mask[:, None] & mask[None, :]
+
+    def mm(a, b):  # log P with rows from a, columns from b
+        return log_mutual_matching_matrix(a["desc"], b["desc"], a["w"], b["w"], temperature,
+                                          mask, mask)
+
+    zero = jnp.zeros((), jnp.float32)
+    # TS: teacher on A (rows), student on B; threshold on the teacher's w(a).
+    match_ts = match_nll_from_log(mm(teacher_a, student_b), gt, teacher_a["w"], tau_d)
+    # ST: student on A, teacher on B; threshold on the teacher's w(b) -> transpose.
+    match_st = zero if one_sided else match_nll_from_log(
+        mm(student_a, teacher_b).T, gt, teacher_b["w"], tau_d)
+
+    def kd(s_rows, t_rows, t_cols):
+        sim_st = s_rows["desc"] @ t_cols["desc"].T / temperature
+        sim_tt = jax.lax.stop_gradient(t_rows["desc"] @ t_cols["desc"].T / temperature)
+        return joint_distillation_kl(sim_st, s_rows["w"], sim_tt, t_rows["w"], t_cols["w"],
+                                     tau_s, tau_t, mask, mask)
+
+    kd_st = zero if one_sided else kd(student_a, teacher_a, teacher_b)
+    kd_ts = kd(student_b, teacher_b, teacher_a)
+    l_match = (match_ts + match_st) if use_match else zero
+    l_kd = (kd_st + kd_ts) if use_kd else zero
+    total = l_match + lambda_kd * l_kd
+    return {"total": total, "match_ts": match_ts, "match_st": match_st, "kd_st": kd_st,
+            "kd_ts": kd_ts}

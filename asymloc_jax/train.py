@@ -1,0 +1,243 @@
+r"""Training entry point: `python -m asymloc_jax.train --config experiments/silk.py`.
+
+    python -m asymloc_jax.train --config experiments/xfeat.py:smoke --workdir runs/x \
+        --config.loss.lambda_kd=1
+
+Stages (config.stages): `teacher` trains a teacher from scratch with the Standard
+objective; `student` distils the config's student against the frozen teacher with
+`loss.method`. Restarting with the same workdir resumes each stage at its last
+checkpoint; a finished stage is skipped. The workdir ends with config.json,
+metrics.jsonl, results.json and export/student.{msgpack,json} (`load_extractor(workdir)`).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asymloc_jax import checkpointing, data, models, sharding, shipped
+from asymloc_jax import train_step as ts
+from asymloc_jax import validation
+
+log = logging.getLogger("asymloc_jax.train")
+
+
+class NonFiniteLoss(FloatingPointError):
+    pass
+
+
+class MetricWriter:
+    """metrics.jsonl (+ TensorBoard when tensorboardX is installed)."""
+
+    def __init__(self, workdir, prefix):
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        self.prefix = prefix
+        try:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(os.path.join(workdir, "tb", prefix))
+        except ImportError:
+            self.tb = None
+
+    def write(self, step, metrics):
+        rec = {"stage": self.prefix, "step": int(step), **{k: float(v) for k, v in
+                                                            metrics.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if self.tb:
+            for k, v in metrics.items():
+                self.tb.add_scalar(f"{self.prefix}/{k}", float(v), step)
+
+
+def _to_dict(cfg):
+    return json.loads(cfg.to_json_best_effort())
+
+
+def load_teacher(cfg, workdir):
+    """Frozen teacher variables: pretrained XFeat, official weights, or a stage output."""
+    preset = cfg.teacher.preset
+    ckpt = cfg.teacher.checkpoint
+    if ckpt:
+        if os.path.isdir(ckpt):
+            from asymloc_jax.api import _load_workdir
+
+            for sub in ("", "teacher"):
+                p = os.path.join(ckpt, sub)
+                if os.path.exists(os.path.join(p, "export", "student.json")):
+                    return _load_workdir(p)[1]
+            raise FileNotFoundError(f"teacher.checkpoint {ckpt!r} holds no exported model")
+        from asymloc_jax import weight_import
+
+        return weight_import.load(preset, ckpt)
+    if preset == "xfeat":
+        from asymloc_jax import xfeat
+
+        return xfeat.pretrained_variables()
+    tdir = os.path.join(workdir, "teacher")
+    from asymloc_jax.api import _load_workdir
+
+    return _load_workdir(tdir)[1]
+
+
+def export(directory, preset, variables, card):
+    shipped_dir = os.path.join(directory, "export")
+    shipped.save("student", {"params": variables["params"],
+                             "batch_stats": variables.get("batch_stats", {})},
+                 {"preset": preset, **card}, directory=shipped_dir)
+
+
+def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
+    """Trains one stage; returns the final variables. `stop_after` simulates a crash."""
+    is_teacher = stage == "teacher"
+    stage_dir = os.path.join(workdir, "teacher") if is_teacher else workdir
+    os.makedirs(stage_dir, exist_ok=True)
+    if os.path.exists(os.path.join(stage_dir, "export", "student.json")) and stop_after is None:
+        log.info("stage %s already finished in %s; skipping", stage, stage_dir)
+        from asymloc_jax.api import _load_workdir
+
+        return _load_workdir(stage_dir)[1]
+    preset = cfg.teacher.preset if is_teacher else cfg.student.preset
+    scfg = cfg.teacher_train if is_teacher else cfg.train
+    loss_cfg = cfg.loss.copy_and_resolve_references()
+    if is_teacher:
+        with loss_cfg.unlocked():
+            loss_cfg.method = "standard"
+    net, family = models.build(preset)
+    teacher_net, teacher_vars = None, None
+    if loss_cfg.method != "standard":
+        teacher_net, tfam = models.build(cfg.teacher.preset)
+        if tfam.name != family.name:
+            raise ValueError(f"student {preset} ({family.name}) and teacher "
+                             f"{cfg.teacher.preset} ({tfam.name}) are different families")
+        if net.desc_dim != teacher_net.desc_dim:
+            raise ValueError("student and teacher descriptor dimensions differ")
+        teacher_vars = load_teacher(cfg, workdir)
+    mesh = mesh or sharding.make_mesh()
+    tx = ts.make_optimizer(cfg.opt if not is_teacher else cfg.teacher_opt)
+    variables = models.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
+    state = ts.create_train_state(variables, tx, cfg.seed)
+    ckpt = checkpointing.Checkpointer(os.path.join(stage_dir, "ckpt"), keep=scfg.keep)
+    state, start = ckpt.restore_or(state)
+    if start:
+        log.info("resumed %s stage at step %d from %s", stage, start, ckpt.directory)
+    rep = sharding.replicated(mesh)
+    state = jax.device_put(state, rep)
+    if teacher_vars is not None:
+        teacher_vars = jax.device_put(teacher_vars, rep)
+    step_fn = jax.jit(functools.partial(ts.train_step, student_net=net,
+                                        teacher_net=teacher_net, family=family, tx=tx,
+                                        loss_cfg=loss_cfg),
+                      donate_argnames=("state",), out_shardings=(rep, rep))
+    source = data.ImageSource(cfg.data.folder or None, "train")
+    total = scfg.steps
+    stop = total if stop_after is None else min(total, stop_after)
+    writer = MetricWriter(workdir, stage)
+    val = validation.Validator(cfg, preset, teacher_vars if not is_teacher else None)
+    prefetch = data.Prefetcher(source, cfg.seed, cfg.data.batch_size, cfg.data, start, stop,
+                               workers=cfg.data.workers)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=start, desc=f"{stage} {preset}", unit="step",
+               disable=not cfg.progress, dynamic_ncols=True)
+    t0, seen = time.perf_counter(), 0
+    last_good = start
+    try:
+        for step, batch in prefetch:
+            state, metrics = step_fn(state, teacher_vars, sharding.shard_batch(batch, mesh))
+            seen += cfg.data.batch_size
+            done = step + 1
+            if done % scfg.log_every == 0 or done == stop:
+                m = jax.device_get(metrics)
+                if not all(math.isfinite(float(v)) for v in m.values()):
+                    raise NonFiniteLoss(
+                        f"non-finite loss at step {done} of stage {stage} "
+                        f"({ {k: float(v) for k, v in m.items()} }); last good checkpoint "
+                        f"is step {ckpt.latest_step()} in {ckpt.directory}")
+                rate = seen / (time.perf_counter() - t0)
+                m["pairs_per_s"] = rate
+                writer.write(done, m)
+                bar.set_postfix(loss=f"{float(m['loss']):.3f}", pairs_s=f"{rate:.1f}")
+            if done % scfg.ckpt_every == 0 or done == stop:
+                ckpt.save(done, state)
+                last_good = done
+            if scfg.eval_every and done % scfg.eval_every == 0 and done != total:
+                res = val.run(state)
+                writer.write(done, res)
+            bar.update(1)
+    finally:
+        bar.close()
+        prefetch.close()
+        ckpt.wait()
+    log.info("stage %s reached step %d (checkpoint %s)", stage, last_good, ckpt.directory)
+    if stop < total:
+        ckpt.close()
+        return None
+    ckpt.close()
+    final = {"params": state.params, "batch_stats": state.batch_stats}
+    results = val.run(state)
+    writer.write(total, results)
+    export(stage_dir, preset, final, {"teacher": cfg.teacher.preset, "stage": stage,
+                                      "method": loss_cfg.method, "steps": total,
+                                      "metrics": results, "config": _to_dict(cfg),
+                                      "bad_images_skipped": source.bad})
+    return final
+
+
+def train_and_evaluate(cfg, workdir, *, stop_after=None):
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+        f.write(cfg.to_json_best_effort(indent=1))
+    stages = [s.strip() for s in cfg.stages.split(",") if s.strip()]
+    for s in stages:
+        if s not in ("teacher", "student"):
+            raise ValueError(f"unknown stage {s!r} in config.stages (teacher, student)")
+    out = None
+    for s in stages:
+        out = run_stage(cfg, s, workdir, stop_after=stop_after)
+        if out is None:
+            return None
+    summary = validation.summary_table(workdir)
+    return out, summary
+
+
+def main(argv):
+    from absl import flags
+
+    cfg = flags.FLAGS.config
+    workdir = flags.FLAGS.workdir or os.path.join("runs", cfg.name)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    print(f"workdir: {os.path.abspath(workdir)}", flush=True)
+    try:
+        res = train_and_evaluate(cfg, workdir)
+    except NonFiniteLoss as e:
+        print(f"ERROR: {e}", file=sys.stderr)
+        return 3
+    if res:
+        print(res[1])
+    print(f"done; student in {os.path.abspath(workdir)} "
+          f"(asymloc_jax.load_extractor({workdir!r}))")
+    return 0
+
+
+def _run():
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file("config", None, "experiment config file",
+                                    lock_config=True)
+    flags.DEFINE_string("workdir", None, "output folder (default runs/<config.name>)")
+    flags.mark_flags_as_required(["config"])
+    app.run(lambda argv: sys.exit(main(argv)))
+
+
+if __name__ == "__main__":
+    _run()

@@ -1,0 +1,100 @@
+"""TrainState and the pure train step (jit, donation and sharding are the caller's).
+
+The teacher is data: its variables are an argument, run in inference mode under
+`stop_gradient`, never in the state, never optimised or checkpointed.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from asymloc_jax import objectives
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: dict
+    batch_stats: dict
+    opt_state: optax.OptState
+    rng: jax.Array  # base key; per-step keys come from fold_in(rng, step)
+
+
+def create_train_state(variables, tx, seed):
+    params = variables["params"]
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                      batch_stats=variables.get("batch_stats", {}),
+                      opt_state=tx.init(params), rng=jax.random.key_data(
+                          jax.random.key(seed)))
+
+
+def make_optimizer(opt_cfg):
+    tx = optax.adam(opt_cfg.lr, b1=opt_cfg.b1, b2=opt_cfg.b2)
+    if opt_cfg.clip_norm and opt_cfg.clip_norm > 0:
+        tx = optax.chain(optax.clip_by_global_norm(opt_cfg.clip_norm), tx)
+    return tx
+
+
+GEOMETRY_KEYS = ("score_offset", "desc_offset", "desc_stride")
+
+
+def split_dense(dense):
+    """(array entries, static geometry floats) of a families.Family.dense view."""
+    arrays = {k: v for k, v in dense.items() if k not in GEOMETRY_KEYS}
+    return arrays, {k: dense[k] for k in GEOMETRY_KEYS}
+
+
+def _split_ab(tree, b):
+    return jax.tree.map(lambda x: x[:b], tree), jax.tree.map(lambda x: x[b:], tree)
+
+
+def train_step(state, teacher_vars, batch, *, student_net, teacher_net, family, tx,
+               loss_cfg):
+    """One optimisation step over a batch of pairs.
+
+    Args:
+      state: TrainState of the student.
+      teacher_vars: frozen teacher variables (or None for method 'standard').
+      batch: dict image_a/image_b [B, h, w, 1], H_ab [B, 3, 3], valid_b [B, h, w].
+    Returns:
+      (new_state, metrics dict of scalars).
+    """
+    b = batch["image_a"].shape[0]
+    images = jnp.concatenate([batch["image_a"], batch["image_b"]], axis=0)
+    key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+    keys = jax.random.split(key, b)
+    if teacher_vars is not None and loss_cfg.method != "standard":
+        t_out = teacher_net.apply(teacher_vars, images, train=False)
+        t_arr, tconsts = split_dense(family.dense(teacher_net, t_out))
+        t_a, t_b = _split_ab(jax.lax.stop_gradient(t_arr), b)
+    else:
+        tconsts, t_a, t_b = {}, None, None
+
+    def loss_fn(params):
+        s_out, new_vars = student_net.apply(
+            {"params": params, "batch_stats": state.batch_stats}, images, train=True,
+            mutable=["batch_stats"])
+        s_arr, consts = split_dense(family.dense(student_net, s_out))
+        s_a, s_b = _split_ab(s_arr, b)
+
+        def one(k, ta, tb, sa, sb, H, vb):
+            ta = None if ta is None else {**ta, **tconsts}
+            tb = None if tb is None else {**tb, **tconsts}
+            return objectives.pair_loss(k, ta, tb, {**sa, **consts}, {**sb, **consts}, H,
+                                        vb, cfg=loss_cfg)
+
+        per = jax.vmap(one)(keys, t_a, t_b, s_a, s_b, batch["H_ab"], batch["valid_b"])
+        metrics = jax.tree.map(jnp.mean, per)
+        return metrics["total"], (metrics, new_vars["batch_stats"])
+
+    (loss, (metrics, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    new_state = state.replace(step=state.step + 1, params=params, batch_stats=new_stats,
+                              opt_state=opt_state)
+    metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+    return new_state, metrics

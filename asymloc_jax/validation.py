@@ -1,0 +1,91 @@
+"""Periodic validation on held-out built-in photos: homography accuracy at 1/3/5 px for
+teacher-teacher, student-teacher (asymmetric: teacher on the map image A, student on
+the query B) and student-student, plus the end-of-run summary table (results.json)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import numpy as np
+
+from asymloc_jax import data, evaluation
+
+
+def validation_pairs(cfg):
+    src = data.ImageSource(None, "heldout")
+    vcfg = cfg.data.copy_and_resolve_references()
+    with vcfg.unlocked():
+        vcfg.crop = tuple(cfg.eval.size)
+        vcfg.augment.enabled = False
+    return [data.make_pair(src, cfg.seed + 12345, 0, i, vcfg) for i in range(cfg.eval.num_pairs)]
+
+
+class Validator:
+    def __init__(self, cfg, student_preset, teacher_vars):
+        self.cfg = cfg
+        self.preset = student_preset
+        self.teacher_vars = teacher_vars
+        self.pairs = validation_pairs(cfg) if cfg.eval.num_pairs else []
+        self._teacher_feats = None
+
+    def _extractor(self, preset, variables):
+        from asymloc_jax.api import Extractor
+
+        return Extractor(preset, jax.device_get(variables),
+                         max_num_keypoints=self.cfg.eval.max_keypoints)
+
+    def _features(self, ext):
+        imgs = [p["image_a"][..., 0] for p in self.pairs] + [p["image_b"][..., 0]
+                                                               for p in self.pairs]
+        f = ext.extract_batch(imgs)
+        n = len(self.pairs)
+        return f[:n], f[n:]
+
+    def run(self, state):
+        if not self.pairs:
+            return {}
+        stud = self._extractor(self.preset, {"params": state.params,
+                                             "batch_stats": state.batch_stats})
+        sa, sb = self._features(stud)
+        combos = {"ss": (sa, sb)}
+        if self.teacher_vars is not None:
+            if self._teacher_feats is None:
+                self._teacher_feats = self._features(
+                    self._extractor(self.cfg.teacher.preset, self.teacher_vars))
+            ta, tb = self._teacher_feats
+            combos["tt"] = (ta, tb)
+            combos["st"] = (ta, sb)
+        out = {}
+        h, w = self.pairs[0]["image_a"].shape[:2]
+        for name, (fa, fb) in combos.items():
+            errs = [evaluation.pair_error(a, b, p["H_ab"], (w, h))[0]
+                    for a, b, p in zip(fa, fb, self.pairs)]
+            s = evaluation.homography_summary(errs)
+            out.update({f"val_{name}_{k}": v for k, v in s.items() if k != "num_pairs"})
+        return out
+
+
+def summary_table(workdir):
+    """Reads the last validation record of each stage, prints and saves results.json."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    last = {}
+    with open(path) as f:
+        for line in f:
+            r = json.loads(line)
+            if any(k.startswith("val_") for k in r):
+                last[r["stage"]] = r
+    with open(os.path.join(workdir, "results.json"), "w") as f:
+        json.dump(last, f, indent=1)
+    lines = ["| stage | pairing | acc@1 | acc@3 | acc@5 |", "|---|---|---|---|---|"]
+    for stage, r in last.items():
+        for combo, label in (("tt", "teacher-teacher"), ("st", "student-teacher (asym)"),
+                             ("ss", "student-student (sym)")):
+            if f"val_{combo}_acc@1" in r:
+                lines.append(f"| {stage} | {label} | " + " | ".join(
+                    f"{r[f'val_{combo}_acc@{t}']:.3f}" for t in (1, 3, 5)) + " |")
+    table = "\n".join(lines)
+    with open(os.path.join(workdir, "results.md"), "w") as f:
+        f.write(table + "\n")
+    return table

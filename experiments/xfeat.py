@@ -1,0 +1,32 @@
+r"""XFeat family: the official pretrained XFeat is the frozen teacher; distil a 0.17M
+student with AsymLoc (or any baseline) on the built-in photos.
+
+    python -m asymloc_jax.train --config experiments/xfeat.py
+    python -m asymloc_jax.train --config experiments/xfeat.py:student=xfeat-s50k,method=csd
+    python -m asymloc_jax.sweep --config experiments/xfeat.py \
+        --grid loss.tau_s=1,0.5,0.1 loss.tau_t=1,0.5,0.1 loss.lambda_kd=0,1,2,4
+"""
+
+from asymloc_jax import config_lib
+
+
+def get_config(arg=None):
+    a = config_lib.parse_arg(arg, smoke=False, student="xfeat-s170k", method="asymloc",
+                             steps=0)
+    c = config_lib.base_config(name="xfeat", teacher="xfeat", student=a.student,
+                               method=a.method, crop=(128, 128), batch_size=4, steps=300,
+                               stages="student")
+    # XFeat's score (keypoint probability x reliability) tops out near 0.35, so the
+    # paper's tau_d = 0.65 (set for SiLK's sigmoid) would select nothing.
+    c.loss.tau_d = 0.05
+    c.loss.temperature = 0.1
+    if a.smoke:
+        config_lib.apply_smoke(c)
+        c.data.crop = (64, 64)
+    if a.steps:
+        c.train.steps = a.steps
+    return c
+
+
+def sweep():
+    return [{"loss.lambda_kd": l} for l in (0.0, 1.0, 2.0, 4.0)]
