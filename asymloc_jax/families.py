@@ -2,8 +2,12 @@
 
 Every family exposes the same view of a forward pass (`dense`), which is what extraction,
 the losses and evaluation use:
-    score   [B, Hs, Ws] keypoint probability in (0, 1), cell (r, c) at image pixel
+    score   [B, Hs, Ws] keypoint score used for detection, cell (r, c) at image pixel
             (c + score_offset, r + score_offset) (stride 1 for all families);
+    conf    [B, Hs, Ws] the detector confidence w in (0, 1) of the AsymLoc equations:
+            SiLK: the sigmoid probability; cell families: 1 - p(dustbin) of the pixel's
+            8x8 cell (the probability that the cell holds a keypoint), times XFeat's
+            reliability (so the student's reliability head is distilled too);
     logits  the detector logits in the family's own form (SiLK: [B, Hs, Ws] sigmoid
             logits; cell families: [B, Hs/8, Ws/8, 65] softmax logits, dustbin last);
     desc    [B, Hd, Wd, D] L2-normalised, cell (r, c) at image pixel
@@ -44,17 +48,27 @@ class Family:
 
     def dense(self, net, out):
         score_off, desc_off = self.offsets(net)
+        extra = {}
         if self.detector == "sigmoid":
             score, logits = jax.nn.sigmoid(out["logits"]), out["logits"]
+            conf = score
         else:
             logits = out["cell_logits"]
             score = layers.cell_scores(logits)
+            cell_conf = 1.0 - jax.nn.softmax(logits, axis=-1)[..., -1]
             if "reliability" in out:  # XFeat: keypoint probability x reliability
-                rel = jnp.repeat(jnp.repeat(out["reliability"], 8, axis=1), 8, axis=2)
-                score = score * rel
-        return {"score": score, "logits": logits, "desc": out["descriptors"],
+                cell_conf = cell_conf * out["reliability"]
+                score = score * _up8(out["reliability"])
+                extra["reliability"] = out["reliability"]
+            conf = _up8(cell_conf)
+        return {"score": score, "conf": conf, "logits": logits, "desc": out["descriptors"],
                 "score_offset": score_off, "desc_offset": desc_off,
-                "desc_stride": float(self.desc_stride)}
+                "desc_stride": float(self.desc_stride), **extra}
+
+
+def _up8(x):
+    """[B, h, w] cell values -> [B, 8h, 8w] (nearest)."""
+    return jnp.repeat(jnp.repeat(x, 8, axis=1), 8, axis=2)
 
 
 FAMILIES = {

@@ -5,7 +5,8 @@ without replacement (Gumbel top-k) from a mixture of 50% teacher-confidence-weig
 50% uniform probability over A's pixels; they are warped by H into B. A position is valid
 when it lies inside every network's score and descriptor maps in both images and inside
 the warped (non-black) part of B. Descriptors are sampled bilinearly from each network's
-own dense map with its own (stride, offset), confidences bilinearly from its score map.
+own dense map with its own (stride, offset), confidences w bilinearly from its `conf`
+map (families.py).
 Shapes are fixed (N) and validity is a mask, so everything jits and vmaps.
 
 Methods: asymloc (+ switches match-only / KD-only / one-sided), standard (SiLK objective
@@ -34,7 +35,7 @@ def sample_features(dense, pos):
     uv = sampling.image_to_map(pos, dense["desc_stride"], dense["desc_offset"])
     desc = sampling.l2_normalize(sampling.bilinear(dense["desc"], uv))
     suv = pos - dense["score_offset"]
-    w = sampling.bilinear(dense["score"][..., None], suv)[:, 0]
+    w = sampling.bilinear(dense["conf"][..., None], suv)[:, 0]
     inside = _inside(uv, dense["desc"].shape[:2]) & _inside(suv, dense["score"].shape)
     return {"desc": desc, "w": jnp.clip(w, 1e-6, 1 - 1e-6), "inside": inside}
 
@@ -52,7 +53,7 @@ def sample_positions(key, weight_a, n, image_shape):
 def _score_image(dense, image_shape):
     """Score map placed on the image grid (zeros outside the map)."""
     h, w = image_shape
-    s = dense["score"]
+    s = dense["conf"]
     o = int(dense["score_offset"])
     return jnp.pad(s, ((o, h - s.shape[0] - o), (o, w - s.shape[1] - o)))
 
@@ -95,7 +96,11 @@ def standard_pair_loss(dense_a, dense_b, H_ab, valid_b, *, temperature, block_si
 
 def _detector_distillation(s_dense, t_dense, s_feat, t_feat, mask):
     if s_dense["logits"].ndim == 3 and s_dense["logits"].shape == t_dense["logits"].shape:
-        return baselines.soft_cell_ce(s_dense["logits"], t_dense["logits"])
+        l = baselines.soft_cell_ce(s_dense["logits"], t_dense["logits"])
+        if "reliability" in s_dense:  # XFeat's reliability head, SoftBCE per cell
+            r = jnp.clip(s_dense["reliability"], 1e-6, 1 - 1e-6)
+            l = l + baselines.soft_bce(jnp.log(r) - jnp.log1p(-r), t_dense["reliability"])
+        return l
     logit = jnp.log(s_feat["w"]) - jnp.log1p(-s_feat["w"])
     return baselines.soft_bce(logit, jax.lax.stop_gradient(t_feat["w"]), mask)
 

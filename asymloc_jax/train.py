@@ -215,6 +215,9 @@ def main(argv):
     cfg = flags.FLAGS.config
     workdir = flags.FLAGS.workdir or os.path.join("runs", cfg.name)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.WARNING)  # orbax is chatty at INFO
     print(f"workdir: {os.path.abspath(workdir)}", flush=True)
     try:
         res = train_and_evaluate(cfg, workdir)

@@ -19,6 +19,7 @@ def validation_pairs(cfg):
     with vcfg.unlocked():
         vcfg.crop = tuple(cfg.eval.size)
         vcfg.augment.enabled = False
+        vcfg.homography = cfg.eval.homography
     return [data.make_pair(src, cfg.seed + 12345, 0, i, vcfg) for i in range(cfg.eval.num_pairs)]
 
 

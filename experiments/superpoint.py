@@ -16,7 +16,6 @@ def get_config(arg=None):
                                method=a.method, crop=(128, 128), batch_size=4, steps=200,
                                stages=a.stages)
     c.teacher_train.steps = 200
-    c.loss.tau_d = 0.01  # cell-softmax probabilities are spread over 64 pixels
     if a.smoke:
         config_lib.apply_smoke(c)
         c.data.crop = (64, 64)

@@ -16,9 +16,10 @@ def get_config(arg=None):
     c = config_lib.base_config(name="xfeat", teacher="xfeat", student=a.student,
                                method=a.method, crop=(128, 128), batch_size=4, steps=300,
                                stages="student")
-    # XFeat's score (keypoint probability x reliability) tops out near 0.35, so the
-    # paper's tau_d = 0.65 (set for SiLK's sigmoid) would select nothing.
-    c.loss.tau_d = 0.05
+    # XFeat's confidence w = (1 - dustbin) x reliability has median ~0.12 and 75th
+    # percentile ~0.27 on real photos; the paper's tau_d = 0.65 (set for SiLK's sigmoid)
+    # would select almost nothing, so we keep roughly the top quarter.
+    c.loss.tau_d = 0.25
     c.loss.temperature = 0.1
     if a.smoke:
         config_lib.apply_smoke(c)
