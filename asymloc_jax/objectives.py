@@ -129,6 +129,14 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
                                   tau_d=cfg.tau_d, tau_s=cfg.tau_s, tau_t=cfg.tau_t,
                                   lambda_kd=cfg.lambda_kd, use_match=cfg.use_match,
                                   use_kd=cfg.use_kd, one_sided=cfg.one_sided)
+        if cfg.cell_detector_weight and student_a["logits"].ndim == 3:
+            # Cell families: w is a per-cell confidence, so the equations say nothing
+            # about WHERE in its 8x8 cell a keypoint lies; distil the 65-way cell
+            # distribution (and XFeat's reliability) for that (see experiments/xfeat.py).
+            det = (_detector_distillation(student_a, teacher_a, s_a, t_a, mask)
+                   + _detector_distillation(student_b, teacher_b, s_b, t_b, mask))
+            out["detector"] = det
+            out["total"] = out["total"] + cfg.cell_detector_weight * det
     else:
         ld = (baselines.descriptor_loss(method, s_a["desc"], t_a["desc"], mask)
               + baselines.descriptor_loss(method, s_b["desc"], t_b["desc"], mask))

@@ -16,6 +16,7 @@ def get_config(arg=None):
                                method=a.method, crop=(128, 128), batch_size=4, steps=200,
                                stages=a.stages)
     c.teacher_train.steps = 200
+    c.loss.cell_detector_weight = 1.0  # see experiments/xfeat.py
     if a.smoke:
         config_lib.apply_smoke(c)
         c.data.crop = (64, 64)

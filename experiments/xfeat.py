@@ -21,6 +21,9 @@ def get_config(arg=None):
     # would select almost nothing, so we keep roughly the top quarter.
     c.loss.tau_d = 0.25
     c.loss.temperature = 0.1
+    # XFeat's w is per 8x8 cell; the 65-way cell distribution (which pixel of the cell)
+    # and the reliability head are distilled by an extra SoftBCE-style term.
+    c.loss.cell_detector_weight = 1.0
     if a.smoke:
         config_lib.apply_smoke(c)
         c.data.crop = (64, 64)

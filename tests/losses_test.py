@@ -1,0 +1,191 @@
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asymloc_jax import losses
+
+
+def _np_softmax(x, axis):
+    e = np.exp(x - x.max(axis=axis, keepdims=True))
+    return e / e.sum(axis=axis, keepdims=True)
+
+
+def _np_P(d0, d1, w0, w1, T):
+    S = d0 @ d1.T / T
+    return w0[:, None] * w1[None] * _np_softmax(S, 1) * _np_softmax(S, 0)
+
+
+def _np_kl(sim_st, w_s, sim_tt, wr, wc, ts, tt):
+    a = (w_s / ts)[:, None] * sim_st * (wc / tt)[None]
+    b = (wr / tt)[:, None] * sim_tt * (wc / tt)[None]
+
+    def kl(p, q):
+        return np.sum(p * (np.log(p) - np.log(q)), axis=-1).mean()
+
+    rows = kl(_np_softmax(b, 1), _np_softmax(a, 1))
+    cols = kl(_np_softmax(b, 0).T, _np_softmax(a, 0).T)
+    return rows + cols
+
+
+def _rand(rng, n, m, d=8):
+    d0 = rng.normal(size=(n, d))
+    d1 = rng.normal(size=(m, d))
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    return d0, d1, rng.uniform(0.05, 0.95, n), rng.uniform(0.05, 0.95, m)
+
+
+def test_mutual_matching_matrix_matches_numpy():
+    rng = np.random.default_rng(0)
+    d0, d1, w0, w1 = _rand(rng, 7, 5)
+    P = losses.mutual_matching_matrix(*(jnp.asarray(x, jnp.float32) for x in
+                                        (d0, d1, w0, w1)), 0.3)
+    np.testing.assert_allclose(P, _np_P(d0, d1, w0, w1, 0.3), atol=1e-5)
+
+
+def test_softmaxes_normalise():
+    rng = np.random.default_rng(1)
+    d0, d1, _, _ = _rand(rng, 6, 4)
+    one0, one1 = jnp.ones(6), jnp.ones(4)
+    # with unit weights, P = r * c and r sums to 1 over rows: check via log space parts
+    S = jnp.asarray(d0 @ d1.T / 0.2)
+    r = jax.nn.softmax(S, axis=1)
+    c = jax.nn.softmax(S, axis=0)
+    P = losses.mutual_matching_matrix(jnp.asarray(d0), jnp.asarray(d1), one0, one1, 0.2)
+    np.testing.assert_allclose(P, r * c, atol=1e-6)
+    np.testing.assert_allclose(r.sum(1), 1, atol=1e-6)
+    np.testing.assert_allclose(c.sum(0), 1, atol=1e-6)
+
+
+def test_match_nll_hand_computed_and_threshold():
+    P = jnp.array([[0.5, 0.1], [0.2, 0.25]])
+    gt = jnp.array([[True, False], [False, True]])
+    conf = jnp.array([0.9, 0.7])
+    v = losses.match_nll(P, gt, conf, 0.65)
+    assert float(v) == pytest.approx(-(np.log(0.5) + np.log(0.25)) / 2, rel=1e-6)
+    v = losses.match_nll(P, gt, conf, 0.8)
+    assert float(v) == pytest.approx(-np.log(0.5), rel=1e-6)
+    assert float(losses.match_nll(P, gt, conf, 0.95)) == 0.0
+    assert np.isfinite(float(losses.match_nll(jnp.zeros((2, 2)), gt, conf, 0.5)))
+
+
+def test_joint_distillation_kl_matches_numpy_and_is_zero_for_equal():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(6, 5))
+    b = rng.normal(size=(6, 5))
+    ws, wr, wc = rng.uniform(0.1, 0.9, 6), rng.uniform(0.1, 0.9, 6), rng.uniform(0.1, 0.9, 5)
+    f = jax.jit(losses.joint_distillation_kl)
+    v = f(*(jnp.asarray(x, jnp.float32) for x in (a, ws, b, wr, wc)), 0.5, 0.3)
+    assert float(v) == pytest.approx(_np_kl(a, ws, b, wr, wc, 0.5, 0.3), rel=1e-4)
+    z = f(jnp.asarray(b), jnp.asarray(wr), jnp.asarray(b), jnp.asarray(wr), jnp.asarray(wc),
+          0.5, 0.5)
+    assert abs(float(z)) < 1e-6
+
+
+def test_masked_entries_have_no_effect():
+    rng = np.random.default_rng(3)
+    d0, d1, w0, w1 = (jnp.asarray(x, jnp.float32) for x in _rand(rng, 6, 6))
+    mask = jnp.array([1, 1, 1, 1, 0, 0], bool)
+    P = losses.mutual_matching_matrix(d0, d1, w0, w1, 0.3, mask, mask)
+    P4 = losses.mutual_matching_matrix(d0[:4], d1[:4], w0[:4], w1[:4], 0.3)
+    np.testing.assert_allclose(P[:4, :4], P4, atol=1e-6)
+    assert float(jnp.abs(P[4:]).max()) == 0.0
+    sa, sb = rng.normal(size=(6, 6)), rng.normal(size=(6, 6))
+    args = [jnp.asarray(x, jnp.float32) for x in (sa, w0, sb, w1, w1)]
+    full = losses.joint_distillation_kl(*args, 0.5, 0.5, mask, mask)
+    cut = losses.joint_distillation_kl(*[x[:4, :4] if x.ndim == 2 else x[:4] for x in args],
+                                       0.5, 0.5)
+    assert float(full) == pytest.approx(float(cut), rel=1e-5)
+    # garbage in padded rows changes nothing
+    args2 = [a.at[4:].set(1e3) for a in args]
+    assert float(losses.joint_distillation_kl(*args2, 0.5, 0.5, mask, mask)) == pytest.approx(
+        float(full), rel=1e-5)
+
+
+def _features(rng, n, d=8):
+    def f():
+        x = rng.normal(size=(n, d))
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        return {"desc": jnp.asarray(x, jnp.float32),
+                "w": jnp.asarray(rng.uniform(0.3, 0.95, n), jnp.float32)}
+    return f(), f(), f(), f()
+
+
+def test_asymloc_loss_terms_match_the_equations():
+    rng = np.random.default_rng(4)
+    ta, tb, sa, sb = _features(rng, 10)
+    mask = jnp.ones(10, bool)
+    out = losses.asymloc_loss(ta, tb, sa, sb, mask, temperature=0.1, tau_d=0.5, lambda_kd=2.0)
+    npf = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in
+           zip("ta tb sa sb".split(), (ta, tb, sa, sb))}
+    P_ts = _np_P(npf["ta"]["desc"], npf["sb"]["desc"], npf["ta"]["w"], npf["sb"]["w"], 0.1)
+    sel = npf["ta"]["w"] > 0.5
+    ref_ts = -np.log(np.diag(P_ts))[sel].mean()
+    P_st = _np_P(npf["sa"]["desc"], npf["tb"]["desc"], npf["sa"]["w"], npf["tb"]["w"], 0.1)
+    sel = npf["tb"]["w"] > 0.5
+    ref_st = -np.log(np.diag(P_st))[sel].mean()
+    S = lambda a, b: npf[a]["desc"] @ npf[b]["desc"].T / 0.1  # noqa: E731
+    kd_st = _np_kl(S("sa", "tb"), npf["sa"]["w"], S("ta", "tb"), npf["ta"]["w"],
+                   npf["tb"]["w"], 0.5, 0.5)
+    kd_ts = _np_kl(S("sb", "ta"), npf["sb"]["w"], S("tb", "ta"), npf["tb"]["w"],
+                   npf["ta"]["w"], 0.5, 0.5)
+    assert float(out["match_ts"]) == pytest.approx(ref_ts, rel=1e-4)
+    assert float(out["match_st"]) == pytest.approx(ref_st, rel=1e-4)
+    assert float(out["kd_st"]) == pytest.approx(kd_st, rel=1e-3)
+    assert float(out["kd_ts"]) == pytest.approx(kd_ts, rel=1e-3)
+    assert float(out["total"]) == pytest.approx(ref_ts + ref_st + 2 * (kd_st + kd_ts),
+                                                rel=1e-3)
+    one = losses.asymloc_loss(ta, tb, sa, sb, mask, temperature=0.1, tau_d=0.5,
+                              one_sided=True)
+    assert float(one["match_st"]) == 0.0 and float(one["kd_st"]) == 0.0
+    kd_only = losses.asymloc_loss(ta, tb, sa, sb, mask, temperature=0.1, use_match=False)
+    assert float(kd_only["total"]) == pytest.approx(2 * (kd_st + kd_ts), rel=1e-3)
+
+
+def test_kd_zero_when_student_equals_teacher():
+    rng = np.random.default_rng(5)
+    ta, tb, _, _ = _features(rng, 8)
+    out = losses.asymloc_loss(ta, tb, ta, tb, jnp.ones(8, bool))
+    assert abs(float(out["kd_st"])) < 1e-5 and abs(float(out["kd_ts"])) < 1e-5
+
+
+def test_gradients_match_finite_differences_in_float64():
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(6)
+        ta, tb, sa, sb = _features(rng, 6, 4)
+        to64 = lambda t: jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), t)  # noqa
+        ta, tb, sa, sb = map(to64, (ta, tb, sa, sb))
+        mask = jnp.ones(6, bool)
+
+        def f(x):
+            s_b = {"desc": x, "w": sb["w"]}
+            return losses.asymloc_loss(ta, tb, sa, s_b, mask, temperature=0.2,
+                                       tau_d=0.3)["total"]
+
+        x0 = sb["desc"]
+        g = jax.grad(f)(x0)
+        assert bool(jnp.all(jnp.isfinite(g)))
+        eps = 1e-6
+        for idx in [(0, 0), (3, 2), (5, 1)]:
+            e = jnp.zeros_like(x0).at[idx].set(eps)
+            fd = (f(x0 + e) - f(x0 - e)) / (2 * eps)
+            assert float(g[idx]) == pytest.approx(float(fd), rel=1e-5, abs=1e-8)
+
+
+def test_jit_vmap_equals_loop_and_no_retracing():
+    rng = np.random.default_rng(7)
+    batch = [_features(rng, 8) for _ in range(3)]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *batch)
+    mask = jnp.ones((3, 8), bool)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def batched(ta, tb, sa, sb, m):
+        return jax.vmap(lambda *a: losses.asymloc_loss(*a)["total"])(ta, tb, sa, sb, m)
+
+    v = batched(*stacked, mask)
+    loop = [float(losses.asymloc_loss(*b, mask[0])["total"]) for b in batch]
+    np.testing.assert_allclose(v, loop, rtol=1e-5)
+    batched(*jax.tree.map(lambda x: x + 0.0, stacked), mask)  # same shapes: no retrace
