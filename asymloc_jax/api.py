@@ -130,7 +130,7 @@ class Extractor:
 
     def extract_batch(self, images, max_num_keypoints=None):
         """Several images (any sizes; same-size ones share one compiled call)."""
-        k = int(max_num_keypoints or self.max_num_keypoints)
+        k = int(self.max_num_keypoints if max_num_keypoints is None else max_num_keypoints)
         if k <= 0:
             raise ValueError(f"max_num_keypoints must be positive, got {k}")
         prepared = [self._prepare(im) for im in images]

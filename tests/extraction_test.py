@@ -1,0 +1,96 @@
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asymloc_jax
+from asymloc_jax import api, keypoints
+from asymloc_jax.opencv import CV2Feature2D
+
+
+def _blob(h, w, x0, y0, sigma):
+    ys, xs = np.mgrid[0:h, 0:w]
+    return np.exp(-((xs - x0) ** 2 + (ys - y0) ** 2) / (2 * sigma ** 2)).astype(np.float32)
+
+
+def _identity_dense(v, x):
+    """A 'network' whose score map is the image itself (stride 1, offset 0)."""
+    img = x[..., 0]
+    desc = jnp.stack([img, 1 - img], axis=-1)
+    return {"score": img, "conf": img, "logits": img, "desc": desc, "score_offset": 0.0,
+            "desc_offset": 0.0, "desc_stride": 1.0}
+
+
+@pytest.mark.parametrize("x0,y0", [(123.3, 77.8), (40.55, 150.2)])
+def test_subpixel_blob_survives_resize_extract_and_scale_back(x0, y0):
+    img = _blob(200, 300, x0, y0, sigma=6.0)
+    ext = api.Extractor("silk-s5k", {}, resize=150, nms_radius=3, dense_fn=_identity_dense,
+                        threshold=None)
+    f = ext.extract(img, max_num_keypoints=1)
+    assert f["image_size"].tolist() == [300, 200]
+    np.testing.assert_allclose(f["keypoints"][0], [x0, y0], atol=0.1)
+
+
+def test_topk_nms_border_and_masking():
+    s = jnp.zeros((10, 12)).at[2, 3].set(0.9).at[2, 4].set(0.8).at[7, 8].set(0.5)
+    xy, vals, mask = keypoints.detect(s, k=5, nms_radius=1, border=0, threshold=0.1)
+    assert mask.tolist() == [True, True, False, False, False]
+    assert xy[:2].tolist() == [[3, 2], [8, 7]]
+    xy, vals, mask = keypoints.detect(s.at[5, 5].set(0.3), k=5, nms_radius=0, border=3,
+                                      threshold=0.1)
+    assert xy[mask].tolist() == [[5, 5]]  # (3, 2) and (8, 7) are within 3 px of the edge
+    big = keypoints.detect(s, k=500, nms_radius=0)  # K larger than H*W
+    assert big[2].sum() == 120 and big[0].shape == (500, 2)
+    nan = keypoints.detect(s.at[0, 0].set(jnp.nan), k=3)
+    assert [0, 0] not in np.asarray(nan[0])[np.asarray(nan[2])].tolist()
+
+
+@pytest.fixture(scope="module")
+def rnd():
+    return api.load_extractor("silk-s5k", weights=None)
+
+
+def test_bad_images_give_clear_errors(rnd):
+    with pytest.raises(ValueError, match="HxW or HxWx3"):
+        rnd.extract(np.zeros((2, 3, 4, 5), np.uint8))
+    with pytest.raises(ValueError, match="NaN"):
+        rnd.extract(np.full((64, 64), np.nan, np.float32))
+    with pytest.raises(ValueError, match="unsupported dtype"):
+        rnd.extract(np.zeros((64, 64), np.complex64))
+    with pytest.raises(ValueError, match="too small"):
+        rnd.extract(np.zeros((4, 4), np.uint8))
+    with pytest.raises(ValueError, match="empty"):
+        rnd.extract(np.zeros((0, 10), np.uint8))
+    with pytest.raises(ValueError, match="positive"):
+        rnd.extract(np.zeros((64, 64), np.uint8), max_num_keypoints=0)
+
+
+def test_output_contract_and_random_only_when_asked(rnd):
+    rng = np.random.default_rng(0)
+    img = (rng.uniform(0, 255, (60, 70, 3))).astype(np.uint8)
+    f = rnd.extract(img, max_num_keypoints=20)
+    assert f["keypoints"].shape == (20, 2) and f["keypoints"].dtype == np.float32
+    assert f["descriptors"].shape == (20, 128)
+    np.testing.assert_allclose(np.linalg.norm(f["descriptors"], axis=1), 1, atol=1e-5)
+    assert f["image_size"].dtype == np.int64 and f["image_size"].tolist() == [70, 60]
+    with pytest.raises(ValueError, match="weights=None"):
+        api.load_extractor("silk-s5k")
+    with pytest.raises(KeyError, match="neither a preset"):
+        api.load_extractor("no-such-model")
+
+
+def test_opencv_adapter_with_bfmatcher(rnd):
+    rng = np.random.default_rng(1)
+    img = (rng.uniform(0, 255, (64, 80))).astype(np.uint8)
+    det = CV2Feature2D(rnd, max_num_keypoints=50)
+    kps, desc = det.detectAndCompute(img, None)
+    assert len(kps) == 50 and isinstance(kps[0], cv2.KeyPoint) and desc.dtype == np.float32
+    matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc, desc)
+    assert sorted(m.queryIdx for m in matches) == sorted(m.trainIdx for m in matches)
+    assert len(matches) >= 45
+    mask = np.zeros_like(img)
+    mask[:, :40] = 1
+    kps_m, _ = det.detectAndCompute(img, mask)
+    assert all(k.pt[0] < 40.5 for k in kps_m)
+    kp2, d2 = asymloc_jax.to_cv2(rnd.extract(img, 10))
+    assert len(kp2) == 10 and d2.shape == (10, 128)
