@@ -98,7 +98,7 @@ class ImageSource:
     """Indexable grey images from a folder (lazy, bad files skipped) or the built-ins."""
 
     def __init__(self, folder=None, split="train", cache=True):
-        self.bad = 0
+        self._bad = set()
         self._lock = threading.Lock()
         if folder:
             self.paths = list_images(folder)
@@ -122,18 +122,25 @@ class ImageSource:
     def __len__(self):
         return len(self.paths)
 
+    @property
+    def bad(self):
+        """Number of distinct unreadable files met so far."""
+        return len(self._bad)
+
     def get(self, i):
         """Image i, or the next readable one (a bad file is counted and skipped)."""
         for t in range(len(self.paths)):
             j = (i + t) % len(self.paths)
+            if j in self._bad:
+                continue
             if self._cache is not None and j in self._cache:
                 return self._cache[j]
             try:
                 img = read_image(self.paths[j])
             except (ValueError, FileNotFoundError) as e:
                 with self._lock:
-                    self.bad += 1
-                    log.warning("skipping bad image (%d so far): %s", self.bad, e)
+                    self._bad.add(j)
+                    log.warning("skipping bad image (%d so far): %s", len(self._bad), e)
                 continue
             if self._cache is not None and len(self._cache) < 2000:
                 self._cache[j] = img

@@ -8,6 +8,7 @@ points to map coordinates is `image_to_map` (stride s, offset o: u = (x - o) / s
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -81,4 +82,6 @@ def sample(fmap, uv, mode="bilinear"):
 
 
 def l2_normalize(x, axis=-1, eps=1e-12):
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=axis, keepdims=True), eps)
+    """x / max(|x|, eps), with a finite gradient at x = 0 (no sqrt of zero)."""
+    sq = jnp.sum(x * x, axis=axis, keepdims=True)
+    return x * jax.lax.rsqrt(jnp.maximum(sq, eps * eps))

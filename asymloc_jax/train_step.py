@@ -32,7 +32,12 @@ def create_train_state(variables, tx, seed):
 
 
 def make_optimizer(opt_cfg):
-    tx = optax.adam(opt_cfg.lr, b1=opt_cfg.b1, b2=opt_cfg.b2)
+    if opt_cfg.name == "adam":
+        tx = optax.adam(opt_cfg.lr, b1=opt_cfg.b1, b2=opt_cfg.b2)
+    elif opt_cfg.name == "sgd":
+        tx = optax.sgd(opt_cfg.lr, momentum=opt_cfg.b1 or None)
+    else:
+        raise ValueError(f"unknown opt.name {opt_cfg.name!r} (adam, sgd)")
     if opt_cfg.clip_norm and opt_cfg.clip_norm > 0:
         tx = optax.chain(optax.clip_by_global_norm(opt_cfg.clip_norm), tx)
     return tx
@@ -96,5 +101,5 @@ def train_step(state, teacher_vars, batch, *, student_net, teacher_net, family, 
     params = optax.apply_updates(state.params, updates)
     new_state = state.replace(step=state.step + 1, params=params, batch_stats=new_stats,
                               opt_state=opt_state)
-    metrics = {**metrics, "loss": loss, "grad_norm": optax.global_norm(grads)}
+    metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads)}
     return new_state, metrics

@@ -13,6 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from asymloc_jax.sampling import l2_normalize
 from asymloc_jax.nets.layers import batch_norm, conv
 
 
@@ -52,7 +53,7 @@ class SiLKNet(nn.Module):
         e = conv(self.desc_channels, 3, padding=self.padding, name="desc1_conv")(x)
         e = batch_norm(train, name="desc1_bn")(nn.relu(e))
         e = batch_norm(train, name="desc2_bn")(conv(self.desc_dim, 1, name="desc2_conv")(e))
-        desc = e / jnp.maximum(jnp.linalg.norm(e, axis=-1, keepdims=True), 1e-12)
+        desc = l2_normalize(e)
         return {"logits": d[..., 0], "descriptors": desc}
 
 

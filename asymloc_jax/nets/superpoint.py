@@ -14,6 +14,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from asymloc_jax.sampling import l2_normalize
 from asymloc_jax.nets.layers import batch_norm, conv
 
 
@@ -43,5 +44,5 @@ class SuperPointNet(nn.Module):
         cell_logits = conv(65, 1, name="convPb")(p)
         d = nn.relu(conv(self.head_channels, 3, padding=1, name="convDa")(x))
         d = conv(self.desc_dim, 1, name="convDb")(d)
-        desc = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        desc = l2_normalize(d)
         return {"cell_logits": cell_logits, "descriptors": desc}

@@ -11,6 +11,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from asymloc_jax.sampling import l2_normalize
 from asymloc_jax.nets.layers import batch_norm, conv, space_to_depth
 
 
@@ -93,7 +94,7 @@ class XFeatNet(nn.Module):
         for i in range(3):
             k = BasicLayer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
         cell_logits = conv(65, 1, name="keypoint_3")(k)
-        desc = feats / jnp.maximum(jnp.linalg.norm(feats, axis=-1, keepdims=True), 1e-12)
+        desc = l2_normalize(feats)
         return {"feats": feats, "descriptors": desc, "cell_logits": cell_logits,
                 "reliability": reliability}
 

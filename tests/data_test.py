@@ -1,0 +1,86 @@
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+from asymloc_jax import data
+import experiments.silk as silk_cfg
+
+
+def _cfg():
+    return silk_cfg.get_config("smoke").data
+
+
+def test_bad_files_are_skipped_and_counted(tmp_path, caplog):
+    rng = np.random.default_rng(0)
+    (tmp_path / "sub").mkdir()
+    cv2.imwrite(str(tmp_path / "sub" / "good.png"), (rng.uniform(0, 255, (50, 60, 3))).astype(
+        np.uint8))
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    (tmp_path / "trunc.png").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    src = data.ImageSource(str(tmp_path), cache=False)
+    assert len(src) == 3
+    with caplog.at_level(logging.WARNING):
+        imgs = [src.get(i) for i in range(3)]
+    assert all(im.shape == (50, 60) for im in imgs)
+    assert src.bad == 2 and "skipping bad image" in caplog.text
+
+
+def test_no_readable_image_fails_at_once(tmp_path):
+    (tmp_path / "a.jpg").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="readable"):
+        data.ImageSource(str(tmp_path))
+    with pytest.raises(ValueError, match="no image files"):
+        data.ImageSource(str(tmp_path / ".."), cache=False) if False else data.ImageSource(
+            str(tmp_path.joinpath("x").mkdir() or tmp_path / "x"))
+    with pytest.raises(FileNotFoundError):
+        data.ImageSource(str(tmp_path / "missing"))
+
+
+def test_grey_rgba_16bit_and_small_images(tmp_path):
+    rng = np.random.default_rng(1)
+    cv2.imwrite(str(tmp_path / "g.png"), rng.integers(0, 255, (20, 30), dtype=np.uint8))
+    cv2.imwrite(str(tmp_path / "rgba.png"), rng.integers(0, 255, (20, 30, 4), dtype=np.uint8))
+    cv2.imwrite(str(tmp_path / "d16.png"), rng.integers(0, 65535, (20, 30), dtype=np.uint16))
+    for f in ("g.png", "rgba.png", "d16.png"):
+        im = data.read_image(str(tmp_path / f))
+        assert im.shape == (20, 30) and im.dtype == np.float32
+        assert 0.0 <= im.min() and im.max() <= 1.0
+    src = data.ImageSource(str(tmp_path))
+    b = data.make_batch(src, 0, 0, 2, _cfg())  # crops larger than the images
+    assert b["image_a"].shape == (2, 48, 48, 1)
+
+
+def test_pairs_are_reproducible_and_consistent_with_H():
+    src = data.ImageSource(None, "train")
+    cfg = _cfg()
+    b1 = data.make_batch(src, 3, 7, 2, cfg)
+    b2 = data.make_batch(src, 3, 7, 2, cfg)
+    for k in b1:
+        np.testing.assert_array_equal(b1[k], b2[k])
+    b3 = data.make_batch(src, 3, 8, 2, cfg)
+    assert not np.array_equal(b1["H_ab"], b3["H_ab"])
+    # Without augmentation, B is exactly A warped by H (OpenCV convention).
+    with cfg.unlocked():
+        cfg.augment.enabled = False
+    p = data.make_pair(src, 0, 0, 0, cfg)
+    ref = cv2.warpPerspective(p["image_a"][..., 0], p["H_ab"].astype(np.float64), (48, 48))
+    np.testing.assert_allclose(p["image_b"][..., 0], ref, atol=1e-6)
+    assert p["valid_b"].mean() > 0.2
+
+
+def test_prefetcher_yields_steps_in_order():
+    src = data.ImageSource(None, "train")
+    pf = data.Prefetcher(src, 0, 2, _cfg(), start=3, stop=6, workers=2)
+    steps = [s for s, _ in pf]
+    assert steps == [3, 4, 5]
+
+
+def test_photometric_augmentation_is_seeded_and_bounded():
+    cfg = _cfg().augment
+    img = np.random.default_rng(0).uniform(0, 1, (32, 32)).astype(np.float32)
+    a = data.photometric(np.random.default_rng(5), img, cfg)
+    b = data.photometric(np.random.default_rng(5), img, cfg)
+    np.testing.assert_array_equal(a, b)
+    assert a.min() >= 0 and a.max() <= 1

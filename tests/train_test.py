@@ -1,0 +1,152 @@
+import functools
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+from asymloc_jax import api, data, models, sharding, train
+from asymloc_jax import train_step as ts
+import experiments.silk as silk_cfg
+import experiments.superpoint as sp_cfg
+import experiments.xfeat as xfeat_cfg
+
+
+def _cfg(arg="smoke,stages=student,student=silk-s5k"):
+    c = silk_cfg.get_config(arg)
+    with c.unlocked():
+        c.teacher.preset = "silk-s20k"  # a small same-family stand-in teacher
+        c.eval.num_pairs = 0
+        c.data.crop = (40, 40)
+        c.loss.num_positions = 32
+    return c
+
+
+def _setup(c, mesh):
+    net, fam = models.build(c.student.preset)
+    tnet, _ = models.build(c.teacher.preset)
+    tx = ts.make_optimizer(c.opt)
+    state = ts.create_train_state(models.init_variables(c.student.preset), tx, 0)
+    tvars = models.init_variables(c.teacher.preset, seed=1)
+    fn = jax.jit(functools.partial(ts.train_step, student_net=net, teacher_net=tnet,
+                                   family=fam, tx=tx, loss_cfg=c.loss))
+    src = data.ImageSource(None, "train")
+    batch = data.make_batch(src, 0, 0, 4, c.data)
+    rep = sharding.replicated(mesh)
+    return (fn, jax.device_put(state, rep), jax.device_put(tvars, rep),
+            sharding.shard_batch(batch, mesh), tvars)
+
+
+@pytest.mark.parametrize("method", ["asymloc", "standard", "csd"])
+def test_step_updates_student_and_leaves_teacher_untouched(method):
+    c = _cfg(f"smoke,stages=student,student=silk-s5k,method={method}")
+    fn, state, tv, batch, tv_host = _setup(c, sharding.make_mesh(1))
+    before = jax.device_get(tv)
+    p0 = jax.device_get(state.params)
+    new, m = fn(state, tv, batch)
+    assert np.isfinite(float(m["loss"]))
+    changed = jax.tree.map(lambda a, b: bool(np.any(a != b)), p0, jax.device_get(new.params))
+    assert any(jax.tree.leaves(changed))
+    chex.assert_trees_all_equal(jax.device_get(tv), before)
+    assert int(new.step) == 1
+
+
+def test_four_devices_match_one_device():
+    assert jax.device_count() >= 4
+    c = _cfg()
+    with c.unlocked():  # Adam's first step is ~lr*sign(g): it amplifies float noise in
+        c.opt.name = "sgd"  # near-zero gradients, so compare with plain SGD
+        c.opt.b1 = 0.0
+    fn1, s1, t1, b1, _ = _setup(c, sharding.make_mesh(1))
+    fn4, s4, t4, b4, _ = _setup(c, sharding.make_mesh(4))
+    assert len(b4["image_a"].sharding.device_set) == 4
+    n1, m1 = fn1(s1, t1, b1)
+    n4, m4 = fn4(s4, t4, b4)
+    assert float(m1["loss"]) == pytest.approx(float(m4["loss"]), abs=1e-5)
+    assert float(m1["grad_norm"]) == pytest.approx(float(m4["grad_norm"]), rel=1e-5)
+    chex.assert_trees_all_close(jax.device_get(n1.params), jax.device_get(n4.params),
+                                atol=1e-5)
+
+
+def test_no_retracing_across_steps():
+    c = _cfg()
+    net, fam = models.build(c.student.preset)
+    tnet, _ = models.build(c.teacher.preset)
+    tx = ts.make_optimizer(c.opt)
+    @chex.assert_max_traces(n=1)
+    def step(state, tv, batch):
+        return ts.train_step(state, tv, batch, student_net=net, teacher_net=tnet, family=fam,
+                             tx=tx, loss_cfg=c.loss)
+
+    fn = jax.jit(step)
+    _, state, tv, batch, _ = _setup(c, sharding.make_mesh(1))
+    for _ in range(2):
+        state, _ = fn(state, tv, batch)
+
+
+def _run(c, workdir, stop_after=None):
+    return train.train_and_evaluate(c, str(workdir), stop_after=stop_after)
+
+
+def _std_cfg():
+    c = _cfg("smoke,stages=student,student=silk-s5k,method=standard")
+    with c.unlocked():
+        c.train.steps = 3
+    return c
+
+
+def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path):
+    full, _ = _run(_std_cfg(), tmp_path / "a")
+    assert _run(_std_cfg(), tmp_path / "b", stop_after=2) is None
+    assert sorted(os.listdir(tmp_path / "b" / "ckpt"))[-1] == "2"
+    resumed, _ = _run(_std_cfg(), tmp_path / "b")
+    chex.assert_trees_all_close(jax.device_get(full), jax.device_get(resumed), atol=1e-6)
+    recs = [json.loads(l) for l in open(tmp_path / "b" / "metrics.jsonl")]
+    assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3]
+    e = api.load_extractor(str(tmp_path / "b"))
+    f = e.extract(np.zeros((64, 64), np.uint8) + 100, max_num_keypoints=8)
+    assert f["descriptors"].shape == (8, 128)
+
+
+def test_nan_loss_stops_naming_the_step(tmp_path):
+    c = _std_cfg()
+    with c.unlocked():
+        c.loss.temperature = 0.0  # S = x / 0 -> inf - inf = NaN
+    with pytest.raises(train.NonFiniteLoss, match="step 1"):
+        _run(c, tmp_path / "nan")
+    assert not glob.glob(str(tmp_path / "nan" / "ckpt" / "1"))
+
+
+def test_teacher_then_student_stages_with_validation(tmp_path):
+    c = silk_cfg.get_config("smoke")
+    with c.unlocked():
+        c.student.preset = "silk-s5k"
+    out, table = _run(c, tmp_path / "w")
+    res = json.load(open(tmp_path / "w" / "results.json"))
+    assert {"teacher", "student"} <= set(res)
+    assert "val_st_acc@3" in res["student"] and "student-teacher" in table
+    card = json.load(open(tmp_path / "w" / "export" / "student.json"))
+    assert card["preset"] == "silk-s5k" and card["method"] == "asymloc"
+    assert os.path.exists(tmp_path / "w" / "teacher" / "export" / "student.msgpack")
+    assert os.path.exists(tmp_path / "w" / "config.json")
+
+
+@pytest.mark.parametrize("mod", [silk_cfg, sp_cfg, xfeat_cfg])
+def test_every_config_builds_with_smoke_and_rejects_unknown_variants(mod):
+    c = mod.get_config("smoke")
+    assert c.loss.method == "asymloc" and c.opt.lr == 1e-3
+    assert c.loss.lambda_kd == 2.0 and c.loss.tau_s == 0.5 == c.loss.tau_t
+    with pytest.raises(KeyError, match="bogus"):
+        mod.get_config("smoke,bogus=1")
+
+
+def test_cli_rejects_unknown_config_key(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "asymloc_jax.train", "--config",
+                        "experiments/silk.py:smoke", "--workdir", str(tmp_path),
+                        "--config.train.lrr=1"], capture_output=True, text=True)
+    assert r.returncode != 0 and "lrr" in r.stderr
