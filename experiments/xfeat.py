@@ -24,6 +24,7 @@ def get_config(arg=None):
     # XFeat's w is per 8x8 cell; the 65-way cell distribution (which pixel of the cell)
     # and the reliability head are distilled by an extra SoftBCE-style term.
     c.loss.cell_detector_weight = 1.0
+    c.eval.size = (384, 512)
     if a.smoke:
         config_lib.apply_smoke(c)
         c.data.crop = (64, 64)
