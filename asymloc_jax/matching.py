@@ -2,7 +2,9 @@
 
 `match_mnn` is jittable, written for one pair, and computes the similarity in row blocks
 with `lax.scan` so memory stays O(block * M): N = M = 20000 never holds the 400M-entry
-matrix. Ties resolve to the lowest index in both directions (as argmax does).
+matrix. Within a block, nearest neighbours are found with max reductions, an equality
+mask and a small matmul against [index, 1] (XLA's CPU argmax is a slow variadic reduce);
+an exact tie for the maximum is ambiguous and left unmatched.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-DEFAULT_BLOCK = 2048
+DEFAULT_BLOCK = 512
 
 
 def _block_size(n, block):
@@ -51,26 +53,41 @@ def match_mnn(desc0, desc1, mask0=None, mask1=None, min_similarity=None, *,
     m0p = jnp.pad(mask0, (0, pad)).reshape(nb, b)
     neg = jnp.asarray(-jnp.inf, jnp.float32)
 
+    w_cols = jnp.stack([jnp.arange(m, dtype=jnp.float32), jnp.ones((m,), jnp.float32)], 1)
+    w_rows = jnp.stack([jnp.arange(b, dtype=jnp.float32), jnp.ones((b,), jnp.float32)], 0)
+
+    def unique_arg(hit, weights, axis):
+        """Index of the single True along `axis` of hit, -1 when none or several."""
+        if axis == 1:
+            r = hit.astype(jnp.float32) @ weights  # [b, 2] (index sum, count)
+            idx, cnt = r[:, 0], r[:, 1]
+        else:
+            r = weights @ hit.astype(jnp.float32)  # [2, m]
+            idx, cnt = r[0], r[1]
+        return jnp.where(cnt == 1, idx.astype(jnp.int32), -1)
+
     def body(carry, xs):
         col_max, col_arg = carry
         blk, bmask, start = xs
         sim = jnp.dot(blk, d1.T, preferred_element_type=jnp.float32)
         sim = jnp.where(bmask[:, None] & mask1[None, :], sim, neg)
-        row_arg = jnp.argmax(sim, axis=1).astype(jnp.int32)
         row_max = jnp.max(sim, axis=1)
-        bcol_arg = jnp.argmax(sim, axis=0).astype(jnp.int32)
+        row_arg = unique_arg(sim == row_max[:, None], w_cols, 1)
         bcol_max = jnp.max(sim, axis=0)
-        better = bcol_max > col_max  # strict: earlier blocks win ties (lowest index)
-        col_arg = jnp.where(better, bcol_arg + start, col_arg)
+        bcol_arg = unique_arg(sim == bcol_max[None, :], w_rows, 0)
+        better = bcol_max > col_max
+        tie = (bcol_max == col_max) & jnp.isfinite(bcol_max)
+        col_arg = jnp.where(better, jnp.where(bcol_arg >= 0, bcol_arg + start, -1),
+                            jnp.where(tie, -1, col_arg))
         col_max = jnp.where(better, bcol_max, col_max)
         return (col_max, col_arg), (row_arg, row_max)
 
     starts = jnp.arange(nb, dtype=jnp.int32) * b
-    init = (jnp.full((m,), -jnp.inf, jnp.float32), jnp.zeros((m,), jnp.int32))
+    init = (jnp.full((m,), -jnp.inf, jnp.float32), jnp.full((m,), -1, jnp.int32))
     (_, col_arg), (row_arg, row_max) = jax.lax.scan(body, init, (d0p, m0p, starts))
     row_arg, row_max = row_arg.reshape(-1)[:n], row_max.reshape(-1)[:n]
-    mutual = col_arg[row_arg] == jnp.arange(n, dtype=jnp.int32)
-    ok = mutual & mask0 & jnp.isfinite(row_max)
+    mutual = (row_arg >= 0) & (col_arg[jnp.clip(row_arg, 0)] == jnp.arange(n, dtype=jnp.int32))
+    ok = mutual & mask0 & (row_max > neg)
     if min_similarity is not None:
         ok = ok & (row_max >= min_similarity)
     matches0 = jnp.where(ok, row_arg, -1).astype(jnp.int32)
