@@ -16,8 +16,10 @@ def local_max(scores, radius):
     if radius <= 0:
         return scores
     k = 2 * radius + 1
-    return jax.lax.reduce_window(scores, -jnp.inf, jax.lax.max, (k, k), (1, 1),
-                                 ((radius, radius), (radius, radius)))
+    pad = (radius, radius)
+    # Separable: a k x k max is a k x 1 max of a 1 x k max (2k instead of k^2 compares).
+    rows = jax.lax.reduce_window(scores, -jnp.inf, jax.lax.max, (1, k), (1, 1), ((0, 0), pad))
+    return jax.lax.reduce_window(rows, -jnp.inf, jax.lax.max, (k, 1), (1, 1), (pad, (0, 0)))
 
 
 def nms_mask(scores, radius):
