@@ -75,3 +75,50 @@ def apply_smoke(c):
     c.eval.max_keypoints = 128
     c.progress = False
     return c
+
+
+def load_config(spec):
+    """'experiments/xfeat.py:smoke' -> the locked ConfigDict its get_config returns."""
+    import importlib.util
+    import os
+
+    path, _, arg = spec.partition(":")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"config file {path!r} not found")
+    mod_spec = importlib.util.spec_from_file_location("_asymloc_config", path)
+    mod = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(mod)
+    cfg = mod.get_config(arg or None)
+    cfg.lock()
+    return cfg, mod
+
+
+def _coerce(old, text):
+    if isinstance(old, bool):
+        if text.lower() in ("1", "true", "yes"):
+            return True
+        if text.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"not a boolean: {text!r}")
+    if isinstance(old, int):
+        return int(text)
+    if isinstance(old, float):
+        return float(text)
+    if isinstance(old, tuple):
+        return tuple(type(old[0])(t) for t in text.strip("()").split(",") if t)
+    return text
+
+
+def set_override(cfg, key, value):
+    """cfg['a.b'] = value (text coerced to the field's type); unknown keys raise."""
+    parts = key.split(".")
+    node = cfg
+    for p in parts[:-1]:
+        if p not in node:
+            raise KeyError(f"unknown config key {key!r} ({p!r} not found)")
+        node = node[p]
+    if parts[-1] not in node:
+        raise KeyError(f"unknown config key {key!r}")
+    old = node[parts[-1]]
+    node[parts[-1]] = _coerce(old, value) if isinstance(value, str) else type(old)(value) \
+        if isinstance(old, (int, float)) and not isinstance(old, bool) else value

@@ -1,0 +1,30 @@
+import os
+
+import pytest
+
+from asymloc_jax import config_lib, sweep
+from conftest import require_xfeat_weights
+
+
+def test_grid_settings_and_overrides():
+    s = sweep.grid_settings(["loss.tau_s=1,0.5", "loss.lambda_kd=0,2"])
+    assert len(s) == 4 and s[0] == {"loss.tau_s": "1", "loss.lambda_kd": "0"}
+    cfg, _ = config_lib.load_config("experiments/xfeat.py:smoke")
+    config_lib.set_override(cfg, "loss.tau_s", "0.1")
+    config_lib.set_override(cfg, "data.crop", "32,48")
+    config_lib.set_override(cfg, "loss.use_kd", "false")
+    assert cfg.loss.tau_s == 0.1 and cfg.data.crop == (32, 48) and cfg.loss.use_kd is False
+    with pytest.raises(KeyError, match="tau_x"):
+        config_lib.set_override(cfg, "loss.tau_x", "1")
+
+
+def test_sweep_runs_each_setting_and_writes_tables(tmp_path):
+    require_xfeat_weights()
+    rows = sweep.run("experiments/xfeat.py:smoke,student=xfeat-s50k",
+                     [{"loss.lambda_kd": "0"}, {"loss.lambda_kd": "1"}], str(tmp_path),
+                     overrides=["eval.num_pairs=1", "train.steps=1"])
+    assert len(rows) == 2 and all("val_st_acc@3" in r for r in rows)
+    md = open(tmp_path / "sweep.md").read()
+    assert "loss.lambda_kd" in md and md.count("\n") == 4
+    assert os.path.exists(tmp_path / "sweep.csv")
+    assert os.path.exists(tmp_path / "lambda_kd=1" / "export" / "student.json")
