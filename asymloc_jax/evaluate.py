@@ -1,0 +1,85 @@
+r"""Benchmarks for any query model x database model pairing.
+
+    python -m asymloc_jax.evaluate hpatches --query xfeat-student-workdir --db xfeat \
+        --data path/to/hpatches-sequences-release [--assign random] [--out results.json]
+
+MODEL is a preset / shipped name (`xfeat`) or a training workdir. Query features come
+from --query, map features from --db. HPatches: `--assign random` draws per pair (seeded)
+which image goes to the db model as the paper does; `--assign fixed` keeps image 1 on the
+db side. Resize: short side 480 (SiLK) by default, `--resize 480x640` (SuperPoint) or
+`none`. Metrics: MNN, OpenCV RANSAC 3 px, mean corner error, accuracy and AUC at
+1/3/5 px, overall and for i_ / v_ sequences.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from asymloc_jax import evaluation, hpatches
+
+
+def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480",
+                  max_keypoints=4096, ransac_threshold=3.0, progress=True):
+    """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...]}."""
+    from tqdm import tqdm
+
+    pairs = hpatches.list_pairs(root)
+    rng = np.random.default_rng(seed)
+    recs = []
+    for seq, k, p1, pk, hp in tqdm(pairs, desc="hpatches pairs", disable=not progress):
+        i1, ik, H, size = hpatches.load_pair(p1, pk, hp, resize)
+        db_first = True if assign == "fixed" else bool(rng.integers(2))
+        if db_first:  # image 1 -> db model, image k -> query model
+            f1, fk = db.extract(i1, max_keypoints), query.extract(ik, max_keypoints)
+        else:
+            f1, fk = query.extract(i1, max_keypoints), db.extract(ik, max_keypoints)
+        err, n = evaluation.pair_error(f1, fk, H, size, ransac_threshold)
+        recs.append({"seq": seq, "k": k, "error": err, "matches": n, "db_image": 1 if
+                     db_first else k})
+    out = {"pairs": recs}
+    for split in ("overall", "i", "v"):
+        e = [r["error"] for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
+        if e:
+            out[split] = evaluation.homography_summary(e)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate")
+    ap.add_argument("benchmark", choices=["hpatches"])
+    ap.add_argument("--query", required=True)
+    ap.add_argument("--db", required=True)
+    ap.add_argument("--data", required=True, help="HPatches-format folder")
+    ap.add_argument("--assign", choices=["random", "fixed"], default="random")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
+    ap.add_argument("--max-keypoints", type=int, default=4096)
+    ap.add_argument("--ransac-threshold", type=float, default=3.0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    import asymloc_jax
+
+    q = asymloc_jax.load_extractor(args.query)
+    d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
+    res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
+                        resize=args.resize, max_keypoints=args.max_keypoints,
+                        ransac_threshold=args.ransac_threshold)
+    res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
+    for split in ("overall", "i", "v"):
+        if split in res:
+            s = res[split]
+            print(f"{split:8s} pairs={s['num_pairs']:4d} " + " ".join(
+                f"acc@{t}={s[f'acc@{t}']:.3f}" for t in (1, 3, 5)) + " " + " ".join(
+                f"auc@{t}={s[f'auc@{t}']:.3f}" for t in (1, 3, 5)))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from asymloc_jax import data, evaluation, hpatches
+from conftest import require_shared, require_xfeat_weights
+
+
+def test_corner_error_accuracy_and_auc_hand_cases():
+    H = np.eye(3)
+    T = np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]])
+    assert evaluation.corner_error(T, H, 10, 10) == pytest.approx(2.0)
+    assert evaluation.corner_error(None, H, 10, 10) == np.inf
+    s = evaluation.homography_summary([0.5, 2.0, 4.0, np.inf])
+    assert s["acc@1"] == 0.25 and s["acc@3"] == 0.5 and s["acc@5"] == 0.75
+    # errors uniform on [0, 1] (many pairs): recall(e) = e -> AUC@1 = 0.5
+    e = np.linspace(0, 1, 10001)[1:]
+    assert evaluation.error_auc(e, [1])[1] == pytest.approx(0.5, abs=1e-3)
+    # all perfect -> AUC 1; failures stay in the denominator
+    assert evaluation.error_auc([0.0, 0.0], [3])[3] == pytest.approx(1.0)
+    assert evaluation.error_auc([0.0, np.inf], [3])[3] == pytest.approx(0.5)
+    assert evaluation.estimate_homography(np.zeros((3, 2)), np.zeros((3, 2)),
+                                          np.array([[0, 0], [1, 1], [2, 2]])) is None
+
+
+def test_synthetic_hpatches_through_loader_and_cli(tmp_path):
+    require_xfeat_weights()
+    imgs, names = data.builtin_images("heldout")
+    root = hpatches.write_synthetic(str(tmp_path / "hp"), imgs[:2], names[:2],
+                                    pairs_per_seq=2, size=(240, 320))
+    pairs = hpatches.list_pairs(root)
+    assert len(pairs) == 4
+    i1, ik, H, size = hpatches.load_pair(*pairs[0][2:], resize="short480")
+    assert min(i1.shape) == 480 and size == (640, 480)
+    out = tmp_path / "r.json"
+    subprocess.run([sys.executable, "-m", "asymloc_jax.evaluate", "hpatches", "--query",
+                    "xfeat", "--db", "xfeat", "--data", root, "--out", str(out),
+                    "--max-keypoints", "1024"], check=True, capture_output=True)
+    r = json.load(open(out))
+    assert r["overall"]["num_pairs"] == 4 and "v" in r
+    assert min(p["error"] for p in r["pairs"]) < 5.0  # the real model finds real matches
+    os.remove(os.path.join(root, "v_" + names[0], "2.png"))
+    with pytest.raises(FileNotFoundError, match="image 2 is missing"):
+        hpatches.list_pairs(root)
+
+
+def test_boat_pair_in_hpatches_layout(tmp_path):
+    require_xfeat_weights()
+    d = require_shared("data", "boat")
+    seq = tmp_path / "hp" / "v_boat"
+    seq.mkdir(parents=True)
+    shutil.copy(f"{d}/img1.pgm", seq / "1.pgm")
+    shutil.copy(f"{d}/img2.pgm", seq / "2.pgm")
+    shutil.copy(f"{d}/H1to2p", seq / "H_1_2")
+    import asymloc_jax
+    from asymloc_jax.evaluate import hpatches_eval
+
+    x = asymloc_jax.load_extractor("xfeat")
+    r = hpatches_eval(x, x, str(tmp_path / "hp"), resize="none", progress=False)
+    assert r["pairs"][0]["error"] < 1.0
