@@ -55,6 +55,7 @@ class Extractor:
     """Keypoints + descriptors for any preset, shipped student or trained workdir."""
 
     def __init__(self, name, variables, *, max_num_keypoints=4096, resize=None,
+                 resize_max=None,
                  nms_radius=None, border=None, threshold=_RAISE, subpixel=None,
                  dense_fn=None, info=None):
         self.name = name
@@ -62,7 +63,8 @@ class Extractor:
         self.net, self.family = models.build(info["preset"] if info else name)
         self.variables = variables
         self.max_num_keypoints = max_num_keypoints
-        self.resize = resize
+        self.resize = resize  # scale the longer side to exactly this
+        self.resize_max = resize_max  # only shrink images whose longer side exceeds it
         fam = self.family
         self.nms_radius = fam.nms_radius if nms_radius is None else nms_radius
         self.border = fam.border if border is None else border
@@ -112,6 +114,8 @@ class Extractor:
         s = 1.0
         if self.resize:
             s = self.resize / max(h, w)
+        elif self.resize_max and max(h, w) > self.resize_max:
+            s = self.resize_max / max(h, w)
         m = self.family.input_multiple
         if self.family.name == "xfeat" and self._dense_fn is None:
             m = 1  # XFeat resizes to multiples of 32 itself (bilinear, floor), as upstream
@@ -186,7 +190,8 @@ def load_extractor(name_or_workdir, weights=_RAISE, **options):
       weights: for presets without shipped weights: a path to official weights
         (SiLK .ckpt, SuperPoint .pth, XFeat .pt) or None for RANDOM weights (explicit
         only, never silent).
-      **options: max_num_keypoints, resize, nms_radius, border, threshold, subpixel.
+      **options: max_num_keypoints, resize, resize_max, nms_radius, border, threshold,
+        subpixel.
     """
     n = name_or_workdir
     if isinstance(n, (str, os.PathLike)) and os.path.isdir(n):
