@@ -100,13 +100,19 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
     is_teacher = stage == "teacher"
     stage_dir = os.path.join(workdir, "teacher") if is_teacher else workdir
     os.makedirs(stage_dir, exist_ok=True)
-    if os.path.exists(os.path.join(stage_dir, "export", "student.json")) and stop_after is None:
-        log.info("stage %s already finished in %s; skipping", stage, stage_dir)
-        from asymloc_jax.api import _load_workdir
-
-        return _load_workdir(stage_dir)[1]
     preset = cfg.teacher.preset if is_teacher else cfg.student.preset
     scfg = cfg.teacher_train if is_teacher else cfg.train
+    card_path = os.path.join(stage_dir, "export", "student.json")
+    if os.path.exists(card_path) and stop_after is None:
+        with open(card_path) as f:
+            finished = json.load(f).get("steps", 0)
+        if finished >= scfg.steps:
+            log.info("stage %s already finished in %s; skipping", stage, stage_dir)
+            from asymloc_jax.api import _load_workdir
+
+            return _load_workdir(stage_dir)[1]
+        log.info("stage %s finished %d steps; continuing to %d", stage, finished,
+                 scfg.steps)
     loss_cfg = cfg.loss.copy_and_resolve_references()
     if is_teacher:
         with loss_cfg.unlocked():

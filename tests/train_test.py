@@ -150,3 +150,15 @@ def test_cli_rejects_unknown_config_key(tmp_path):
                         "experiments/silk.py:smoke", "--workdir", str(tmp_path),
                         "--config.train.lrr=1"], capture_output=True, text=True)
     assert r.returncode != 0 and "lrr" in r.stderr
+
+
+def test_finished_run_extends_when_steps_grow(tmp_path):
+    c = _std_cfg()
+    _run(c, tmp_path / "e")
+    with c.unlocked():
+        c.train.steps = 4
+    more, _ = _run(c, tmp_path / "e")
+    recs = [json.loads(l) for l in open(tmp_path / "e" / "metrics.jsonl")]
+    assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3, 4]
+    card = json.load(open(tmp_path / "e" / "export" / "student.json"))
+    assert card["steps"] == 4
