@@ -3,12 +3,17 @@ r"""Benchmarks for any query model x database model pairing.
     python -m asymloc_jax.evaluate hpatches --query xfeat-student-workdir --db xfeat \
         --data path/to/hpatches-sequences-release [--assign random] [--out results.json]
 
+    python -m asymloc_jax.evaluate pose --query Q --db xfeat --data scannet_test_images \
+        --pairs scannet_test_pairs_with_gt.txt [--pose-threshold 0.5]
+
 MODEL is a preset / shipped name (`xfeat`) or a training workdir. Query features come
 from --query, map features from --db. HPatches: `--assign random` draws per pair (seeded)
 which image goes to the db model as the paper does; `--assign fixed` keeps image 1 on the
 db side. Resize: short side 480 (SiLK) by default, `--resize 480x640` (SuperPoint) or
 `none`. Metrics: MNN, OpenCV RANSAC 3 px, mean corner error, accuracy and AUC at
-1/3/5 px, overall and for i_ / v_ sequences.
+1/3/5 px, overall and for i_ / v_ sequences. Pose: image 0 of each pair goes to the db
+model, image 1 to the query model; K scaled to the resize; OpenCV essential matrix +
+recoverPose; AUC of max(rotation, translation) error at 5/10/20 degrees.
 """
 
 from __future__ import annotations
@@ -50,10 +55,18 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate")
-    ap.add_argument("benchmark", choices=["hpatches"])
+    ap.add_argument("benchmark", choices=["hpatches", "pose"])
     ap.add_argument("--query", required=True)
     ap.add_argument("--db", required=True)
-    ap.add_argument("--data", required=True, help="HPatches-format folder")
+    ap.add_argument("--data", required=True,
+                    help="HPatches-format folder, or the image root for pose")
+    ap.add_argument("--pairs", default=None, help="pose: SuperGlue 38-field .txt, XFeat "
+                    "megadepth_1500.json or LoFTR test.npz (with --intrinsics)")
+    ap.add_argument("--intrinsics", default=None, help="pose: LoFTR intrinsics.npz")
+    ap.add_argument("--pose-resize", default="640x480",
+                    help="pose: WxH the images are resized to, or none")
+    ap.add_argument("--pose-threshold", type=float, default=0.5,
+                    help="pose: RANSAC threshold in pixels (LoFTR 0.5, SuperGlue 1.0)")
     ap.add_argument("--assign", choices=["random", "fixed"], default="random")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
@@ -65,6 +78,8 @@ def main(argv=None):
 
     q = asymloc_jax.load_extractor(args.query)
     d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
+    if args.benchmark == "pose":
+        return _pose_main(args, q, d)
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
                         resize=args.resize, max_keypoints=args.max_keypoints,
                         ransac_threshold=args.ransac_threshold)
@@ -75,6 +90,34 @@ def main(argv=None):
             print(f"{split:8s} pairs={s['num_pairs']:4d} " + " ".join(
                 f"acc@{t}={s[f'acc@{t}']:.3f}" for t in (1, 3, 5)) + " " + " ".join(
                 f"auc@{t}={s[f'auc@{t}']:.3f}" for t in (1, 3, 5)))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+    return 0
+
+
+def _pose_main(args, q, d):
+    from asymloc_jax import pose
+
+    if not args.pairs:
+        raise SystemExit("pose needs --pairs")
+    if args.pairs.endswith(".json"):
+        pairs = pose.read_xfeat_megadepth(args.pairs)
+    elif args.pairs.endswith(".npz"):
+        if not args.intrinsics:
+            raise SystemExit("a LoFTR test.npz needs --intrinsics intrinsics.npz")
+        pairs = pose.read_loftr_scannet(args.pairs, args.intrinsics)
+    else:
+        pairs = pose.read_superglue_pairs(args.pairs)
+    resize = None if args.pose_resize == "none" else tuple(
+        int(v) for v in args.pose_resize.lower().split("x"))
+    res = pose.evaluate_pairs(q, d, pairs, args.data, resize=resize,
+                              threshold=args.pose_threshold,
+                              max_keypoints=args.max_keypoints)
+    s = res["overall"]
+    print(f"pose pairs={s['num_pairs']} failures={s['failures']} " + " ".join(
+        f"auc@{t}={100 * s[f'auc@{t}']:.1f}" for t in (5, 10, 20)))
+    res.update(query=args.query, db=args.db, benchmark="pose")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(res, f, indent=1)

@@ -18,8 +18,12 @@ def estimate_homography(kpts0, kpts1, pairs, threshold=3.0):
     """[3, 3] float64 or None (fewer than 4 matches, or RANSAC failed)."""
     if len(pairs) < 4:
         return None
-    H, _ = cv2.findHomography(kpts0[pairs[:, 0]].astype(np.float64),
-                              kpts1[pairs[:, 1]].astype(np.float64), cv2.RANSAC, threshold)
+    try:
+        H, _ = cv2.findHomography(kpts0[pairs[:, 0]].astype(np.float64),
+                                  kpts1[pairs[:, 1]].astype(np.float64), cv2.RANSAC,
+                                  threshold)
+    except cv2.error:
+        return None
     if H is None or not np.all(np.isfinite(H)):
         return None
     return H

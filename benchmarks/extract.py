@@ -1,0 +1,49 @@
+"""Images/s of feature extraction over a folder of 480x640 images, batch 1 and 8, for
+the teacher and for each student preset given (random weights are fine for speed).
+
+    python benchmarks/extract.py [--models xfeat,xfeat-s170k,xfeat-s50k] [--n 16]
+"""
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import asymloc_jax  # noqa: E402
+from asymloc_jax import data, models  # noqa: E402
+from benchmarks.common import header  # noqa: E402
+
+
+def images(n):
+    rng = np.random.default_rng(0)
+    src = data.ImageSource(None, "train")
+    return [data.random_crop(rng, src.get(i), (480, 640)) for i in range(n)]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--models", default="xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k")
+    ap.add_argument("--n", type=int, default=16)
+    a = ap.parse_args()
+    imgs = images(a.n)
+    print(header())
+    print("| model | params | batch | images/s |")
+    print("|---|---|---|---|")
+    for name in a.models.split(","):
+        kw = {} if name == "xfeat" or os.path.isdir(name) else {"weights": None}
+        ext = asymloc_jax.load_extractor(name, max_num_keypoints=4096, **kw)
+        for bs in (1, 8):
+            ext.extract_batch(imgs[:bs])  # compile
+            t = time.perf_counter()
+            for i in range(0, a.n, bs):
+                ext.extract_batch(imgs[i:i + bs])
+            rate = a.n / (time.perf_counter() - t)
+            print(f"| {name} | {models.stats(ext.info['preset'])['params']:,} | {bs} | "
+                  f"{rate:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+import cv2
+import numpy as np
+import pytest
+
+from asymloc_jax import data, pose
+from conftest import require_xfeat_weights
+
+
+def _rot(ax, ay, az):
+    return cv2.Rodrigues(np.array([ax, ay, az], np.float64))[0]
+
+
+def _scene(rng, n=200):
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    X = rng.uniform([-2, -2, 4], [2, 2, 8], (n, 3))
+    R, t = _rot(0.05, -0.1, 0.02), np.array([0.5, 0.05, 0.1])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+
+    def proj(P):
+        p = P @ K.T
+        return p[:, :2] / p[:, 2:]
+
+    return K, proj(X), proj(X @ R.T + t), T
+
+
+def test_estimate_pose_recovers_known_motion():
+    rng = np.random.default_rng(0)
+    K, k0, k1, T = _scene(rng)
+    k1 = k1 + rng.normal(0, 0.1, k1.shape)
+    est = pose.estimate_pose(k0, k1, K, K, threshold=1.0)
+    assert pose.pose_error(est, T) < 1.0
+    assert pose.pose_error(None, T) == np.inf
+    assert pose.estimate_pose(k0[:4], k1[:4], K, K) is None
+
+
+def test_angle_errors_hand_cases_and_auc():
+    R = _rot(0, 0, np.radians(10))
+    assert pose.angle_error_rotation(R, np.eye(3)) == pytest.approx(10.0, abs=1e-6)
+    assert pose.angle_error_translation(np.array([1, 0, 0.0]),
+                                        np.array([-1, 0, 0.0])) == pytest.approx(0.0)
+    assert pose.angle_error_translation(np.array([1, 0, 0.0]),
+                                        np.array([0, 1, 0.0])) == pytest.approx(90.0)
+    s = pose.pose_summary(np.array([0.0, 0.0, np.inf, np.inf]))
+    assert s["auc@5"] == pytest.approx(0.5) and s["failures"] == 2
+
+
+def test_superglue_pair_file_and_intrinsics_scaling(tmp_path):
+    K = np.array([[1165.7, 0, 649.1], [0, 1165.7, 484.8], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    line = " ".join(["a/0.jpg", "a/15.jpg", "0", "0"] + [str(v) for v in K.ravel()] * 2
+                    + [str(v) for v in T.ravel()])
+    p = tmp_path / "pairs.txt"
+    p.write_text(line + "\n")
+    pr = pose.read_superglue_pairs(p)
+    np.testing.assert_allclose(pr[0]["K0"], K)
+    np.testing.assert_allclose(pr[0]["T_0to1"], T)
+    p.write_text("a b 0\n")
+    with pytest.raises(ValueError, match="38 fields"):
+        pose.read_superglue_pairs(p)
+    Ks = pose.scale_intrinsics(K, 640 / 1296, 480 / 968)
+    np.testing.assert_allclose(Ks[0, 0], 1165.7 * 640 / 1296)
+    # principal point moves with the pixel-centre convention: (c + 0.5) * s - 0.5
+    np.testing.assert_allclose(Ks[0, 2], (649.1 + 0.5) * 640 / 1296 - 0.5)
+
+
+def test_rendered_scene_through_evaluate_pairs(tmp_path):
+    """Two views of a textured plane at depth 5 rendered with the plane-induced homography."""
+    require_xfeat_weights()
+    import asymloc_jax
+
+    K = np.array([[400.0, 0, 319.5], [0, 400.0, 239.5], [0, 0, 1]])
+    R, t = _rot(0.0, 0.12, 0.0), np.array([-0.6, 0.0, 0.05])
+    n, d = np.array([0, 0, 1.0]), 5.0
+    H = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
+    tex = data.to_gray(data.builtin_image("astronaut"))
+    tex = cv2.resize(tex, (640, 480))
+    img1 = cv2.warpPerspective(tex, H, (640, 480))
+    cv2.imwrite(str(tmp_path / "0.png"), (tex * 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "1.png"), (img1 * 255).astype(np.uint8))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    pairs = [{"name0": "0.png", "name1": "1.png", "K0": K, "K1": K, "T_0to1": T}]
+    x = asymloc_jax.load_extractor("xfeat")
+    r = pose.evaluate_pairs(x, x, pairs, str(tmp_path), resize=None, threshold=1.0,
+                            progress=False)
+    assert r["pairs"][0]["matches"] > 200
+    assert r["pairs"][0]["error"] < 5.0, r["pairs"][0]
+
+
+def test_pose_cli_on_a_superglue_pair_file(tmp_path):
+    require_xfeat_weights()
+    import json
+    import subprocess
+    import sys
+
+    K = np.array([[400.0, 0, 319.5], [0, 400.0, 239.5], [0, 0, 1]])
+    tex = cv2.resize(data.to_gray(data.builtin_image("astronaut")), (640, 480))
+    cv2.imwrite(str(tmp_path / "a.png"), (tex * 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "b.png"), (tex * 255).astype(np.uint8))
+    line = " ".join(["a.png", "b.png", "0", "0"] + [str(v) for v in K.ravel()] * 2
+                    + [str(v) for v in np.eye(4).ravel()])
+    (tmp_path / "p.txt").write_text(line + "\n")
+    out = tmp_path / "r.json"
+    subprocess.run([sys.executable, "-m", "asymloc_jax.evaluate", "pose", "--query", "xfeat",
+                    "--db", "xfeat", "--data", str(tmp_path), "--pairs", str(tmp_path / "p.txt"),
+                    "--out", str(out), "--max-keypoints", "512"], check=True,
+                   capture_output=True)
+    r = json.load(open(out))
+    # identical images: zero translation makes the pose error undefined -> counted, no crash
+    assert r["overall"]["num_pairs"] == 1
