@@ -1,0 +1,181 @@
+r"""Paper-style tables and figures from `python -m asymloc_jax.evaluate` result files.
+
+    python -m asymloc_jax.report results/*.json --out report/       # table.md, table.csv,
+                                                                    # pareto.png
+    python -m asymloc_jax.report --matches img1 img2 H --teacher xfeat --student WORKDIR \
+        --out report/                                               # matches.png
+
+The table follows the paper's Table 1: method, asymmetric or not, online (query) and
+offline (map) parameters, GMACs of the online model at 224x224 and 480x640, then the
+metric columns of each benchmark (HPatches accuracy at 1/3 px, pose AUC at 10/20 deg).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+
+import numpy as np
+
+
+def model_info(name):
+    """(label, preset, method) of a preset name, shipped name or workdir."""
+    from asymloc_jax import models, shipped
+
+    card_path = os.path.join(str(name), "export", "student.json")
+    if os.path.exists(card_path):
+        card = json.load(open(card_path))
+        return os.path.basename(os.path.normpath(str(name))), card["preset"], card.get(
+            "method", "")
+    if name in shipped.names():
+        c = shipped.card(name)
+        return name, c["preset"], c.get("method", "")
+    models.get_preset(name)
+    return name, name, "pretrained" if models.is_pretrained(name) else "preset"
+
+
+def table_rows(result_files):
+    from asymloc_jax import models
+
+    rows = {}
+    for path in result_files:
+        r = json.load(open(path))
+        q_label, q_preset, method = model_info(r["query"])
+        _, d_preset, _ = model_info(r["db"])
+        key = (r["query"], r["db"])
+        sq, sd = models.stats(q_preset), models.stats(d_preset)
+        row = rows.setdefault(key, {
+            "method": method, "query": q_label, "asym": r["query"] != r["db"],
+            "params_online": sq["params"], "params_offline": sd["params"],
+            "gmacs_224": round(sq["gmacs_224"], 3),
+            "gmacs_480x640": round(sq["gmacs_480x640"], 3)})
+        s = r["overall"]
+        if r.get("benchmark") == "pose":
+            row["pose_auc@10"] = round(100 * s["auc@10"], 1)
+            row["pose_auc@20"] = round(100 * s["auc@20"], 1)
+        else:
+            row["hpatches_acc@1"] = round(s["acc@1"], 3)
+            row["hpatches_acc@3"] = round(s["acc@3"], 3)
+    return list(rows.values())
+
+
+def write_table(rows, out_dir):
+    os.makedirs(out_dir, exist_ok=True)
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    with open(os.path.join(out_dir, "table.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, cols)
+        w.writeheader()
+        w.writerows(rows)
+    fmt = {"asym": lambda v: "yes" if v else "no", "params_online": lambda v: f"{v / 1e6:.2f}M",
+           "params_offline": lambda v: f"{v / 1e6:.2f}M"}
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        lines.append("| " + " | ".join(fmt.get(c, str)(r[c]) if c in r else "" for c in cols)
+                     + " |")
+    md = "\n".join(lines) + "\n"
+    with open(os.path.join(out_dir, "table.md"), "w") as f:
+        f.write(md)
+    return md
+
+
+def pareto_figure(rows, path, metric="hpatches_acc@3"):
+    """Accuracy vs GMACs, asymmetric and symmetric models as two curves (Fig. 5A)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for asym, style, label in ((True, "o-", "asymmetric (student query, teacher map)"),
+                               (False, "s--", "symmetric")):
+        pts = sorted((r["gmacs_480x640"], r[metric], r["query"]) for r in rows
+                     if r["asym"] == asym and metric in r)
+        if pts:
+            x, y, names = zip(*pts)
+            ax.plot(x, y, style, label=label)
+            for xi, yi, n in pts:
+                ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xlabel("online GMACs at 480x640")
+    ax.set_ylabel(metric)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def match_figure(img0, img1, H_0to1, teacher, student, path, max_keypoints=1024,
+                 threshold=3.0):
+    """Teacher-teacher, student-teacher and student-student matches of one pair, correct
+    (reprojection error <= threshold px under H) in green, wrong in red (Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from asymloc_jax import matching
+
+    combos = [("teacher-teacher", teacher, teacher), ("student-teacher", teacher, student),
+              ("student-student", student, student)]
+    fig, axes = plt.subplots(3, 1, figsize=(8, 9))
+    w0 = img0.shape[1]
+    for ax, (title, m0, m1) in zip(axes, combos):
+        f0, f1 = m0.extract(img0, max_keypoints), m1.extract(img1, max_keypoints)
+        pr = matching.match_mnn_numpy(f0["descriptors"], f1["descriptors"])
+        k0, k1 = f0["keypoints"][pr[:, 0]], f1["keypoints"][pr[:, 1]]
+        p = np.c_[k0, np.ones(len(k0))] @ np.asarray(H_0to1).T
+        err = np.linalg.norm(p[:, :2] / p[:, 2:] - k1, axis=1)
+        ok = err <= threshold
+        h = max(img0.shape[0], img1.shape[0])
+        canvas = np.zeros((h, w0 + img1.shape[1]), np.float32)
+        canvas[:img0.shape[0], :w0] = img0
+        canvas[:img1.shape[0], w0:] = img1
+        ax.imshow(canvas, cmap="gray", vmin=0, vmax=1)
+        for good, color in ((False, "red"), (True, "lime")):
+            sel = ok == good
+            ax.plot(np.stack([k0[sel, 0], k1[sel, 0] + w0]), np.stack([k0[sel, 1], k1[sel, 1]]),
+                    color=color, lw=0.4, alpha=0.7)
+        ax.set_title(f"{title}: {ok.sum()} / {len(ok)} correct (<= {threshold:g} px)",
+                     fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.report")
+    ap.add_argument("results", nargs="*", help="result JSON files of asymloc_jax.evaluate")
+    ap.add_argument("--out", default="report")
+    ap.add_argument("--matches", nargs=3, metavar=("IMG0", "IMG1", "H_0to1"))
+    ap.add_argument("--teacher", default="xfeat")
+    ap.add_argument("--student", default=None)
+    a = ap.parse_args(argv)
+    os.makedirs(a.out, exist_ok=True)
+    if a.results:
+        rows = table_rows(a.results)
+        print(write_table(rows, a.out))
+        if any("hpatches_acc@3" in r for r in rows):
+            print("wrote", pareto_figure(rows, os.path.join(a.out, "pareto.png")))
+    if a.matches:
+        import asymloc_jax
+        from asymloc_jax import data
+
+        if not a.student:
+            ap.error("--matches needs --student")
+        t = asymloc_jax.load_extractor(a.teacher)
+        s = asymloc_jax.load_extractor(a.student)
+        i0, i1 = data.read_image(a.matches[0]), data.read_image(a.matches[1])
+        H = np.loadtxt(a.matches[2]).reshape(3, 3)
+        print("wrote", match_figure(i0, i1, H, t, s, os.path.join(a.out, "matches.png")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
