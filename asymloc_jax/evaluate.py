@@ -13,7 +13,9 @@ db side. Resize: short side 480 (SiLK) by default, `--resize 480x640` (SuperPoin
 `none`. Metrics: MNN, OpenCV RANSAC 3 px, mean corner error, accuracy and AUC at
 1/3/5 px, overall and for i_ / v_ sequences. Pose: image 0 of each pair goes to the db
 model, image 1 to the query model; K scaled to the resize; OpenCV essential matrix +
-recoverPose; AUC of max(rotation, translation) error at 5/10/20 degrees.
+recoverPose; AUC of max(rotation, translation) error at 5/10/20 degrees. IMC: the
+IMC2022 train-folder layout (asymloc_jax/imc.py), mAA over 10 threshold pairs,
+`--max-pairs` random subsets per scene (seeded) as the paper does.
 """
 
 from __future__ import annotations
@@ -55,7 +57,8 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate")
-    ap.add_argument("benchmark", choices=["hpatches", "pose"])
+    ap.add_argument("benchmark", choices=["hpatches", "pose", "imc"])
+    ap.add_argument("--max-pairs", type=int, default=None, help="imc: random subset size")
     ap.add_argument("--query", required=True)
     ap.add_argument("--db", required=True)
     ap.add_argument("--data", required=True,
@@ -80,6 +83,18 @@ def main(argv=None):
     d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
     if args.benchmark == "pose":
         return _pose_main(args, q, d)
+    if args.benchmark == "imc":
+        from asymloc_jax import imc
+
+        res = imc.evaluate(q, d, args.data, max_pairs=args.max_pairs, seed=args.seed,
+                           max_keypoints=args.max_keypoints)
+        print(f"imc mAA={res['mAA']:.3f} over {len(res['scenes'])} scenes")
+        res.update(query=args.query, db=args.db, benchmark="imc",
+                   overall={"mAA": res["mAA"]})
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(res, f, indent=1)
+        return 0
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
                         resize=args.resize, max_keypoints=args.max_keypoints,
                         ransac_threshold=args.ransac_threshold)

@@ -53,7 +53,9 @@ def table_rows(result_files):
             "gmacs_224": round(sq["gmacs_224"], 3),
             "gmacs_480x640": round(sq["gmacs_480x640"], 3)})
         s = r["overall"]
-        if r.get("benchmark") == "pose":
+        if r.get("benchmark") == "imc":
+            row["imc_mAA"] = round(r["mAA"], 3)
+        elif r.get("benchmark") == "pose":
             row["pose_auc@10"] = round(100 * s["auc@10"], 1)
             row["pose_auc@20"] = round(100 * s["auc@20"], 1)
         else:
