@@ -57,7 +57,10 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate")
-    ap.add_argument("benchmark", choices=["hpatches", "pose", "imc"])
+    ap.add_argument("benchmark", choices=["hpatches", "pose", "imc", "localize"])
+    ap.add_argument("--manifest", default=None, help="localize: JSON manifest "
+                    "(asymloc_jax/localize.py load_manifest)")
+    ap.add_argument("--poses-out", default=None, help="localize: hloc-style results txt")
     ap.add_argument("--max-pairs", type=int, default=None, help="imc: random subset size")
     ap.add_argument("--query", required=True)
     ap.add_argument("--db", required=True)
@@ -83,6 +86,28 @@ def main(argv=None):
     d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
     if args.benchmark == "pose":
         return _pose_main(args, q, d)
+    if args.benchmark == "localize":
+        import os
+
+        from asymloc_jax import data, localize
+
+        db_cams, db_poses, pairs, q_cams, retrieval, q_poses = localize.load_manifest(
+            args.manifest)
+        read = lambda names: {n: data.read_image(os.path.join(args.data, n))  # noqa: E731
+                              for n in names}
+        res = localize.run(d, q, read(db_cams), db_cams, db_poses, pairs, read(q_cams),
+                           q_cams, retrieval, q_poses, args.max_keypoints)
+        if args.poses_out:
+            localize.write_poses(args.poses_out, res["poses"])
+        print(f"map points={res['num_points']} recall={res.get('recall')}")
+        res["poses"] = {k: None if v is None else [np.asarray(v[0]).tolist(),
+                                                   np.asarray(v[1]).tolist()]
+                        for k, v in res["poses"].items()}
+        res.update(query=args.query, db=args.db, benchmark="localize")
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(res, f, indent=1)
+        return 0
     if args.benchmark == "imc":
         from asymloc_jax import imc
 

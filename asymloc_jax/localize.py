@@ -1,0 +1,188 @@
+"""Asymmetric visual localisation: a teacher-built map, student queries, pycolmap PnP.
+
+1. Map: teacher features on database images with known poses (cam_from_world R, t) and
+   pinhole intrinsics; teacher-teacher MNN for the given database pairs; each match is
+   triangulated from the two known cameras (DLT), kept when it lies in front of both with
+   reprojection error <= `max_reproj` px, and matches sharing a keypoint are merged into
+   tracks (union-find); a track's 3D point is the mean of its triangulations.
+2. Queries: student features, MNN to the features of each retrieved database image,
+   2D-3D correspondences through the map's tracks, then
+   `pycolmap.estimate_and_refine_absolute_pose` (RANSAC max error 12 px, as hloc).
+   Keypoints get +0.5 at the hand-off (COLMAP puts the top-left pixel centre at 0.5).
+3. Metrics: percentage of queries within (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg).
+
+Camera dicts: {"K": [3, 3] (package convention), "width", "height"}; poses: (R, t) with
+x_cam = R x_world + t.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+
+
+def _projection(K, R, t):
+    return K @ np.concatenate([R, t[:, None]], 1)
+
+
+def _reproj(P, X):
+    p = np.c_[X, np.ones(len(X))] @ P.T
+    return p[:, :2] / p[:, 2:], p[:, 2]
+
+
+class _UnionFind:
+    def __init__(self):
+        self.parent = {}
+
+    def find(self, a):
+        self.parent.setdefault(a, a)
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
+        return a
+
+    def union(self, a, b):
+        self.parent[self.find(a)] = self.find(b)
+
+
+def build_map(db_feats, db_cams, db_poses, db_pairs, *, max_reproj=4.0):
+    """Returns {"points": [P, 3], "obs": {(image, keypoint): point index}}."""
+    import cv2
+
+    from asymloc_jax import matching
+
+    uf, tri = _UnionFind(), {}
+    for a, b in db_pairs:
+        fa, fb = db_feats[a], db_feats[b]
+        pr = matching.match_mnn_numpy(fa["descriptors"], fb["descriptors"])
+        if len(pr) == 0:
+            continue
+        Pa = _projection(db_cams[a]["K"], *db_poses[a])
+        Pb = _projection(db_cams[b]["K"], *db_poses[b])
+        ka, kb = fa["keypoints"][pr[:, 0]].astype(np.float64), fb["keypoints"][pr[:, 1]]
+        Xh = cv2.triangulatePoints(Pa, Pb, ka.T, kb.T.astype(np.float64))
+        X = (Xh[:3] / Xh[3]).T
+        pa, za = _reproj(Pa, X)
+        pb, zb = _reproj(Pb, X)
+        ok = ((za > 0) & (zb > 0) & (np.linalg.norm(pa - ka, axis=1) <= max_reproj)
+              & (np.linalg.norm(pb - kb, axis=1) <= max_reproj))
+        for (i, j), x in zip(pr[ok], X[ok]):
+            na, nb = (a, int(i)), (b, int(j))
+            uf.union(na, nb)
+            tri.setdefault(na, []).append(x)
+            tri.setdefault(nb, []).append(x)
+    tracks = {}
+    for node in tri:
+        tracks.setdefault(uf.find(node), []).append(node)
+    points, obs = [], {}
+    for nodes in tracks.values():
+        images = [n[0] for n in nodes]
+        if len(images) != len(set(images)):  # inconsistent track: one image twice
+            continue
+        idx = len(points)
+        points.append(np.mean(np.concatenate([np.array(tri[n]) for n in nodes]), axis=0))
+        for n in nodes:
+            obs[n] = idx
+    return {"points": np.array(points).reshape(-1, 3), "obs": obs}
+
+
+def localize_query(q_feats, q_cam, retrieved, db_feats, the_map, *, max_error=12.0):
+    """(R, t) cam_from_world of the query, or None."""
+    import pycolmap
+
+    from asymloc_jax import matching
+
+    p2d, p3d, seen = [], [], set()
+    for name in retrieved:
+        pr = matching.match_mnn_numpy(q_feats["descriptors"], db_feats[name]["descriptors"])
+        for i, j in pr:
+            pid = the_map["obs"].get((name, int(j)))
+            if pid is not None and (int(i), pid) not in seen:
+                seen.add((int(i), pid))
+                p2d.append(q_feats["keypoints"][i])
+                p3d.append(the_map["points"][pid])
+    if len(p2d) < 4:
+        return None
+    K = q_cam["K"]
+    cam = pycolmap.Camera(model="PINHOLE", width=int(q_cam["width"]),
+                          height=int(q_cam["height"]),
+                          params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.max_error = max_error
+    res = pycolmap.estimate_and_refine_absolute_pose(
+        np.asarray(p2d, np.float64) + 0.5, np.asarray(p3d, np.float64), cam, opts)
+    if res is None:
+        return None
+    T = res["cam_from_world"]
+    return np.asarray(T.rotation.matrix()), np.asarray(T.translation)
+
+
+def pose_error(est, gt):
+    """(position error m, orientation error deg) between cam_from_world poses."""
+    if est is None:
+        return np.inf, np.inf
+    (R, t), (Rg, tg) = est, gt
+    c, cg = -R.T @ t, -Rg.T @ tg
+    cos = np.clip((np.trace(R.T @ Rg) - 1) / 2, -1, 1)
+    return float(np.linalg.norm(c - cg)), float(np.degrees(np.arccos(cos)))
+
+
+def recall(errors):
+    e = np.asarray(errors, np.float64).reshape(-1, 2)
+    return {f"({m}m,{d}deg)": float(100 * np.mean((e[:, 0] <= m) & (e[:, 1] <= d)))
+            for m, d in THRESHOLDS}
+
+
+def run(teacher, student, db_images, db_cams, db_poses, db_pairs, queries, q_cams,
+        retrieval, q_poses=None, max_keypoints=4096):
+    """End to end. Dicts keyed by image name; retrieval: {query: [db names]}."""
+    db_feats = {n: teacher.extract(img, max_keypoints) for n, img in db_images.items()}
+    the_map = build_map(db_feats, db_cams, db_poses, db_pairs)
+    out = {"num_points": len(the_map["points"]), "poses": {}}
+    errs = []
+    for n, img in queries.items():
+        est = localize_query(student.extract(img, max_keypoints), q_cams[n], retrieval[n],
+                             db_feats, the_map)
+        out["poses"][n] = est
+        if q_poses is not None:
+            errs.append(pose_error(est, q_poses[n]))
+    if q_poses is not None:
+        out["recall"] = recall(errs)
+        out["errors"] = errs
+    return out
+
+
+def load_manifest(path):
+    """JSON manifest: {"db": [{"name", "K", "width", "height", "R", "t"}], "queries":
+    [{"name", "K", "width", "height", optional "R", "t"}], "db_pairs": [[a, b], ...],
+    "retrieval": {query: [db names]}} (db_pairs default: all db pairs)."""
+    import json
+
+    m = json.load(open(path))
+
+    def cams(items):
+        return {d["name"]: {"K": np.array(d["K"], float), "width": d["width"],
+                            "height": d["height"]} for d in items}
+
+    db_poses = {d["name"]: (np.array(d["R"], float), np.array(d["t"], float))
+                for d in m["db"]}
+    q_poses = {d["name"]: (np.array(d["R"], float), np.array(d["t"], float))
+               for d in m["queries"] if "R" in d}
+    names = [d["name"] for d in m["db"]]
+    pairs = m.get("db_pairs") or [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    retrieval = m.get("retrieval") or {d["name"]: names for d in m["queries"]}
+    return cams(m["db"]), db_poses, pairs, cams(m["queries"]), retrieval, q_poses or None
+
+
+def write_poses(path, poses):
+    """hloc / visuallocalization.net results: `name qw qx qy qz tx ty tz` per line."""
+    from asymloc_jax.imc import quaternion
+
+    with open(path, "w") as f:
+        for n, est in poses.items():
+            if est is None:
+                continue
+            R, t = est
+            q = quaternion(R)
+            f.write(" ".join([n.split("/")[-1]] + [f"{v:.9f}" for v in (*q, *t)]) + "\n")
