@@ -31,9 +31,9 @@ def test_no_readable_image_fails_at_once(tmp_path):
     (tmp_path / "a.jpg").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="readable"):
         data.ImageSource(str(tmp_path))
+    (tmp_path / "empty_dir").mkdir()
     with pytest.raises(ValueError, match="no image files"):
-        data.ImageSource(str(tmp_path / ".."), cache=False) if False else data.ImageSource(
-            str(tmp_path.joinpath("x").mkdir() or tmp_path / "x"))
+        data.ImageSource(str(tmp_path / "empty_dir"))
     with pytest.raises(FileNotFoundError):
         data.ImageSource(str(tmp_path / "missing"))
 
