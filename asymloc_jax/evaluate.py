@@ -66,8 +66,9 @@ def main(argv=None):
     ap.add_argument("--db", required=True)
     ap.add_argument("--data", required=True,
                     help="HPatches-format folder, or the image root for pose")
-    ap.add_argument("--pairs", default=None, help="pose: SuperGlue 38-field .txt, XFeat "
-                    "megadepth_1500.json or LoFTR test.npz (with --intrinsics)")
+    ap.add_argument("--pairs", default=None, help="pose: SuperGlue 38-field .txt (ScanNet, "
+                    "YFCC), XFeat megadepth_1500.json, LoFTR MegaDepth scene-info npz "
+                    "(comma-separated) or LoFTR ScanNet test.npz (with --intrinsics)")
     ap.add_argument("--intrinsics", default=None, help="pose: LoFTR intrinsics.npz")
     ap.add_argument("--pose-resize", default="640x480",
                     help="pose: WxH the images are resized to, or none")
@@ -143,6 +144,9 @@ def _pose_main(args, q, d):
         raise SystemExit("pose needs --pairs")
     if args.pairs.endswith(".json"):
         pairs = pose.read_xfeat_megadepth(args.pairs)
+    elif args.pairs.endswith(".npz") and "pair_infos" in __import__("numpy").load(
+            args.pairs, allow_pickle=True).files:
+        pairs = pose.read_loftr_megadepth(args.pairs.split(","))
     elif args.pairs.endswith(".npz"):
         if not args.intrinsics:
             raise SystemExit("a LoFTR test.npz needs --intrinsics intrinsics.npz")

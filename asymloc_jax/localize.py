@@ -186,3 +186,27 @@ def write_poses(path, poses):
             R, t = est
             q = quaternion(R)
             f.write(" ".join([n.split("/")[-1]] + [f"{v:.9f}" for v in (*q, *t)]) + "\n")
+
+
+def load_colmap_model(path_or_reconstruction):
+    """Database cameras and poses from an existing COLMAP model (folder or
+    pycolmap.Reconstruction); the map is then re-triangulated with teacher features, as
+    hloc does for a reference SfM model. Returns (db_cams, db_poses) keyed by image name.
+
+    Only pinhole-like intrinsics are used (calibration matrix; distortion is ignored).
+    """
+    import pycolmap
+
+    rec = path_or_reconstruction
+    if not isinstance(rec, pycolmap.Reconstruction):
+        rec = pycolmap.Reconstruction(str(rec))
+    cams, poses = {}, {}
+    for im in rec.images.values():
+        T = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        cam = rec.cameras[im.camera_id]
+        K = np.array(cam.calibration_matrix(), float)
+        K[0, 2] -= 0.5  # COLMAP: top-left pixel centre at (0.5, 0.5); ours at (0, 0)
+        K[1, 2] -= 0.5
+        cams[im.name] = {"K": K, "width": cam.width, "height": cam.height}
+        poses[im.name] = (np.array(T.rotation.matrix(), float), np.array(T.translation, float))
+    return cams, poses

@@ -49,6 +49,20 @@ def read_loftr_scannet(test_npz, intrinsics_npz):
     return pairs
 
 
+def read_loftr_megadepth(paths):
+    """LoFTR MegaDepth-1500 scene_info npz files (poses world->camera, K original res)."""
+    out = []
+    for path in paths:
+        d = np.load(path, allow_pickle=True)
+        for info in d["pair_infos"]:
+            (i, j) = info[0]
+            T = d["poses"][j] @ np.linalg.inv(d["poses"][i])
+            out.append({"name0": str(d["image_paths"][i]), "name1": str(d["image_paths"][j]),
+                        "rot0": 0, "rot1": 0, "K0": np.asarray(d["intrinsics"][i], float),
+                        "K1": np.asarray(d["intrinsics"][j], float), "T_0to1": T})
+    return out
+
+
 def read_xfeat_megadepth(path):
     """XFeat's megadepth_1500.json (K at original resolution)."""
     out = []

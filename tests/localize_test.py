@@ -80,3 +80,19 @@ def test_localize_cli_with_manifest(tmp_path):
     assert r["recall"]["(0.25m,2.0deg)"] == 100.0
     line = open(poses).read().split()
     assert line[0] == "q0.png" and len(line) == 8
+
+
+def test_database_poses_from_an_existing_colmap_model(tmp_path):
+    import pycolmap
+
+    rec = pycolmap.synthesize_dataset(pycolmap.SyntheticDatasetOptions())
+    rec.write(str(tmp_path))
+    cams, poses = localize.load_colmap_model(str(tmp_path))
+    assert len(cams) == rec.num_images()
+    im = next(iter(rec.images.values()))
+    T = im.cam_from_world()
+    np.testing.assert_allclose(poses[im.name][0], T.rotation.matrix())
+    cam = rec.cameras[im.camera_id]
+    Kc = np.array(cam.calibration_matrix())
+    np.testing.assert_allclose(cams[im.name]["K"][:2, 2], Kc[:2, 2] - 0.5)  # pixel centres
+    np.testing.assert_allclose(poses[im.name][1], T.translation)

@@ -110,3 +110,17 @@ def test_pose_cli_on_a_superglue_pair_file(tmp_path):
     r = json.load(open(out))
     # identical images: zero translation makes the pose error undefined -> counted, no crash
     assert r["overall"]["num_pairs"] == 1
+
+
+def test_loftr_megadepth_scene_info_reader(tmp_path):
+    P0, P1 = np.eye(4), np.eye(4)
+    P1[:3, 3] = [1.0, 0, 0]
+    K = np.array([[1000.0, 0, 500], [0, 1000.0, 400], [0, 0, 1]])
+    pair_infos = np.empty(1, dtype=object)
+    pair_infos[0] = ((0, 1), 0.4, np.zeros(0))
+    np.savez(tmp_path / "s.npz", image_paths=np.array(["a.jpg", "b.jpg"], dtype=object),
+             depth_paths=np.array(["", ""], dtype=object), intrinsics=np.stack([K, K]),
+             poses=np.stack([P0, P1]), pair_infos=pair_infos)
+    pr = pose.read_loftr_megadepth([str(tmp_path / "s.npz")])
+    assert pr[0]["name0"] == "a.jpg" and pr[0]["name1"] == "b.jpg"
+    np.testing.assert_allclose(pr[0]["T_0to1"][:3, 3], [1.0, 0, 0])
