@@ -37,7 +37,8 @@ def model_info(name):
     return name, name, "pretrained" if models.is_pretrained(name) else "preset"
 
 
-def table_rows(result_files):
+def table_rows(result_files, latency=None):
+    """latency: optional {preset: ms at 480x640} from `benchmarks/models.py --json-out`."""
     from asymloc_jax import models
 
     rows = {}
@@ -52,6 +53,8 @@ def table_rows(result_files):
             "params_online": sq["params"], "params_offline": sd["params"],
             "gmacs_224": round(sq["gmacs_224"], 3),
             "gmacs_480x640": round(sq["gmacs_480x640"], 3)})
+        if latency and q_preset in latency:
+            row["cpu_ms_480x640"] = latency[q_preset]
         s = r["overall"]
         if r.get("benchmark") == "imc":
             row["imc_mAA"] = round(r["mAA"], 3)
@@ -156,12 +159,14 @@ def main(argv=None):
     ap.add_argument("results", nargs="*", help="result JSON files of asymloc_jax.evaluate")
     ap.add_argument("--out", default="report")
     ap.add_argument("--matches", nargs=3, metavar=("IMG0", "IMG1", "H_0to1"))
+    ap.add_argument("--latency", default=None,
+                    help="JSON {preset: ms} from benchmarks/models.py --json-out")
     ap.add_argument("--teacher", default="xfeat")
     ap.add_argument("--student", default=None)
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     if a.results:
-        rows = table_rows(a.results)
+        rows = table_rows(a.results, json.load(open(a.latency)) if a.latency else None)
         print(write_table(rows, a.out))
         if any("hpatches_acc@3" in r for r in rows):
             print("wrote", pareto_figure(rows, os.path.join(a.out, "pareto.png")))

@@ -5,6 +5,7 @@ fraction of a same-run large matmul's GFLOP/s.
 """
 
 import argparse
+import json  # noqa: F401
 import os
 import sys
 
@@ -26,6 +27,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--presets", default=",".join(models.PRESETS))
     ap.add_argument("--size", default="480x640")
+    ap.add_argument("--json-out", default=None,
+                    help="write {preset: latency_ms} (python -m asymloc_jax.report --latency)")
     a = ap.parse_args()
     h, w = (int(t) for t in a.size.split("x"))
     print(header())
@@ -33,6 +36,7 @@ def main():
     print(f"reference matmul 2048^3: {peak:.1f} GFLOP/s")
     print("| preset | params | GMACs | latency ms | GFLOP/s | fraction of matmul |")
     print("|---|---|---|---|---|---|")
+    lat = {}
     for name in a.presets.split(","):
         net, fam = models.build(name)
         v = models.init_variables(name)
@@ -43,8 +47,14 @@ def main():
         macs = count_macs(net, v, x.shape)  # as run (SiLK: VALID maps)
         gf = 2 * macs / t / 1e9
         s = models.stats(name)
+        lat[name] = round(t * 1e3, 2)
         print(f"| {name} | {s['params']:,} | {macs / 1e9:.2f} | {t * 1e3:.1f} | {gf:.1f} | "
               f"{gf / peak:.2f} |")
+    if a.json_out:
+        import json
+
+        with open(a.json_out, "w") as f:
+            json.dump(lat, f, indent=1)
 
 
 if __name__ == "__main__":

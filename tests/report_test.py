@@ -20,11 +20,12 @@ def test_table_layout_and_pareto_png(tmp_path):
              _res(tmp_path / "b.json", "xfeat-s50k", "xfeat-s50k", 0.2, 0.5),
              _res(tmp_path / "c.json", "xfeat", "xfeat", 0.5, 0.8),
              _res(tmp_path / "d.json", "xfeat-s50k", "xfeat", 0.2, 0.4, bench="pose")]
-    rows = report.table_rows(files)
+    rows = report.table_rows(files, latency={"xfeat-s50k": 22.8})
     assert len(rows) == 3
     asym = next(r for r in rows if r["asym"])
     assert asym["params_online"] == 48_054 and asym["params_offline"] == 657_910
     assert asym["hpatches_acc@3"] == 0.6 and asym["pose_auc@20"] == 40.0
+    assert asym["cpu_ms_480x640"] == 22.8
     md = report.write_table(rows, str(tmp_path / "out"))
     assert "| method |" in md and "0.05M" in md and "0.66M" in md
     png = report.pareto_figure(rows, str(tmp_path / "p.png"))
