@@ -5,15 +5,17 @@
   whose target is "the mutual nearest neighbour is the true correspondence". Computed in
   row blocks with `lax.map` under `jax.checkpoint`, so memory is O(block * M).
 * Descriptor distillation losses on N corresponding positions (student rows, teacher
-  columns), each from its paper's definition:
+  columns). Each states the formula implemented; it was written from the papers' method
+  descriptions as we know them (the papers were not available offline here, so equation
+  numbers are not cited and details such as margins / context sizes are our choices):
   - `naive_cosine`: mean (1 - <s_i, t_i>).
-  - `aml_contrastive` (Budnik & Avrithis 2021, eq. 3, asymmetric contrastive): anchors
+  - `aml_contrastive` (Budnik & Avrithis 2021, asymmetric contrastive): anchors
     are student descriptors, positives/negatives teacher descriptors:
     1/2 y d^2 + 1/2 (1 - y) max(0, margin - d)^2 with d = |s_i - t_j|.
-  - `rkd` (Park et al. 2019, eqs. 4-7): Huber loss between mean-normalised pairwise
+  - `rkd` (Park et al. 2019): Huber loss between mean-normalised pairwise
     distances, plus Huber loss between triplet angle cosines (lambda_D = 1,
     lambda_A = 2), on a fixed subset of positions for the O(N^3) angle term.
-  - `csd` (Wu et al. 2022, eq. 5): KL(softmax(t_i . T / tau) || softmax(s_i . T / tau))
+  - `csd` (Wu et al. 2022): KL(softmax(t_i . T / tau) || softmax(s_i . T / tau))
     over the teacher context T of each anchor (its k most similar teacher neighbours).
   - `d3still` (Xie et al. 2024): decoupled similarity (|s_i.t_j - t_i.t_j|), differential
     (|(s_i.t_j - s_i.t_k) - (t_i.t_j - t_i.t_k)| over sampled (j, k)) and identity
