@@ -70,6 +70,8 @@ def main(argv=None):
                     "YFCC), XFeat megadepth_1500.json, LoFTR MegaDepth scene-info npz "
                     "(comma-separated) or LoFTR ScanNet test.npz (with --intrinsics)")
     ap.add_argument("--intrinsics", default=None, help="pose: LoFTR intrinsics.npz")
+    ap.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv",
+                    help="pose: OpenCV essential matrix or PoseLib (pip install poselib)")
     ap.add_argument("--pose-resize", default="640x480",
                     help="pose: WxH the images are resized to, or none")
     ap.add_argument("--pose-threshold", type=float, default=0.5,
@@ -157,7 +159,7 @@ def _pose_main(args, q, d):
         int(v) for v in args.pose_resize.lower().split("x"))
     res = pose.evaluate_pairs(q, d, pairs, args.data, resize=resize,
                               threshold=args.pose_threshold,
-                              max_keypoints=args.max_keypoints)
+                              max_keypoints=args.max_keypoints, estimator=args.estimator)
     s = res["overall"]
     print(f"pose pairs={s['num_pairs']} failures={s['failures']} " + " ".join(
         f"auc@{t}={100 * s[f'auc@{t}']:.1f}" for t in (5, 10, 20)))

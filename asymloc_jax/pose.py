@@ -103,6 +103,27 @@ def estimate_pose(kpts0, kpts1, K0, K1, threshold=0.5, conf=0.99999):
     return ret
 
 
+def estimate_pose_poselib(kpts0, kpts1, K0, K1, threshold=1.0):
+    """PoseLib LO-RANSAC alternative (pixel-space epipolar threshold), as XFeat and
+    glue-factory use for MegaDepth-1500. Same return as `estimate_pose`."""
+    import poselib
+
+    if len(kpts0) < 5:
+        return None
+
+    def cam(K):
+        return {"model": "PINHOLE", "width": int(2 * K[0, 2] + 1), "height":
+                int(2 * K[1, 2] + 1), "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+
+    pose_, info = poselib.estimate_relative_pose(
+        kpts0, kpts1, cam(K0), cam(K1),
+        {"max_epipolar_error": threshold, "success_prob": 0.99999, "min_iterations": 20,
+         "max_iterations": 1000}, {})
+    if not info.get("num_inliers"):
+        return None
+    return np.asarray(pose_.R), np.asarray(pose_.t), np.asarray(info["inliers"], bool)
+
+
 def angle_error_rotation(R, R_gt):
     cos = np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1.0, 1.0)
     return float(np.degrees(np.arccos(cos)))
@@ -132,7 +153,7 @@ def pose_summary(errors, thresholds=(5, 10, 20)):
 
 
 def evaluate_pairs(query, db, pairs, image_root, *, resize=(640, 480), threshold=0.5,
-                   max_keypoints=4096, progress=True):
+                   max_keypoints=4096, progress=True, estimator="opencv"):
     """image 0 -> db model (map), image 1 -> query model. Returns summary + per pair."""
     from tqdm import tqdm
 
@@ -152,7 +173,8 @@ def evaluate_pairs(query, db, pairs, image_root, *, resize=(640, 480), threshold
             Ks.append(scale_intrinsics(K, W / ks[0], H / ks[1]))
             feats.append(model.extract(img, max_keypoints))
         pr = matching.match_mnn_numpy(feats[0]["descriptors"], feats[1]["descriptors"])
-        est = estimate_pose(feats[0]["keypoints"][pr[:, 0]].astype(np.float64),
+        fn = estimate_pose_poselib if estimator == "poselib" else estimate_pose
+        est = fn(feats[0]["keypoints"][pr[:, 0]].astype(np.float64),
                             feats[1]["keypoints"][pr[:, 1]].astype(np.float64), Ks[0], Ks[1],
                             threshold)
         e = pose_error(est, p["T_0to1"])

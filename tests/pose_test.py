@@ -124,3 +124,12 @@ def test_loftr_megadepth_scene_info_reader(tmp_path):
     pr = pose.read_loftr_megadepth([str(tmp_path / "s.npz")])
     assert pr[0]["name0"] == "a.jpg" and pr[0]["name1"] == "b.jpg"
     np.testing.assert_allclose(pr[0]["T_0to1"][:3, 3], [1.0, 0, 0])
+
+
+def test_poselib_option_recovers_known_motion():
+    pytest.importorskip("poselib", reason="optional: pip install poselib")
+    rng = np.random.default_rng(0)
+    K, k0, k1, T = _scene(rng)
+    k1 = k1 + rng.normal(0, 0.1, k1.shape)
+    est = pose.estimate_pose_poselib(k0, k1, K, K, threshold=1.0)
+    assert pose.pose_error(est, T) < 1.0
