@@ -115,7 +115,7 @@ def pareto_figure(rows, path, metric="hpatches_acc@3"):
 
 
 def match_figure(img0, img1, H_0to1, teacher, student, path, max_keypoints=1024,
-                 threshold=3.0):
+                 threshold=3.0, dpi=80):
     """Teacher-teacher, student-teacher and student-student matches of one pair, correct
     (reprojection error <= threshold px under H) in green, wrong in red (Fig. 4)."""
     import matplotlib
@@ -149,7 +149,7 @@ def match_figure(img0, img1, H_0to1, teacher, student, path, max_keypoints=1024,
                      fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 
