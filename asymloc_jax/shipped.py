@@ -37,11 +37,12 @@ def load_variables(name):
         return serialization.msgpack_restore(f.read())
 
 
-def save(name, variables, card_dict, directory=WEIGHTS_DIR):
+def save(name, variables, card_dict, directory=None):
     """Writes a shipped model (atomically: temp file + rename)."""
     from flax import serialization
     import jax
 
+    directory = directory or WEIGHTS_DIR
     os.makedirs(directory, exist_ok=True)
     blob = serialization.msgpack_serialize(jax.device_get(variables))
     for ext, data, mode in ((".msgpack", blob, "wb"),

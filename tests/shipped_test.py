@@ -1,0 +1,33 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from asymloc_jax import api, models, shipped
+
+
+def test_shipped_student_loads_by_name_and_is_listed(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path))
+    v = models.init_variables("superpoint-s60k", seed=5)
+    shipped.save("asymloc-test-s60k", v, {"preset": "superpoint-s60k", "teacher":
+                                          "superpoint", "metrics": {"x": 1}})
+    assert shipped.names() == ["asymloc-test-s60k"]
+    e = api.load_extractor("asymloc-test-s60k")
+    f = e.extract(np.zeros((64, 64), np.uint8) + 50, max_num_keypoints=5)
+    assert f["descriptors"].shape[1] == 256
+    rows = [r for r in models.table() if r["name"] == "asymloc-test-s60k"]
+    assert rows and rows[0]["pretrained"] is True and rows[0]["params"] == 61_441
+
+
+def test_every_shipped_model_loads_and_has_a_card():
+    for name in shipped.names():
+        card = shipped.card(name)
+        assert {"preset", "teacher", "metrics", "steps"} <= set(card)
+        e = api.load_extractor(name)
+        f = e.extract(np.zeros((96, 128), np.uint8) + 80, max_num_keypoints=16)
+        assert f["keypoints"].shape[1] == 2
+    out = json.loads(subprocess.run([sys.executable, "-m", "asymloc_jax.models", "--json"],
+                                    capture_output=True, text=True, check=True).stdout)
+    listed = {r["name"] for r in out if r["pretrained"]}
+    assert set(shipped.names()) <= listed
