@@ -66,3 +66,38 @@ def table_rows():
                      "gmacs_480x640": round(s["gmacs_480x640"], 4), "pretrained": True,
                      "teacher": c.get("teacher", ""), "note": c.get("note", "")})
     return rows
+
+
+def ship_workdir(workdir, name, note="", extra=None, directory=None):
+    """Copies a finished training workdir's student into the shipped models."""
+    from asymloc_jax.api import _load_workdir
+
+    card, variables = _load_workdir(workdir)
+    card = {**card, "name": name, "note": note, **(extra or {})}
+    save(name, variables, card, directory)
+    return card
+
+
+def main(argv=None):
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.shipped",
+                                 description="List shipped models, or ship a workdir.")
+    ap.add_argument("--from", dest="workdir", default=None)
+    ap.add_argument("--name", default=None)
+    ap.add_argument("--note", default="")
+    a = ap.parse_args(argv)
+    if a.workdir:
+        if not a.name:
+            ap.error("--from needs --name")
+        ship_workdir(a.workdir, a.name, a.note)
+        print(f"shipped {a.name} -> {WEIGHTS_DIR}")
+    for n in names():
+        c = card(n)
+        print(f"{n}: preset {c['preset']}, teacher {c.get('teacher')}, "
+              f"method {c.get('method')}, steps {c.get('steps')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
