@@ -31,3 +31,15 @@ def test_every_shipped_model_loads_and_has_a_card():
                                     capture_output=True, text=True, check=True).stdout)
     listed = {r["name"] for r in out if r["pretrained"]}
     assert set(shipped.names()) <= listed
+
+
+def test_ship_a_finished_workdir(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
+    wd = tmp_path / "run"
+    v = models.init_variables("superpoint-s60k", seed=2)
+    shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
+                                "steps": 3, "metrics": {}}, directory=str(wd / "export"))
+    shipped.main(["--from", str(wd), "--name", "sp-shipped"])
+    assert shipped.card("sp-shipped")["name"] == "sp-shipped"
+    e = api.load_extractor("sp-shipped")
+    assert e.info["preset"] == "superpoint-s60k"
