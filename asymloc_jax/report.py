@@ -13,7 +13,6 @@ metric columns of each benchmark (HPatches accuracy at 1/3 px, pose AUC at 10/20
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -68,22 +67,14 @@ def table_rows(result_files, latency=None):
 
 
 def write_table(rows, out_dir):
-    os.makedirs(out_dir, exist_ok=True)
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    with open(os.path.join(out_dir, "table.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, cols)
-        w.writeheader()
-        w.writerows(rows)
-    fmt = {"asym": lambda v: "yes" if v else "no", "params_online": lambda v: f"{v / 1e6:.2f}M",
-           "params_offline": lambda v: f"{v / 1e6:.2f}M"}
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        lines.append("| " + " | ".join(fmt.get(c, str)(r[c]) if c in r else "" for c in cols)
-                     + " |")
-    md = "\n".join(lines) + "\n"
-    with open(os.path.join(out_dir, "table.md"), "w") as f:
-        f.write(md)
-    return md
+    from asymloc_jax import tables
+
+    fmt = {"asym": lambda v: "yes" if v else "no",
+           "params_online": lambda v: f"{v / 1e6:.2f}M",
+           "params_offline": lambda v: f"{v / 1e6:.2f}M", **{
+               c: str for r in rows for c, v in r.items() if isinstance(v, float)}}
+    return tables.write_csv_and_markdown(rows, os.path.join(out_dir, "table.csv"),
+                                         os.path.join(out_dir, "table.md"), fmt=fmt)
 
 
 def pareto_figure(rows, path, metric="hpatches_acc@3"):

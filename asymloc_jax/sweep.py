@@ -12,7 +12,6 @@ sub-folder (so an interrupted sweep resumes, finished settings are skipped), the
 from __future__ import annotations
 
 import argparse
-import csv
 import itertools
 import json
 import os
@@ -69,20 +68,13 @@ def run(config_spec, settings, workdir, overrides=()):
 
 
 def write_tables(rows, workdir):
-    os.makedirs(workdir, exist_ok=True)
+    from asymloc_jax import tables
+
     cols = list(dict.fromkeys(k for r in rows for k in r))
-    with open(os.path.join(workdir, "sweep.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, cols)
-        w.writeheader()
-        w.writerows(rows)
     show = [c for c in cols if not c.startswith("val_") or "acc@" in c]
-    lines = ["| " + " | ".join(show) + " |", "|" + "---|" * len(show)]
-    for r in rows:
-        lines.append("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r.get(c), float)
-                                       else str(r.get(c, "")) for c in show) + " |")
-    with open(os.path.join(workdir, "sweep.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    md = tables.write_csv_and_markdown(rows, os.path.join(workdir, "sweep.csv"),
+                                       os.path.join(workdir, "sweep.md"), columns=show)
+    print(md, end="")
 
 
 def main(argv=None):

@@ -1,0 +1,35 @@
+"""Result tables: one CSV + Markdown writer shared by the sweep and report CLIs."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+
+def write_csv_and_markdown(rows, csv_path, md_path, columns=None, fmt=None):
+    """rows: list of dicts. CSV gets every key; Markdown the `columns` (default: all),
+    each cell through fmt[column] when given (floats default to 3 decimals).
+    Returns the Markdown text."""
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    os.makedirs(os.path.dirname(os.path.abspath(csv_path)), exist_ok=True)
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, cols)
+        w.writeheader()
+        w.writerows(rows)
+    show = columns or cols
+    fmt = fmt or {}
+
+    def cell(r, c):
+        if c not in r:
+            return ""
+        v = r[c]
+        if c in fmt:
+            return fmt[c](v)
+        return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(show) + " |", "|" + "---|" * len(show)]
+    lines += ["| " + " | ".join(cell(r, c) for c in show) + " |" for r in rows]
+    md = "\n".join(lines) + "\n"
+    with open(md_path, "w") as f:
+        f.write(md)
+    return md
