@@ -77,6 +77,19 @@ def apply_smoke(c):
     return c
 
 
+def apply_variant(c, a, smoke_crop):
+    """Applies the shared variant switches: ':smoke' (tiny sizes, `smoke_crop` crops),
+    'steps=N' and 'teacher_steps=N' (where the config defines them)."""
+    if a.smoke:
+        apply_smoke(c)
+        c.data.crop = smoke_crop
+    if a.get("steps"):
+        c.train.steps = a.steps
+    if a.get("teacher_steps"):
+        c.teacher_train.steps = a.teacher_steps
+    return c
+
+
 def load_config(spec):
     """'experiments/xfeat.py:smoke' -> the locked ConfigDict its get_config returns."""
     import importlib.util

@@ -22,14 +22,7 @@ def get_config(arg=None):
     c.eval.size = (160, 208)
     c.eval.num_pairs = 8
     c.eval.max_keypoints = 1000
-    if a.smoke:
-        config_lib.apply_smoke(c)
-        c.data.crop = (48, 48)
-    if a.steps:
-        c.train.steps = a.steps
-    if a.teacher_steps:
-        c.teacher_train.steps = a.teacher_steps
-    return c
+    return config_lib.apply_variant(c, a, smoke_crop=(48, 48))
 
 
 def sweep():

@@ -17,9 +17,4 @@ def get_config(arg=None):
                                stages=a.stages)
     c.teacher_train.steps = 200
     c.loss.cell_detector_weight = 1.0  # see experiments/xfeat.py
-    if a.smoke:
-        config_lib.apply_smoke(c)
-        c.data.crop = (64, 64)
-    if a.steps:
-        c.train.steps = a.steps
-    return c
+    return config_lib.apply_variant(c, a, smoke_crop=(64, 64))

@@ -25,12 +25,7 @@ def get_config(arg=None):
     # and the reliability head are distilled by an extra SoftBCE-style term.
     c.loss.cell_detector_weight = 1.0
     c.eval.size = (384, 512)
-    if a.smoke:
-        config_lib.apply_smoke(c)
-        c.data.crop = (64, 64)
-    if a.steps:
-        c.train.steps = a.steps
-    return c
+    return config_lib.apply_variant(c, a, smoke_crop=(64, 64))
 
 
 def sweep():
