@@ -21,8 +21,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from asymloc_jax import checkpointing, data, models, sharding, shipped
 from asymloc_jax import train_step as ts

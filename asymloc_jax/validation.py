@@ -8,7 +8,6 @@ import json
 import os
 
 import jax
-import numpy as np
 
 from asymloc_jax import data, evaluation
 

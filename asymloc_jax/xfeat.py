@@ -14,7 +14,6 @@ import os
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from asymloc_jax import keypoints as kp_lib
 from asymloc_jax import sampling

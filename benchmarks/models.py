@@ -5,7 +5,6 @@ fraction of a same-run large matmul's GFLOP/s.
 """
 
 import argparse
-import json  # noqa: F401
 import os
 import sys
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 
 from asymloc_jax.sampling import l2_normalize
 from asymloc_jax.nets.layers import batch_norm, conv

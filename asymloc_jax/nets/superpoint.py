@@ -12,7 +12,6 @@ image point (8c + 3.5, 8r + 3.5).
 from __future__ import annotations
 
 import flax.linen as nn
-import jax.numpy as jnp
 
 from asymloc_jax.sampling import l2_normalize
 from asymloc_jax.nets.layers import batch_norm, conv
