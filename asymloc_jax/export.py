@@ -7,8 +7,17 @@ The exported function maps images [B, H, W, 1] float32 in [0, 1] (symbolic batch
 (score [B, Hs, Ws], descriptors [B, Hd, Wd, D]); weights are baked in as constants.
 `postprocess_numpy` turns that dense output into the same keypoints the JAX extractor
 gives (NMS, border, top-K, descriptor sampling) with NumPy only.
-Formats: stablehlo (core, through jax.export). ONNX (jax2onnx + onnxruntime) and TFLite
-(jax2tf + LiteRT) are not available in this version.
+Formats:
+
+* stablehlo: core, through `jax.export`.
+* onnx: optional extra, through jax2onnx, checked with onnxruntime
+  (`pip install -r requirements-onnx.txt` and `pip install --no-deps jax2onnx==0.17.1`;
+  jax2onnx's metadata pins orbax-checkpoint < 0.11.37, which it does not need for export).
+* tflite: optional extra, through jax2tf + the TFLite converter, checked with LiteRT
+  (tensorflow-cpu and ai-edge-litert; about 2.4 GB, so in its own environment).
+
+Every export is compared with the JAX forward pass on a batch of 2 and the max |diff|
+printed.
 """
 
 from __future__ import annotations
@@ -44,6 +53,76 @@ def load_stablehlo(path):
 
     with open(path, "rb") as f:
         return export.deserialize(bytearray(f.read()))
+
+
+ONNX_HINT = ("ONNX export needs the optional extra: pip install -r requirements-onnx.txt "
+             "&& pip install --no-deps jax2onnx==0.17.1")
+TFLITE_HINT = ("TFLite export needs the optional extra (its own environment, ~2.4 GB): "
+               "pip install -r requirements-tflite.txt")
+
+
+def export_onnx(extractor, height, width, path):
+    """Writes the dense network as ONNX (input "images" [B, H, W, 1], symbolic B)."""
+    try:
+        import onnx
+        from jax2onnx import to_onnx
+    except ImportError as e:
+        raise ImportError(f"{ONNX_HINT} ({e})") from e
+    model = to_onnx(dense_fn(extractor), [("B", height, width, 1)],
+                    model_name="asymloc_dense", input_names=["images"],
+                    output_names=["score", "descriptors"])
+    onnx.save(model, path)
+
+
+def run_onnx(path, images):
+    """images [B, H, W, 1] float32 -> (score, descriptors) through onnxruntime (CPU)."""
+    try:
+        import onnxruntime as ort
+    except ImportError as e:
+        raise ImportError(f"{ONNX_HINT} ({e})") from e
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return tuple(sess.run(None, {sess.get_inputs()[0].name: np.asarray(images, np.float32)}))
+
+
+def export_tflite(extractor, height, width, path):
+    """Writes the dense network as a TFLite flatbuffer (symbolic batch, built-in ops)."""
+    try:
+        import tensorflow as tf
+        from jax.experimental import jax2tf
+    except ImportError as e:
+        raise ImportError(f"{TFLITE_HINT} ({e})") from e
+    f = jax2tf.convert(dense_fn(extractor), polymorphic_shapes=[f"(b, {height}, {width}, 1)"],
+                       with_gradient=False)
+    tf_fn = tf.function(f, autograph=False, input_signature=[
+        tf.TensorSpec([None, height, width, 1], tf.float32, name="images")])
+    conv = tf.lite.TFLiteConverter.from_concrete_functions(
+        [tf_fn.get_concrete_function()], tf_fn)
+    conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    with open(path, "wb") as fh:
+        fh.write(conv.convert())
+
+
+def run_tflite(path, images):
+    """images [B, H, W, 1] float32 -> (score, descriptors) through the LiteRT interpreter."""
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ImportError as e:
+        raise ImportError(f"{TFLITE_HINT} ({e})") from e
+    x = np.asarray(images, np.float32)
+    it = Interpreter(model_path=str(path))
+    inp = it.get_input_details()[0]
+    it.resize_tensor_input(inp["index"], x.shape)
+    it.allocate_tensors()
+    it.set_tensor(inp["index"], x)
+    it.invoke()
+    outs = [it.get_tensor(o["index"]) for o in it.get_output_details()]
+    # output order in the flatbuffer is not guaranteed: the score map is the 3-D one
+    outs.sort(key=lambda a: a.ndim)
+    return tuple(outs)
+
+
+EXPORTERS = {"stablehlo": None, "onnx": (export_onnx, run_onnx),
+             "tflite": (export_tflite, run_tflite)}
 
 
 def _np_local_max(s, r):
@@ -96,7 +175,7 @@ def postprocess_numpy(score, desc, *, k, nms_radius, border, threshold, score_of
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.export")
     ap.add_argument("--model", required=True)
-    ap.add_argument("--format", choices=["stablehlo"], default="stablehlo")
+    ap.add_argument("--format", choices=sorted(EXPORTERS), default="stablehlo")
     ap.add_argument("--size", default="480x640", help="HxW")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
@@ -104,16 +183,25 @@ def main(argv=None):
 
     h, w = (int(t) for t in a.size.lower().split("x"))
     ext = asymloc_jax.load_extractor(a.model)
-    exp = export_stablehlo(ext, h, w)
-    with open(a.out, "wb") as f:
-        f.write(exp.serialize())
     x = np.random.default_rng(0).uniform(0, 1, (2, h, w, 1)).astype(np.float32)
+    try:
+        if a.format == "stablehlo":
+            exp = export_stablehlo(ext, h, w)
+            with open(a.out, "wb") as f:
+                f.write(exp.serialize())
+            got = load_stablehlo(a.out).call(jnp.asarray(x))
+        else:
+            write, run = EXPORTERS[a.format]
+            write(ext, h, w, a.out)
+            got = run(a.out, x)
+    except ImportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     ref = dense_fn(ext)(jnp.asarray(x))
-    got = load_stablehlo(a.out).call(jnp.asarray(x))
-    diff = max(float(jnp.max(jnp.abs(r - g))) for r, g in zip(ref, got))
-    print(f"wrote {a.out}: {a.model} at {h}x{w}, symbolic batch; max |diff| vs JAX "
-          f"forward on a batch of 2: {diff:.2e}")
-    return 0
+    diff = max(float(np.max(np.abs(np.asarray(r) - np.asarray(g)))) for r, g in zip(ref, got))
+    print(f"wrote {a.out}: {a.model} at {h}x{w} as {a.format}, symbolic batch; max |diff| "
+          f"vs JAX forward on a batch of 2: {diff:.2e}")
+    return 0 if diff <= 1e-4 else 1
 
 
 if __name__ == "__main__":

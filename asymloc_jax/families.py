@@ -55,7 +55,9 @@ class Family:
         else:
             logits = out["cell_logits"]
             score = layers.cell_scores(logits)
-            cell_conf = 1.0 - jax.nn.softmax(logits, axis=-1)[..., -1]
+            dust = jax.lax.index_in_dim(jax.nn.softmax(logits, axis=-1), logits.shape[-1] - 1,
+                                        -1, keepdims=False)
+            cell_conf = 1.0 - dust
             if "reliability" in out:  # XFeat: keypoint probability x reliability
                 cell_conf = cell_conf * out["reliability"]
                 score = score * _up8(out["reliability"])

@@ -89,13 +89,19 @@ def load_pair(p1, pk, h_path, resize="short480"):
 
 
 def write_synthetic(root, images, names, *, pairs_per_seq=5, seed=0, size=(480, 640),
-                    homography=None):
-    """Writes HPatches-format sequences v_<name> from photos under known homographies."""
+                    homography=None, seqs_per_image=1):
+    """Writes HPatches-format sequences v_<name> from photos under known homographies.
+
+    With seqs_per_image > 1 each photo gives that many sequences v_<name>-<k> (a new random
+    crop and new homographies each), so a few photos give a larger evaluation set.
+    """
     import jax
 
     homography = homography or dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3)
     rng = np.random.default_rng(seed)
-    for img, name in zip(images, names):
+    jobs = [(img, name if seqs_per_image == 1 else f"{name}-{k}")
+            for img, name in zip(images, names) for k in range(seqs_per_image)]
+    for img, name in jobs:
         d = os.path.join(root, f"v_{name}")
         os.makedirs(d, exist_ok=True)
         base = data.random_crop(rng, img, size)

@@ -21,10 +21,10 @@ from asymloc_jax import data, hpatches  # noqa: E402
 from asymloc_jax.evaluate import hpatches_eval  # noqa: E402
 
 
-def heldout_set(root, seed=0):
+def heldout_set(root, seqs_per_image, seed=0):
     imgs, names = data.builtin_images("heldout")
     return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=5, seed=seed,
-                                    size=(384, 512))
+                                    size=(384, 512), seqs_per_image=seqs_per_image)
 
 
 def boat_set(root, shared):
@@ -45,16 +45,19 @@ def main():
     ap.add_argument("--shared", default=os.path.join(os.path.dirname(os.path.dirname(
         os.path.abspath(__file__))), "..", "shared"))
     ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--seqs-per-image", type=int, default=4,
+                    help="sequences (5 pairs each) per held-out photo")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     tmp = tempfile.mkdtemp()
-    sets = {"held-out synthetic (15 pairs, 384x512)": (heldout_set(os.path.join(tmp, "h")),
-                                                         "none")}
+    n = 15 * a.seqs_per_image
+    sets = {f"held-out synthetic ({n} pairs, 384x512)": (
+        heldout_set(os.path.join(tmp, "h"), a.seqs_per_image), "none")}
     b = boat_set(os.path.join(tmp, "b"), a.shared)
     if b:
         sets["boat (real, 1 pair)"] = (b, "none")
     teacher = asymloc_jax.load_extractor("xfeat")
-    lines = ["| student | params | set | pairing | acc@1 | acc@3 | acc@5 | AUC@3 |",
+    lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 |",
              "|---|---|---|---|---|---|---|---|"]
     tt_cache = {}
     for item in a.students:
@@ -74,9 +77,12 @@ def main():
                     "ss": hpatches_eval(s, s, root, resize=resize,
                                         max_keypoints=a.max_keypoints,
                                         progress=False)["overall"]}
+            n_pairs = rows["tt"]["num_pairs"]
             for pairing, r in rows.items():
+                se = (r["acc@3"] * (1 - r["acc@3"]) / n_pairs) ** 0.5  # binomial s.e.
                 lines.append(f"| {label} | {params:,} | {set_name} | {pairing} | "
-                             f"{r['acc@1']:.2f} | {r['acc@3']:.2f} | {r['acc@5']:.2f} | "
+                             f"{r['acc@1']:.2f} | {r['acc@3']:.2f} +- {se:.2f} | "
+                             f"{r['acc@5']:.2f} | "
                              f"{r['auc@3']:.2f} |")
     table = "\n".join(lines)
     print(table)

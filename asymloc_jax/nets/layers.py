@@ -44,7 +44,9 @@ def depth_to_space(x, block=8):
 
 def cell_scores(cell_logits, block=8):
     """65-way cell logits [B, h, w, b*b+1] -> full-res keypoint probability [B, H, W]."""
-    p = jax.nn.softmax(cell_logits, axis=-1)[..., :-1]
+    # static slice (not x[..., :-1], which becomes a gather under a symbolic batch)
+    p = jax.nn.softmax(cell_logits, axis=-1)
+    p = jax.lax.slice_in_dim(p, 0, p.shape[-1] - 1, axis=-1)
     return depth_to_space(p, block)
 
 

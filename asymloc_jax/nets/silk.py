@@ -53,7 +53,7 @@ class SiLKNet(nn.Module):
         e = batch_norm(train, name="desc1_bn")(nn.relu(e))
         e = batch_norm(train, name="desc2_bn")(conv(self.desc_dim, 1, name="desc2_conv")(e))
         desc = l2_normalize(e)
-        return {"logits": d[..., 0], "descriptors": desc}
+        return {"logits": jax.lax.index_in_dim(d, 0, -1, keepdims=False), "descriptors": desc}
 
 
 def scores(out):

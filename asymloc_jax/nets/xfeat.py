@@ -10,6 +10,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from asymloc_jax.sampling import l2_normalize
 from asymloc_jax.nets.layers import batch_norm, conv, space_to_depth
@@ -22,10 +23,30 @@ def instance_norm(x, eps=1e-5):
     return (x - mean) / jnp.sqrt(var + eps)
 
 
+def interp_matrix(n_out, n_in):
+    """[n_out, n_in] 2-tap linear interpolation weights, align_corners=False, no antialias.
+
+    Output sample i reads input coordinate (i + 0.5) * n_in / n_out - 0.5, clamped to
+    [0, n_in - 1] (PyTorch's F.interpolate(..., mode="bilinear") convention).
+    """
+    src = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+    lo = np.floor(src).astype(int)
+    hi = np.minimum(lo + 1, n_in - 1)
+    m = np.zeros((n_out, n_in), np.float32)
+    np.add.at(m, (np.arange(n_out), lo), 1 - (src - lo))
+    np.add.at(m, (np.arange(n_out), hi), src - lo)
+    return m
+
+
 def upsample_bilinear(x, size):
-    """align_corners=False bilinear resize of [B, h, w, C] to (H, W) (no antialias)."""
-    b, _, _, c = x.shape
-    return jax.image.resize(x, (b, size[0], size[1], c), "bilinear", antialias=False)
+    """align_corners=False bilinear resize of [B, h, w, C] to (H, W) (no antialias).
+
+    Written as two small matmuls with constant weights rather than jax.image.resize, so
+    it never needs the batch size as a constant (symbolic-batch ONNX/StableHLO export).
+    """
+    _, h, w, _ = x.shape
+    x = jnp.einsum("Hh,bhwc->bHwc", interp_matrix(size[0], h), x)
+    return jnp.einsum("Ww,bhwc->bhWc", interp_matrix(size[1], w), x)
 
 
 class BasicLayer(nn.Module):
@@ -89,7 +110,8 @@ class XFeatNet(nn.Module):
         h = feats
         for i in range(2):
             h = BasicLayer(self.head, 1, 1, name=f"heatmap_{i}")(h, train)
-        reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2")(h))[..., 0]
+        reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2")(h))
+        reliability = jax.lax.index_in_dim(reliability, 0, -1, keepdims=False)
         k = space_to_depth(x, 8)
         for i in range(3):
             k = BasicLayer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
