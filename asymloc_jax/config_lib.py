@@ -39,7 +39,9 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     c.progress = True
     c.stages = stages
     c.teacher = dict(preset=teacher, checkpoint="")
-    c.student = dict(preset=student)
+    # student.init: a training workdir or shipped student to start from (fine-tuning /
+    # curriculum); used only when the student stage starts fresh, not on resume.
+    c.student = dict(preset=student, init="")
     c.data = dict(
         folder="", crop=crop, batch_size=batch_size, workers=2,
         homography=dict(scale=(0.6, 0.9), tilt=0.78, rotation=0.39, translation=0.0),
@@ -50,7 +52,8 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
                      noise_var=(10.0, 50.0)))
     c.loss = dict(method=method, temperature=0.05, tau_d=0.65, tau_s=0.5, tau_t=0.5,
                   lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
-                  num_positions=512, block_size=1024, cell_detector_weight=0.0)
+                  num_positions=512, per_cell_positions=False, block_size=1024,
+                  cell_detector_weight=0.0)
     c.opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
     c.teacher_opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
     c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)

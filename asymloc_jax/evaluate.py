@@ -61,6 +61,13 @@ def main(argv=None):
     ap.add_argument("--manifest", default=None, help="localize: JSON manifest "
                     "(asymloc_jax/localize.py load_manifest)")
     ap.add_argument("--poses-out", default=None, help="localize: hloc-style results txt")
+    ap.add_argument("--colmap-model", default=None, help="localize: an existing COLMAP "
+                    "model giving the database cameras and poses (re-triangulated with "
+                    "the --db model's features)")
+    ap.add_argument("--triangulation", choices=["pycolmap", "dlt"], default="pycolmap",
+                    help="localize: COLMAP's triangulator (pycolmap) or DLT per match")
+    ap.add_argument("--map-dir", default=None, help="localize: where the COLMAP database "
+                    "and triangulated model are written (default: a temporary folder)")
     ap.add_argument("--max-pairs", type=int, default=None, help="imc: random subset size")
     ap.add_argument("--query", required=True)
     ap.add_argument("--db", required=True)
@@ -95,11 +102,12 @@ def main(argv=None):
         from asymloc_jax import data, localize
 
         db_cams, db_poses, pairs, q_cams, retrieval, q_poses = localize.load_manifest(
-            args.manifest)
+            args.manifest, args.colmap_model)
         read = lambda names: {n: data.read_image(os.path.join(args.data, n))  # noqa: E731
                               for n in names}
         res = localize.run(d, q, read(db_cams), db_cams, db_poses, pairs, read(q_cams),
-                           q_cams, retrieval, q_poses, args.max_keypoints)
+                           q_cams, retrieval, q_poses, args.max_keypoints,
+                           triangulation=args.triangulation, map_dir=args.map_dir)
         if args.poses_out:
             localize.write_poses(args.poses_out, res["poses"])
         print(f"map points={res['num_points']} recall={res.get('recall')}")

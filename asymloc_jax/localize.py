@@ -1,10 +1,13 @@
 """Asymmetric visual localisation: a teacher-built map, student queries, pycolmap PnP.
 
 1. Map: teacher features on database images with known poses (cam_from_world R, t) and
-   pinhole intrinsics; teacher-teacher MNN for the given database pairs; each match is
-   triangulated from the two known cameras (DLT), kept when it lies in front of both with
-   reprojection error <= `max_reproj` px, and matches sharing a keypoint are merged into
-   tracks (union-find); a track's 3D point is the mean of its triangulations.
+   pinhole intrinsics (from a manifest or an existing COLMAP model); teacher-teacher MNN
+   for the given database pairs; then either COLMAP's triangulator through pycolmap
+   (`build_map_pycolmap`, the default, as hloc's triangulation) or a NumPy/OpenCV path
+   (`build_map`): each match triangulated from the two known cameras (DLT), kept when it
+   lies in front of both with reprojection error <= `max_reproj` px, matches sharing a
+   keypoint merged into tracks (union-find), a track's point the mean of its
+   triangulations.
 2. Queries: student features, MNN to the features of each retrieved database image,
    2D-3D correspondences through the map's tracks, then
    `pycolmap.estimate_and_refine_absolute_pose` (RANSAC max error 12 px, as hloc).
@@ -87,6 +90,80 @@ def build_map(db_feats, db_cams, db_poses, db_pairs, *, max_reproj=4.0):
     return {"points": np.array(points).reshape(-1, 3), "obs": obs}
 
 
+def _colmap_camera(cam):
+    """Our camera dict -> a pycolmap PINHOLE camera (principal point +0.5 for COLMAP)."""
+    import pycolmap
+
+    K = np.asarray(cam["K"], np.float64)
+    return pycolmap.Camera(model="PINHOLE", width=int(cam["width"]),
+                           height=int(cam["height"]),
+                           params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+
+
+def build_map_pycolmap(db_feats, db_cams, db_poses, db_pairs, workdir, *,
+                       max_reproj=4.0):
+    """The map through COLMAP's triangulator (pycolmap.triangulate_points), as hloc's
+    triangulation does: a COLMAP database with the teacher keypoints (+0.5), the
+    teacher-teacher MNN matches as CALIBRATED two-view geometries (an UNDEFINED config
+    would be skipped and give 0 points: docs/ecosystem.md), and a reconstruction holding
+    the known poses; COLMAP triangulates, merges tracks and filters (max reprojection
+    error `max_reproj` px). Returns the same {"points", "obs"} as build_map, plus the
+    pycolmap Reconstruction under "reconstruction" (also written to workdir/sfm).
+    """
+    import os
+
+    import pycolmap
+
+    from asymloc_jax import matching
+
+    os.makedirs(workdir, exist_ok=True)
+    db_path = os.path.join(workdir, "database.db")
+    if os.path.exists(db_path):
+        os.remove(db_path)
+    names = sorted(db_feats)
+    ids = {n: i + 1 for i, n in enumerate(names)}
+    rec = pycolmap.Reconstruction()
+    with pycolmap.Database.open(db_path) as db:
+        for n in names:
+            cam = _colmap_camera(db_cams[n])
+            cam.camera_id = ids[n]
+            rec.add_camera_with_trivial_rig(cam)
+            kp = np.asarray(db_feats[n]["keypoints"], np.float64) + 0.5
+            img = pycolmap.Image(name=n, keypoints=kp, camera_id=ids[n], image_id=ids[n])
+            R, t = db_poses[n]
+            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, np.float64)),
+                                    np.asarray(t, np.float64))
+            rec.add_image_with_trivial_frame(img, pose)
+            db.write_camera(cam, use_camera_id=True)
+            db.write_rig(rec.rig(ids[n]), use_rig_id=True)
+            db.write_frame(rec.frame(ids[n]), use_frame_id=True)
+            db.write_image(rec.image(ids[n]), use_image_id=True)
+            db.write_keypoints(ids[n], kp.astype(np.float32))
+        for a, b in db_pairs:
+            pr = matching.match_mnn_numpy(db_feats[a]["descriptors"],
+                                          db_feats[b]["descriptors"]).astype(np.uint32)
+            if ids[a] > ids[b]:  # COLMAP stores a pair with the smaller id first
+                a, b, pr = b, a, pr[:, ::-1].copy()
+            db.write_matches(ids[a], ids[b], pr)
+            tvg = pycolmap.TwoViewGeometry()
+            tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            tvg.inlier_matches = pr
+            db.write_two_view_geometry(ids[a], ids[b], tvg)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.triangulation.ignore_two_view_tracks = False
+    opts.mapper.filter_max_reproj_error = max_reproj
+    out_dir = os.path.join(workdir, "sfm")
+    os.makedirs(out_dir, exist_ok=True)
+    rec = pycolmap.triangulate_points(rec, db_path, workdir, out_dir, options=opts)
+    points, obs = [], {}
+    for pid, p3 in rec.points3D.items():
+        idx = len(points)
+        points.append(np.asarray(p3.xyz, np.float64))
+        for el in p3.track.elements:
+            obs[(rec.image(el.image_id).name, int(el.point2D_idx))] = idx
+    return {"points": np.array(points).reshape(-1, 3), "obs": obs, "reconstruction": rec}
+
+
 def localize_query(q_feats, q_cam, retrieved, db_feats, the_map, *, max_error=12.0):
     """(R, t) cam_from_world of the query, or None."""
     import pycolmap
@@ -104,10 +181,7 @@ def localize_query(q_feats, q_cam, retrieved, db_feats, the_map, *, max_error=12
                 p3d.append(the_map["points"][pid])
     if len(p2d) < 4:
         return None
-    K = q_cam["K"]
-    cam = pycolmap.Camera(model="PINHOLE", width=int(q_cam["width"]),
-                          height=int(q_cam["height"]),
-                          params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+    cam = _colmap_camera(q_cam)
     opts = pycolmap.AbsolutePoseEstimationOptions()
     opts.ransac.max_error = max_error
     res = pycolmap.estimate_and_refine_absolute_pose(
@@ -135,13 +209,29 @@ def recall(errors):
 
 
 def run(teacher, student, db_images, db_cams, db_poses, db_pairs, queries, q_cams,
-        retrieval, q_poses=None, max_keypoints=4096):
-    """End to end. Dicts keyed by image name; retrieval: {query: [db names]}."""
-    db_feats = {n: teacher.extract(img, max_keypoints) for n, img in db_images.items()}
-    the_map = build_map(db_feats, db_cams, db_poses, db_pairs)
+        retrieval, q_poses=None, max_keypoints=4096, triangulation="pycolmap",
+        map_dir=None):
+    """End to end. Dicts keyed by image name; retrieval: {query: [db names]}.
+
+    triangulation: "pycolmap" (COLMAP's triangulator, build_map_pycolmap; its database
+    and model go to map_dir, a temporary folder by default) or "dlt" (build_map).
+    """
+    from tqdm import tqdm
+
+    db_feats = {n: teacher.extract(img, max_keypoints)
+                for n, img in tqdm(db_images.items(), desc="map features", unit="img")}
+    if triangulation == "pycolmap":
+        import tempfile
+
+        the_map = build_map_pycolmap(db_feats, db_cams, db_poses, db_pairs,
+                                     map_dir or tempfile.mkdtemp(prefix="asymloc_map_"))
+    elif triangulation == "dlt":
+        the_map = build_map(db_feats, db_cams, db_poses, db_pairs)
+    else:
+        raise ValueError(f"unknown triangulation {triangulation!r} (pycolmap or dlt)")
     out = {"num_points": len(the_map["points"]), "poses": {}}
     errs = []
-    for n, img in queries.items():
+    for n, img in tqdm(queries.items(), desc="queries", unit="img"):
         est = localize_query(student.extract(img, max_keypoints), q_cams[n], retrieval[n],
                              db_feats, the_map)
         out["poses"][n] = est
@@ -153,10 +243,14 @@ def run(teacher, student, db_images, db_cams, db_poses, db_pairs, queries, q_cam
     return out
 
 
-def load_manifest(path):
+def load_manifest(path, colmap_model=None):
     """JSON manifest: {"db": [{"name", "K", "width", "height", "R", "t"}], "queries":
     [{"name", "K", "width", "height", optional "R", "t"}], "db_pairs": [[a, b], ...],
-    "retrieval": {query: [db names]}} (db_pairs default: all db pairs)."""
+    "retrieval": {query: [db names]}} (db_pairs default: all db pairs).
+
+    With colmap_model (a COLMAP model folder) the database cameras and poses come from
+    the model (load_colmap_model) and the manifest's "db" may be left out.
+    """
     import json
 
     m = json.load(open(path))
@@ -165,14 +259,20 @@ def load_manifest(path):
         return {d["name"]: {"K": np.array(d["K"], float), "width": d["width"],
                             "height": d["height"]} for d in items}
 
-    db_poses = {d["name"]: (np.array(d["R"], float), np.array(d["t"], float))
-                for d in m["db"]}
+    if colmap_model is not None:
+        db_cams, db_poses = load_colmap_model(colmap_model)
+    elif "db" not in m:
+        raise ValueError(f"{path}: no 'db' entries (or pass a COLMAP model)")
+    else:
+        db_cams = cams(m["db"])
+        db_poses = {d["name"]: (np.array(d["R"], float), np.array(d["t"], float))
+                    for d in m["db"]}
     q_poses = {d["name"]: (np.array(d["R"], float), np.array(d["t"], float))
                for d in m["queries"] if "R" in d}
-    names = [d["name"] for d in m["db"]]
+    names = sorted(db_cams)
     pairs = m.get("db_pairs") or [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     retrieval = m.get("retrieval") or {d["name"]: names for d in m["queries"]}
-    return cams(m["db"]), db_poses, pairs, cams(m["queries"]), retrieval, q_poses or None
+    return db_cams, db_poses, pairs, cams(m["queries"]), retrieval, q_poses or None
 
 
 def write_poses(path, poses):

@@ -6,7 +6,9 @@ without replacement (Gumbel top-k) from a mixture of 50% teacher-confidence-weig
 when it lies inside every network's score and descriptor maps in both images and inside
 the warped (non-black) part of B. Descriptors are sampled bilinearly from each network's
 own dense map with its own (stride, offset), confidences w bilinearly from its `conf`
-map (families.py).
+map (families.py). With loss.per_cell_positions (cell families) the N positions are
+instead N distinct 8x8 cells, each at the teacher's most likely pixel in the cell
+(`sample_cell_positions`), so no two positions share one stride-8 descriptor cell.
 Shapes are fixed (N) and validity is a mask, so everything jits and vmaps.
 
 Methods: asymloc (+ switches match-only / KD-only / one-sided), standard (SiLK objective
@@ -58,11 +60,42 @@ def _score_image(dense, image_shape):
     return jnp.pad(s, ((o, h - s.shape[0] - o), (o, w - s.shape[1] - o)))
 
 
-def pair_positions(key, teacher_a, image_shape, H_ab, valid_b, n):
-    """(pos_a [N, 2], pos_b [N, 2], mask [N]) before network-specific insideness."""
-    weight = _score_image(teacher_a, image_shape) if teacher_a is not None else jnp.ones(
-        image_shape)
-    pos_a = sample_positions(key, jax.lax.stop_gradient(weight), n, image_shape)
+def sample_cell_positions(key, cell_logits, cell_weight, n):
+    """One position in each of N distinct 8x8 cells of A (cell families).
+
+    cell_logits: [h, w, 65] the teacher's cell logits; cell_weight: [h, w] >= 0 (teacher
+    confidence per cell). Cells are drawn without replacement from 50% confidence-
+    weighted + 50% uniform probability; inside its cell a position sits on the teacher's
+    most likely keypoint pixel (argmax of the 64 in-cell logits), where the teacher
+    would detect it. N is min(n, h * w). Returns [N, 2] (x, y) image pixels.
+    """
+    h, w, c = cell_logits.shape
+    block = int(round((c - 1) ** 0.5))
+    n = min(n, h * w)
+    cells = sample_positions(key, cell_weight, n, (h, w)).astype(jnp.int32)  # (cx, cy)
+    sub = jnp.argmax(cell_logits[cells[:, 1], cells[:, 0], :-1], axis=-1)
+    return (cells * block + jnp.stack([sub % block, sub // block], -1)).astype(jnp.float32)
+
+
+def pair_positions(key, teacher_a, image_shape, H_ab, valid_b, n, per_cell=False):
+    """(pos_a [N, 2], pos_b [N, 2], mask [N]) before network-specific insideness.
+
+    per_cell (cell families only): at most one position per 8x8 descriptor cell (see
+    sample_cell_positions); otherwise N distinct pixels, which on a stride-8 descriptor
+    map puts several positions, with near-identical descriptors, in one cell.
+    """
+    if per_cell:
+        if teacher_a is None or teacher_a["logits"].ndim != 3:
+            raise ValueError("loss.per_cell_positions needs a cell-family teacher "
+                             "(superpoint / xfeat)")
+        lg = jax.lax.stop_gradient(teacher_a["logits"])
+        b = int(round((lg.shape[-1] - 1) ** 0.5))
+        weight = jax.lax.stop_gradient(teacher_a["conf"])[::b, ::b]
+        pos_a = sample_cell_positions(key, lg, weight, n)
+    else:
+        weight = _score_image(teacher_a, image_shape) if teacher_a is not None else \
+            jnp.ones(image_shape)
+        pos_a = sample_positions(key, jax.lax.stop_gradient(weight), n, image_shape)
     pos_b = geometry.apply_homography(H_ab, pos_a)
     ok = geometry.points_in_front(H_ab, pos_a)
     vb = sampling.nearest(valid_b[..., None].astype(jnp.float32), pos_b)[:, 0] > 0.5
@@ -109,7 +142,8 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
     """Loss dict of `cfg.method` for one pair (dense views without batch axis).
 
     cfg: the config's `loss` section (method, temperature, tau_d, tau_s, tau_t,
-    lambda_kd, use_match, use_kd, one_sided, num_positions, block_size).
+    lambda_kd, use_match, use_kd, one_sided, num_positions, per_cell_positions,
+    block_size).
     """
     method = cfg.method
     if method not in METHODS:
@@ -119,7 +153,7 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
                                   temperature=cfg.temperature, block_size=cfg.block_size)
     shape = valid_b.shape
     pos_a, pos_b, mask = pair_positions(key, teacher_a, shape, H_ab, valid_b,
-                                        cfg.num_positions)
+                                        cfg.num_positions, cfg.per_cell_positions)
     t_a, t_b = sample_features(teacher_a, pos_a), sample_features(teacher_b, pos_b)
     s_a, s_b = sample_features(student_a, pos_a), sample_features(student_b, pos_b)
     t_a, t_b = jax.tree.map(jax.lax.stop_gradient, (t_a, t_b))

@@ -21,6 +21,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 
 from asymloc_jax import checkpointing, data, models, sharding, shipped
 from asymloc_jax import train_step as ts
@@ -128,6 +129,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
     mesh = mesh or sharding.make_mesh()
     tx = ts.make_optimizer(cfg.opt if not is_teacher else cfg.teacher_opt)
     variables = models.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
+    if not is_teacher and cfg.student.init:
+        variables = init_from(cfg.student.init, preset, variables)
     state = ts.create_train_state(variables, tx, cfg.seed)
     ckpt = checkpointing.Checkpointer(os.path.join(stage_dir, "ckpt"), keep=scfg.keep)
     state, start = ckpt.restore_or(state)
@@ -194,6 +197,21 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
                                       "metrics": results, "config": _to_dict(cfg),
                                       "bad_images_skipped": source.bad})
     return final
+
+
+def init_from(source, preset, like):
+    """Student variables from a workdir or shipped student of the same preset."""
+    from asymloc_jax.api import load_extractor
+
+    ext = load_extractor(source)
+    got = ext.info.get("preset", ext.name)
+    if got != preset:
+        raise ValueError(f"student.init {source!r} is a {got} model, not {preset}")
+    v = {k: ext.variables[k] for k in like}
+    if jax.tree.structure(v) != jax.tree.structure(like):
+        raise ValueError(f"student.init {source!r}: variables do not fit {preset}")
+    log.info("student initialised from %s", source)
+    return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), v, like)
 
 
 def train_and_evaluate(cfg, workdir, *, stop_after=None):

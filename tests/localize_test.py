@@ -3,6 +3,7 @@ database cameras with known poses; query poses recovered within (0.25 m, 2 deg).
 
 import cv2
 import numpy as np
+import pytest
 
 from asymloc_jax import data, localize
 from conftest import require_xfeat_weights
@@ -23,26 +24,62 @@ def _render(tex, R, t, scale):
     return cv2.warpPerspective(tex, H, (640, 480), flags=cv2.INTER_LINEAR)
 
 
-def test_rendered_plane_scene_localises_queries():
+DB_SPECS = {f"db{i}": (x, y, 0.02 * i, -0.03 * i) for i, (x, y) in enumerate(
+    [(-1.0, -0.3), (-0.3, 0.3), (0.4, -0.2), (1.0, 0.3)])}
+Q_SPECS = {"q0": (-0.6, 0.0, 0.03, 0.05), "q1": (0.7, 0.1, -0.04, 0.02)}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The textured plane z = 0 seen from 4 database and 2 query cameras at z = -5."""
+    tex = cv2.resize(data.to_gray(data.builtin_image("astronaut")), (1024, 1024))
+    poses = {n: _camera(*s) for n, s in {**DB_SPECS, **Q_SPECS}.items()}
+    imgs = {n: _render(tex, *poses[n], 10.0 / 1024) for n in poses}
+    cams = {n: {"K": K, "width": 640, "height": 480} for n in poses}
+    return poses, imgs, cams
+
+
+@pytest.mark.parametrize("triangulation", ["pycolmap", "dlt"])
+def test_rendered_plane_scene_localises_queries(scene, triangulation, tmp_path):
     require_xfeat_weights()
     import asymloc_jax
 
-    tex = cv2.resize(data.to_gray(data.builtin_image("astronaut")), (1024, 1024))
-    scale = 10.0 / 1024
-    db_specs = {f"db{i}": (x, y, 0.02 * i, -0.03 * i) for i, (x, y) in enumerate(
-        [(-1.0, -0.3), (-0.3, 0.3), (0.4, -0.2), (1.0, 0.3)])}
-    q_specs = {"q0": (-0.6, 0.0, 0.03, 0.05), "q1": (0.7, 0.1, -0.04, 0.02)}
-    poses = {n: _camera(*s) for n, s in {**db_specs, **q_specs}.items()}
-    imgs = {n: _render(tex, *poses[n], scale) for n in poses}
-    cams = {n: {"K": K, "width": 640, "height": 480} for n in poses}
-    db = list(db_specs)
+    poses, imgs, cams = scene
+    db = list(DB_SPECS)
     db_pairs = [(a, b) for i, a in enumerate(db) for b in db[i + 1:]]
     x = asymloc_jax.load_extractor("xfeat")
     out = localize.run(x, x, {n: imgs[n] for n in db}, cams, poses, db_pairs,
-                       {n: imgs[n] for n in q_specs}, cams, {q: db for q in q_specs},
-                       q_poses={n: poses[n] for n in q_specs}, max_keypoints=2048)
+                       {n: imgs[n] for n in Q_SPECS}, cams, {q: db for q in Q_SPECS},
+                       q_poses={n: poses[n] for n in Q_SPECS}, max_keypoints=2048,
+                       triangulation=triangulation, map_dir=str(tmp_path / "map"))
     assert out["num_points"] > 500
     assert out["recall"]["(0.25m,2.0deg)"] == 100.0, out["errors"]
+
+
+def test_pycolmap_map_points_lie_on_the_rendered_plane(scene, tmp_path):
+    """COLMAP's triangulation of teacher matches recovers the scene: the plane z = 0
+    (the texture spans +-5 m), observations reproject within a pixel."""
+    require_xfeat_weights()
+    import asymloc_jax
+
+    poses, imgs, cams = scene
+    db = list(DB_SPECS)
+    x = asymloc_jax.load_extractor("xfeat")
+    feats = {n: x.extract(imgs[n], 2048) for n in db}
+    pairs = [(a, b) for i, a in enumerate(db) for b in db[i + 1:]]
+    m = localize.build_map_pycolmap(feats, cams, poses, pairs, str(tmp_path))
+    P = m["points"]
+    assert len(P) > 500 and (tmp_path / "sfm" / "points3D.bin").exists()
+    assert np.median(np.abs(P[:, 2])) < 0.05
+    assert np.mean(np.abs(P[:, 2]) < 0.25) > 0.95
+    assert np.mean(np.all(np.abs(P[:, :2]) < 5.0, axis=1)) > 0.99
+    # every observation: the 3D point projects (package convention) onto its keypoint
+    errs = []
+    for (name, j), pid in m["obs"].items():
+        R, t = poses[name]
+        p = K @ (R @ P[pid] + t)
+        errs.append(np.linalg.norm(p[:2] / p[2] - feats[name]["keypoints"][j]))
+    assert np.median(errs) < 1.0 and np.max(errs) <= 4.0 + 1e-6
 
 
 def test_pose_error_and_recall_hand_cases():
@@ -96,3 +133,47 @@ def test_database_poses_from_an_existing_colmap_model(tmp_path):
     Kc = np.array(cam.calibration_matrix())
     np.testing.assert_allclose(cams[im.name]["K"][:2, 2], Kc[:2, 2] - 0.5)  # pixel centres
     np.testing.assert_allclose(poses[im.name][1], T.translation)
+
+
+def test_localize_cli_against_an_existing_colmap_model(tmp_path):
+    """Database cameras and poses from a COLMAP model written by pycolmap (text format,
+    COLMAP's own pixel convention), queries from a manifest without 'db' entries."""
+    require_xfeat_weights()
+    import json
+    import subprocess
+    import sys
+
+    import pycolmap
+
+    tex = cv2.resize(data.to_gray(data.builtin_image("astronaut")), (1024, 1024))
+    specs = {"db0.png": (-0.8, 0.0, 0.0, 0.0), "db1.png": (0.0, 0.2, 0.02, 0.0),
+             "db2.png": (0.8, -0.1, 0.0, -0.03), "q0.png": (0.4, 0.05, 0.01, 0.02)}
+    rec = pycolmap.Reconstruction()
+    for i, (n, s) in enumerate(specs.items(), start=1):
+        R, t = _camera(*s)
+        cv2.imwrite(str(tmp_path / n), (_render(tex, R, t, 10 / 1024) * 255).astype(np.uint8))
+        if n.startswith("q"):
+            q = {"name": n, "K": K.tolist(), "width": 640, "height": 480, "R": R.tolist(),
+                 "t": t.tolist()}
+            continue
+        cam = pycolmap.Camera(model="PINHOLE", width=640, height=480, camera_id=i,
+                              params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
+        rec.add_camera_with_trivial_rig(cam)
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=n, camera_id=i, image_id=i),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+    model = tmp_path / "model"
+    model.mkdir()
+    rec.write_text(str(model))
+    (tmp_path / "m.json").write_text(json.dumps({"queries": [q]}))
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "-m", "asymloc_jax.evaluate", "localize", "--query",
+                        "xfeat", "--db", "xfeat", "--data", str(tmp_path), "--manifest",
+                        str(tmp_path / "m.json"), "--colmap-model", str(model), "--out",
+                        str(out), "--map-dir", str(tmp_path / "map"), "--max-keypoints",
+                        "2048"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.load(open(out))
+    assert res["num_points"] > 300
+    assert res["recall"]["(0.25m,2.0deg)"] == 100.0
+    assert (tmp_path / "map" / "database.db").exists()

@@ -189,3 +189,25 @@ def test_jit_vmap_equals_loop_and_no_retracing():
     loop = [float(losses.asymloc_loss(*b, mask[0])["total"]) for b in batch]
     np.testing.assert_allclose(v, loop, rtol=1e-5)
     batched(*jax.tree.map(lambda x: x + 0.0, stacked), mask)  # same shapes: no retrace
+
+
+def test_cell_positions_are_distinct_cells_at_the_teacher_argmax_pixel():
+    from asymloc_jax import objectives
+
+    logits = np.random.default_rng(0).normal(size=(4, 5, 65)).astype(np.float32)
+    w = np.zeros((4, 5), np.float32)
+    w[1, 2] = 1.0  # a confident cell is always drawn first among 50%-weighted ones
+    pos = np.asarray(objectives.sample_cell_positions(jax.random.key(3), jnp.asarray(logits),
+                                                      jnp.asarray(w), 64))
+    assert pos.shape == (20, 2)  # min(64, 4 * 5): every cell exactly once
+    cells = (pos // 8).astype(int)
+    assert len({tuple(c) for c in cells}) == 20
+    for (x, y), (cx, cy) in zip(pos.astype(int), cells):
+        k = np.argmax(logits[cy, cx, :64])
+        assert (x % 8, y % 8) == (k % 8, k // 8)
+    # one draw: P(the confident cell) = 0.5 * 1 + 0.5 / 20 = 0.525
+    draw = jax.jit(jax.vmap(lambda k: objectives.sample_cell_positions(
+        k, jnp.asarray(logits), jnp.asarray(w), 1)[0]))
+    first = np.asarray(draw(jax.random.split(jax.random.key(0), 400))) // 8
+    hit = np.mean((first[:, 0] == 2) & (first[:, 1] == 1))
+    assert 0.45 < hit < 0.60

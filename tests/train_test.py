@@ -162,3 +162,36 @@ def test_finished_run_extends_when_steps_grow(tmp_path):
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3, 4]
     card = json.load(open(tmp_path / "e" / "export" / "student.json"))
     assert card["steps"] == 4
+
+
+def test_student_init_starts_from_another_workdir(tmp_path):
+    first, _ = _run(_std_cfg(), tmp_path / "a")
+    c = _std_cfg()
+    with c.unlocked():
+        c.student.init = str(tmp_path / "a")
+        c.opt.name, c.opt.lr = "sgd", 0.0  # no update: the result is the initialisation
+    second, _ = _run(c, tmp_path / "b")
+    chex.assert_trees_all_close(jax.device_get(first["params"]),
+                                jax.device_get(second["params"]), atol=0)
+    with c.unlocked():
+        c.student.preset = "silk-s20k"
+    with pytest.raises(ValueError, match="silk-s5k model, not silk-s20k"):
+        _run(c, tmp_path / "c")
+
+
+def test_per_cell_positions_train_a_cell_family_and_reject_others():
+    c = sp_cfg.get_config("smoke,stages=student")
+    with c.unlocked():
+        c.teacher.preset, c.student.preset = "superpoint-s80k", "superpoint-s60k"
+        c.eval.num_pairs = 0
+        c.loss.per_cell_positions = True
+        c.data.crop = (64, 64)
+    fn, state, tv, batch, _ = _setup(c, sharding.make_mesh(1))
+    _, m = fn(state, tv, batch)
+    assert np.isfinite(float(m["loss"]))
+    c = _cfg()
+    with c.unlocked():
+        c.loss.per_cell_positions = True
+    fn, state, tv, batch, _ = _setup(c, sharding.make_mesh(1))
+    with pytest.raises(ValueError, match="cell-family teacher"):
+        fn(state, tv, batch)
