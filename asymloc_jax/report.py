@@ -1,7 +1,7 @@
 r"""Paper-style tables and figures from `python -m asymloc_jax.evaluate` result files.
 
     python -m asymloc_jax.report results/*.json --out report/       # table.md, table.csv,
-                                                                    # pareto.png
+                                                                    # pareto.png (Fig. 5 A-D)
     python -m asymloc_jax.report --matches img1 img2 H --teacher xfeat --student WORKDIR \
         --out report/                                               # matches.png
 
@@ -77,28 +77,65 @@ def write_table(rows, out_dir):
                                          os.path.join(out_dir, "table.md"), fmt=fmt)
 
 
-def pareto_figure(rows, path, metric="hpatches_acc@3"):
-    """Accuracy vs GMACs, asymmetric and symmetric models as two curves (Fig. 5A)."""
+PANELS = (("A", "hpatches_acc@3", "gmacs", "HPatches HE acc@3 vs online GMACs"),
+          ("B", "hpatches_acc@3", "per_gmac", "HPatches HE acc@3 per GMAC vs params"),
+          ("C", "imc_mAA", "gmacs", "IMC2022 mAA vs online GMACs"),
+          ("D", "imc_mAA", "per_gmac", "IMC2022 mAA per GMAC vs params"))
+
+
+def panel_points(rows, metric, kind):
+    """{asym (bool): [(x, y, query label)]} for one panel of Fig. 5, sorted by x.
+
+    kind "gmacs": x = online GMACs at 480x640, y = metric (panels A, C);
+    kind "per_gmac": x = online parameters, y = metric / online GMACs (panels B, D).
+    """
+    out = {}
+    for asym in (True, False):
+        pts = []
+        for r in rows:
+            if r["asym"] != asym or metric not in r:
+                continue
+            if kind == "gmacs":
+                pts.append((r["gmacs_480x640"], r[metric], r["query"]))
+            else:
+                pts.append((r["params_online"], r[metric] / r["gmacs_480x640"], r["query"]))
+        out[asym] = sorted(pts)
+    return out
+
+
+def pareto_figure(rows, path):
+    """The paper's Fig. 5 A-D as one 2x2 PNG: accuracy vs GMACs and accuracy per GMAC vs
+    parameters for HPatches (A, B) and IMC2022 (C, D); asymmetric (student query,
+    teacher map) and symmetric models as two curves. Panels without results say so."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for asym, style, label in ((True, "o-", "asymmetric (student query, teacher map)"),
-                               (False, "s--", "symmetric")):
-        pts = sorted((r["gmacs_480x640"], r[metric], r["query"]) for r in rows
-                     if r["asym"] == asym and metric in r)
-        if pts:
-            x, y, names = zip(*pts)
-            ax.plot(x, y, style, label=label)
-            for xi, yi, n in pts:
-                ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2), textcoords="offset points")
-    ax.set_xscale("log")
-    ax.set_xlabel("online GMACs at 480x640")
-    ax.set_ylabel(metric)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
+    for ax, (letter, metric, kind, title) in zip(axes.ravel(), PANELS):
+        pts = panel_points(rows, metric, kind)
+        for asym, style, label in ((True, "o-", "asymmetric (student query, teacher map)"),
+                                   (False, "s--", "symmetric")):
+            if pts[asym]:
+                x, y, _ = zip(*pts[asym])
+                ax.plot(x, y, style, label=label)
+                for xi, yi, n in pts[asym]:
+                    ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2),
+                                textcoords="offset points")
+        ax.set_title(f"({letter}) {title}", fontsize=8)
+        if not (pts[True] or pts[False]):
+            ax.text(0.5, 0.5, f"no {metric} results", ha="center", va="center",
+                    transform=ax.transAxes, fontsize=8, color="gray")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
+        ax.set_xscale("log")
+        ax.set_xlabel("online GMACs at 480x640" if kind == "gmacs" else
+                      "online parameters")
+        ax.set_ylabel(metric if kind == "gmacs" else f"{metric} / GMAC")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
@@ -159,7 +196,7 @@ def main(argv=None):
     if a.results:
         rows = table_rows(a.results, json.load(open(a.latency)) if a.latency else None)
         print(write_table(rows, a.out))
-        if any("hpatches_acc@3" in r for r in rows):
+        if any("hpatches_acc@3" in r or "imc_mAA" in r for r in rows):
             print("wrote", pareto_figure(rows, os.path.join(a.out, "pareto.png")))
     if a.matches:
         import asymloc_jax

@@ -32,6 +32,28 @@ def test_table_layout_and_pareto_png(tmp_path):
     assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+def test_figure5_panels_hand_computed(tmp_path):
+    files = [_res(tmp_path / "a.json", "xfeat-s50k", "xfeat", 0.3, 0.6),
+             _res(tmp_path / "b.json", "xfeat-s50k", "xfeat-s50k", 0.2, 0.5),
+             _res(tmp_path / "c.json", "xfeat", "xfeat", 0.5, 0.8)]
+    json.dump({"query": "xfeat-s50k", "db": "xfeat", "benchmark": "imc", "mAA": 0.25,
+               "overall": {"mAA": 0.25}}, open(tmp_path / "i.json", "w"))
+    rows = report.table_rows(files + [str(tmp_path / "i.json")])
+    a = report.panel_points(rows, "hpatches_acc@3", "gmacs")
+    assert [(round(x, 3), y) for x, y, _ in a[True]] == [(0.297, 0.6)]
+    assert [(round(x, 3), y) for x, y, _ in a[False]] == [(0.297, 0.5), (1.311, 0.8)]
+    b = report.panel_points(rows, "hpatches_acc@3", "per_gmac")
+    assert [x for x, _, _ in b[False]] == [48_054, 657_910]
+    np.testing.assert_allclose([y for _, y, _ in b[False]], [0.5 / 0.297, 0.8 / 1.311])
+    d = report.panel_points(rows, "imc_mAA", "per_gmac")
+    assert len(d[True]) == 1 and d[False] == []
+    np.testing.assert_allclose(d[True][0][1], 0.25 / 0.297)
+    png = report.pareto_figure(rows, str(tmp_path / "f5.png"))
+    import matplotlib.image
+
+    assert matplotlib.image.imread(png).shape[:2] == (975, 1350)  # 9 x 6.5 in at 150 dpi
+
+
 def test_match_figure_on_the_boat_pair(tmp_path):
     require_xfeat_weights()
     d = require_shared("data", "boat")
