@@ -32,6 +32,8 @@ import numpy as np
 
 def dense_fn(extractor):
     fam, net, v = extractor.family, extractor.net, extractor.variables
+    if getattr(net, "shifted_small_convs", False):  # plain Conv ops for edge runtimes
+        net = net.clone(shifted_small_convs=False)
 
     def f(images):
         d = fam.dense(net, net.apply(v, images))

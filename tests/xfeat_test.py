@@ -99,3 +99,21 @@ def test_upsample_bilinear_matches_opencv_inter_linear(src, dst):
         for c in range(3):
             ref = cv2.resize(x[b, ..., c], (dst[1], dst[0]), interpolation=cv2.INTER_LINEAR)
             np.testing.assert_allclose(got[b, ..., c], ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("cin,k,stride,pad", [(1, 3, 1, 1), (4, 3, 2, 1), (3, 1, 1, 0),
+                                              (2, 3, 2, 0)])
+def test_shifted_conv_equals_lax_conv(cin, k, stride, pad):
+    from asymloc_jax.nets.layers import shifted_conv
+
+    rng = np.random.default_rng(cin)
+    x = jnp.asarray(rng.normal(size=(2, 13, 18, cin)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, k, cin, 5)), jnp.float32)
+    args = ((stride, stride), ((pad, pad), (pad, pad)))
+    ref = jax.lax.conv_general_dilated(x, w, *args, dimension_numbers=("NHWC", "HWIO",
+                                                                        "NHWC"))
+    np.testing.assert_allclose(shifted_conv(x, w, *args), ref, atol=1e-5)
+    g_ref = jax.grad(lambda w: jnp.sum(jax.lax.conv_general_dilated(
+        x, w, *args, dimension_numbers=("NHWC", "HWIO", "NHWC")) ** 2))(w)
+    g = jax.grad(lambda w: jnp.sum(shifted_conv(x, w, *args) ** 2))(w)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-3)

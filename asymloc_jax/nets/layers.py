@@ -15,11 +15,47 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def conv(features, kernel, stride=1, padding=0, bias=True, name=None):
-    """Conv with explicit symmetric padding (never XLA 'SAME', which pads (0, 1))."""
+def conv(features, kernel, stride=1, padding=0, bias=True, name=None, conv_fn=None):
+    """Conv with explicit symmetric padding (never XLA 'SAME', which pads (0, 1)).
+
+    conv_fn: an implementation with lax.conv_general_dilated's signature (default: that);
+    the parameters and the module stay a plain nn.Conv either way.
+    """
     p = ((padding, padding), (padding, padding))
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=p,
-                   use_bias=bias, name=name)
+                   use_bias=bias, name=name, conv_general_dilated=conv_fn)
+
+
+def shifted_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                 dimension_numbers=None, feature_group_count=1, precision=None):
+    """lax.conv_general_dilated for NHWC x HWIO with very few input channels, written as
+    a sum of kh * kw * Cin shifted (strided) slices times weight rows.
+
+    XLA's CPU convolution is slow on 1-4 channel full-resolution inputs (XFeat's first two
+    layers: ~20x and ~3x slower than this); the sum is one fused elementwise loop. Same
+    result up to float reassociation; use it only where Cin is tiny.
+    """
+    del dimension_numbers, precision  # Flax passes NHWC / HWIO numbers
+    for d in (lhs_dilation, rhs_dilation):
+        if d is not None and any(v != 1 for v in d):
+            raise ValueError("shifted_conv supports no dilation")
+    if feature_group_count != 1:
+        raise ValueError("shifted_conv supports no grouped convolution")
+    kh, kw, cin, _ = rhs.shape
+    sy, sx = window_strides
+    x = jnp.pad(lhs, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    ho = (x.shape[1] - kh) // sy + 1
+    wo = (x.shape[2] - kw) // sx + 1
+    out = None
+    for dy in range(kh):
+        for dx in range(kw):
+            sl = jax.lax.slice(x, (0, dy, dx, 0),
+                               (x.shape[0], dy + (ho - 1) * sy + 1, dx + (wo - 1) * sx + 1,
+                                cin), (1, sy, sx, 1))
+            for c in range(cin):
+                term = jax.lax.slice_in_dim(sl, c, c + 1, axis=3) * rhs[dy, dx, c]
+                out = term if out is None else out + term
+    return out
 
 
 def batch_norm(train, affine=True, name=None):

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asymloc_jax.sampling import l2_normalize
-from asymloc_jax.nets.layers import batch_norm, conv, space_to_depth
+from asymloc_jax.nets.layers import batch_norm, conv, shifted_conv, space_to_depth
 
 
 def instance_norm(x, eps=1e-5):
@@ -53,11 +53,15 @@ class BasicLayer(nn.Module):
     features: int
     kernel: int = 3
     stride: int = 1
+    shifted_small_convs: bool = True
 
     @nn.compact
     def __call__(self, x, train=False):
         pad = 1 if self.kernel == 3 else 0
-        x = conv(self.features, self.kernel, self.stride, pad, bias=False, name="conv")(x)
+        # 1-4 input channels at full resolution: XLA's CPU conv is slow there
+        fn = shifted_conv if self.shifted_small_convs and x.shape[-1] <= 4 else None
+        x = conv(self.features, self.kernel, self.stride, pad, bias=False, name="conv",
+                 conv_fn=fn)(x)
         x = batch_norm(train, affine=False, name="bn")(x)
         return nn.relu(x)
 
@@ -78,6 +82,9 @@ class XFeatNet(nn.Module):
     head: int = 64
     kpt_head: int = 64
     desc_dim: int = 64
+    # shifted-slice sums for the 1-4 channel convolutions (faster on CPU; export turns
+    # this off so edge runtimes see plain Conv ops)
+    shifted_small_convs: bool = True
 
     @nn.compact
     def __call__(self, images, train: bool = False):
@@ -86,7 +93,7 @@ class XFeatNet(nn.Module):
         b1 = self.block1
         y = x
         for i, (ch, st) in enumerate(zip(b1, (1, 2, 1, 2))):
-            y = BasicLayer(ch, 3, st, name=f"block1_{i}")(y, train)
+            y = BasicLayer(ch, 3, st, self.shifted_small_convs, name=f"block1_{i}")(y, train)
         s = nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4))
         s = conv(b1[-1], 1, name="skip1")(s)
         x2 = y + s
