@@ -86,11 +86,17 @@ def main(argv=None):
     ap.add_argument("--from", dest="workdir", default=None)
     ap.add_argument("--name", default=None)
     ap.add_argument("--note", default="")
+    ap.add_argument("--evaluation", default=None,
+                    help="JSON file with evaluation results to record in the card")
     a = ap.parse_args(argv)
     if a.workdir:
         if not a.name:
             ap.error("--from needs --name")
-        ship_workdir(a.workdir, a.name, a.note)
+        extra = None
+        if a.evaluation:
+            with open(a.evaluation) as f:
+                extra = {"evaluation": json.load(f)}
+        ship_workdir(a.workdir, a.name, a.note, extra)
         print(f"shipped {a.name} -> {WEIGHTS_DIR}")
     for n in names():
         c = card(n)

@@ -5,6 +5,7 @@ PyTorch rows are skipped). Single image and a batch of 8; backbone alone too.
     python benchmarks/xfeat.py
 """
 
+import contextlib
 import functools
 import importlib.util
 import os
@@ -19,7 +20,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from asymloc_jax import xfeat  # noqa: E402
 from asymloc_jax.nets.xfeat import XFeatNet  # noqa: E402
-from benchmarks.common import header, timeit  # noqa: E402
+from benchmarks.common import header  # noqa: E402
 
 
 def torch_model():
@@ -48,39 +49,48 @@ def image(b=1):
     return np.repeat(g[None].astype(np.float32), b, 0)
 
 
-def main():
+def _once(fn):
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    return time.perf_counter() - t
+
+
+def main(rounds=15):
+    """JAX and PyTorch calls alternate round by round (this VM's speed drifts over
+    seconds, so timing one block after the other biases the ratio); medians of each and
+    the median of the per-round ratios are reported."""
     print(header())
     v = xfeat.pretrained_variables()
     net = XFeatNet()
-    rows = []
+    bb = jax.jit(net.apply)
+    dc = jax.jit(jax.vmap(functools.partial(xfeat.detect_and_compute, top_k=4096),
+                          in_axes=(None, 0)))
+    torch, m = torch_model()
+    if m is None:
+        print("torch not installed: PyTorch rows skipped")
     for b in (1, 8):
         x = jnp.asarray(image(b))[..., None]
-        bb = jax.jit(net.apply)
-        dc = jax.jit(jax.vmap(functools.partial(xfeat.detect_and_compute, top_k=4096),
-                              in_axes=(None, 0)))
-        rows.append((b, "jax", "backbone", timeit(bb, v, x) * 1e3))
-        rows.append((b, "jax", "detectAndCompute", timeit(dc, v, x) * 1e3))
-    torch, m = torch_model()
-    if m is not None:
-        for b in (1, 8):
-            x = torch.from_numpy(image(b))[:, None]
-            with torch.inference_mode():
-                for name, fn in (("backbone", lambda: m.net(x)),
-                                 ("detectAndCompute", lambda: m.detectAndCompute(x, top_k=4096))):
+        cases = {"backbone": [lambda: bb(v, x)],
+                 "detectAndCompute": [lambda: dc(v, x)]}
+        if m is not None:
+            xt = torch.from_numpy(image(b))[:, None]
+            cases["backbone"].append(lambda: m.net(xt))
+            cases["detectAndCompute"].append(lambda: m.detectAndCompute(xt, top_k=4096))
+        for name, fns in cases.items():
+            ctx = torch.inference_mode() if m is not None else contextlib.nullcontext()
+            with ctx:
+                for fn in fns:  # warm up / compile
                     for _ in range(3):
-                        fn()
-                    ts = []
-                    for _ in range(10):
-                        t = time.perf_counter()
-                        fn()
-                        ts.append(time.perf_counter() - t)
-                    rows.append((b, "torch", name, float(np.median(ts)) * 1e3))
-    else:
-        print("torch not installed: PyTorch rows skipped")
-    base = {(b, n): t for b, f, n, t in rows if f == "torch"}
-    for b, f, n, t in rows:
-        ratio = f" ({t / base[(b, n)]:.2f}x torch)" if f == "jax" and (b, n) in base else ""
-        print(f"batch {b} | {f:5s} | {n:16s} | {t:8.1f} ms{ratio}")
+                        _once(fn)
+                ts = [[_once(fn) for fn in fns] for _ in range(rounds)]
+            tj = float(np.median([t[0] for t in ts])) * 1e3
+            if m is None:
+                print(f"batch {b} | jax   | {name:16s} | {tj:8.1f} ms")
+                continue
+            tt = float(np.median([t[1] for t in ts])) * 1e3
+            ratio = float(np.median([t[0] / t[1] for t in ts]))
+            print(f"batch {b} | jax   | {name:16s} | {tj:8.1f} ms | torch {tt:8.1f} ms | "
+                  f"{ratio:.2f}x torch (median of {rounds} alternating rounds)")
 
 
 if __name__ == "__main__":

@@ -48,6 +48,8 @@ def main():
     ap.add_argument("--seqs-per-image", type=int, default=4,
                     help="sequences (5 pairs each) per held-out photo")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--json-out", default=None,
+                    help="also write {label: {set: {pairing: metrics}}} as JSON")
     a = ap.parse_args()
     tmp = tempfile.mkdtemp()
     n = 15 * a.seqs_per_image
@@ -59,7 +61,7 @@ def main():
     teacher = asymloc_jax.load_extractor("xfeat")
     lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 |",
              "|---|---|---|---|---|---|---|---|"]
-    tt_cache = {}
+    tt_cache, records = {}, {}
     for item in a.students:
         label, wd = item.split("=", 1)
         s = asymloc_jax.load_extractor(wd)
@@ -77,6 +79,7 @@ def main():
                     "ss": hpatches_eval(s, s, root, resize=resize,
                                         max_keypoints=a.max_keypoints,
                                         progress=False)["overall"]}
+            records.setdefault(label, {"workdir": wd})[set_name] = rows
             n_pairs = rows["tt"]["num_pairs"]
             for pairing, r in rows.items():
                 se = (r["acc@3"] * (1 - r["acc@3"]) / n_pairs) ** 0.5  # binomial s.e.
@@ -89,6 +92,11 @@ def main():
     if a.out:
         with open(a.out, "w") as f:
             f.write(table + "\n")
+    if a.json_out:
+        import json
+
+        with open(a.json_out, "w") as f:
+            json.dump(records, f, indent=1)
 
 
 if __name__ == "__main__":
