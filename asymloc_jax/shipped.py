@@ -68,12 +68,34 @@ def table_rows():
     return rows
 
 
+def training_chain(run_card):
+    """[{steps, method, config}] of the runs a student came from, first run first:
+    follows config.student.init back through the workdirs (or shipped models) that
+    still exist, so a fine-tuned student records its whole recipe."""
+    chain, seen, c = [], set(), run_card
+    while c is not None:
+        cfg = c.get("config", {})
+        chain.append({"steps": c.get("steps"), "method": c.get("method"), "config": cfg})
+        src = cfg.get("student", {}).get("init", "")
+        c = None
+        if src and src not in seen:
+            seen.add(src)
+            path = os.path.join(src, "export", "student.json")
+            if os.path.exists(path):
+                with open(path) as f:
+                    c = json.load(f)
+            elif has_weights(src):
+                c = card(src)
+    return chain[::-1]
+
+
 def ship_workdir(workdir, name, note="", extra=None, directory=None):
     """Copies a finished training workdir's student into the shipped models."""
     from asymloc_jax.api import _load_workdir
 
     card, variables = _load_workdir(workdir)
     card = {**card, "name": name, "note": note, **(extra or {})}
+    card["training_chain"] = training_chain(card)
     save(name, variables, card, directory)
     return card
 

@@ -43,3 +43,25 @@ def test_ship_a_finished_workdir(tmp_path, monkeypatch):
     assert shipped.card("sp-shipped")["name"] == "sp-shipped"
     e = api.load_extractor("sp-shipped")
     assert e.info["preset"] == "superpoint-s60k"
+
+
+def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
+    v = models.init_variables("superpoint-s60k", seed=2)
+    first, second = tmp_path / "first", tmp_path / "second"
+    shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
+                                "steps": 10, "method": "asymloc", "metrics": {},
+                                "config": {"student": {"init": ""}, "data": {"crop": [64, 64]}}},
+                 directory=str(first / "export"))
+    shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
+                                "steps": 2, "method": "asymloc", "metrics": {},
+                                "config": {"student": {"init": str(first)},
+                                           "data": {"crop": [128, 128]}}},
+                 directory=str(second / "export"))
+    (tmp_path / "eval.json").write_text(json.dumps({"acc@3": 0.5}))
+    shipped.main(["--from", str(second), "--name", "sp-ft", "--evaluation",
+                  str(tmp_path / "eval.json")])
+    c = shipped.card("sp-ft")
+    assert [r["steps"] for r in c["training_chain"]] == [10, 2]
+    assert c["training_chain"][0]["config"]["data"]["crop"] == [64, 64]
+    assert c["evaluation"] == {"acc@3": 0.5}
