@@ -96,6 +96,7 @@ def ship_workdir(workdir, name, note="", extra=None, directory=None):
     card, variables = _load_workdir(workdir)
     card = {**card, "name": name, "note": note, **(extra or {})}
     card["training_chain"] = training_chain(card)
+    card["total_steps"] = sum(int(r["steps"] or 0) for r in card["training_chain"])
     save(name, variables, card, directory)
     return card
 
@@ -123,7 +124,7 @@ def main(argv=None):
     for n in names():
         c = card(n)
         print(f"{n}: preset {c['preset']}, teacher {c.get('teacher')}, "
-              f"method {c.get('method')}, steps {c.get('steps')}")
+              f"method {c.get('method')}, steps {c.get('total_steps', c.get('steps'))}")
     return 0
 
 
