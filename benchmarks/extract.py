@@ -1,7 +1,8 @@
 """Images/s of feature extraction over a folder of 480x640 images, batch 1 and 8, for
-the teacher and for each student preset given (random weights are fine for speed).
+the teacher, every shipped student, and the student presets given (presets without
+shipped weights run with random weights, which only matters through NMS survivors).
 
-    python benchmarks/extract.py [--models xfeat,xfeat-s170k,xfeat-s50k] [--n 16]
+    python benchmarks/extract.py [--models xfeat,xfeat-s100k,xfeat-s50k] [--n 16]
 """
 
 import argparse
@@ -25,15 +26,22 @@ def images(n):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--models", default="xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k")
+    ap.add_argument("--models", default=None,
+                    help="comma-separated (default: xfeat, the shipped students, "
+                    "xfeat-s100k, xfeat-s50k)")
     ap.add_argument("--n", type=int, default=16)
     a = ap.parse_args()
     imgs = images(a.n)
     print(header())
     print("| model | params | batch | images/s |")
     print("|---|---|---|---|")
-    for name in a.models.split(","):
-        kw = {} if name == "xfeat" or os.path.isdir(name) else {"weights": None}
+    from asymloc_jax import shipped
+
+    names = a.models.split(",") if a.models else (
+        ["xfeat"] + shipped.names() + ["xfeat-s100k", "xfeat-s50k"])
+    for name in names:
+        pretrained = name == "xfeat" or os.path.isdir(name) or shipped.has_weights(name)
+        kw = {} if pretrained else {"weights": None}
         ext = asymloc_jax.load_extractor(name, max_num_keypoints=4096, **kw)
         for bs in (1, 8):
             ext.extract_batch(imgs[:bs])  # compile
