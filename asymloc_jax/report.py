@@ -113,16 +113,20 @@ def pareto_figure(rows, path):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
+    methods = sorted({r["method"] for r in rows})
+    colors = {m: f"C{i}" for i, m in enumerate(methods)}
     for ax, (letter, metric, kind, title) in zip(axes.ravel(), PANELS):
         pts = panel_points(rows, metric, kind)
-        for asym, style, label in ((True, "o-", "asymmetric (student query, teacher map)"),
-                                   (False, "s--", "symmetric")):
-            if pts[asym]:
-                x, y, _ = zip(*pts[asym])
-                ax.plot(x, y, style, label=label)
-                for xi, yi, n in pts[asym]:
-                    ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2),
-                                textcoords="offset points")
+        for m in methods:  # one curve per (method, asymmetric or not), as in the paper
+            sub = panel_points([r for r in rows if r["method"] == m], metric, kind)
+            for asym, style, how in ((True, "o-", "asymmetric (teacher map)"),
+                                     (False, "s--", "symmetric")):
+                if sub[asym]:
+                    x, y, _ = zip(*sub[asym])
+                    ax.plot(x, y, style, color=colors[m], label=f"{m}, {how}")
+                    for xi, yi, n in sub[asym]:
+                        ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2),
+                                    textcoords="offset points")
         ax.set_title(f"({letter}) {title}", fontsize=8)
         if not (pts[True] or pts[False]):
             ax.text(0.5, 0.5, f"no {metric} results", ha="center", va="center",
