@@ -123,8 +123,18 @@ def run_tflite(path, images):
     return tuple(outs)
 
 
-EXPORTERS = {"stablehlo": None, "onnx": (export_onnx, run_onnx),
-             "tflite": (export_tflite, run_tflite)}
+def write_stablehlo(extractor, height, width, path):
+    with open(path, "wb") as f:
+        f.write(export_stablehlo(extractor, height, width).serialize())
+
+
+def run_stablehlo(path, images):
+    return load_stablehlo(path).call(jnp.asarray(images, jnp.float32))
+
+
+# format -> (write(extractor, H, W, path), run(path, images [B, H, W, 1]) -> outputs)
+EXPORTERS = {"stablehlo": (write_stablehlo, run_stablehlo),
+             "onnx": (export_onnx, run_onnx), "tflite": (export_tflite, run_tflite)}
 
 
 def _np_local_max(s, r):
@@ -186,16 +196,10 @@ def main(argv=None):
     h, w = (int(t) for t in a.size.lower().split("x"))
     ext = asymloc_jax.load_extractor(a.model)
     x = np.random.default_rng(0).uniform(0, 1, (2, h, w, 1)).astype(np.float32)
+    write, run = EXPORTERS[a.format]
     try:
-        if a.format == "stablehlo":
-            exp = export_stablehlo(ext, h, w)
-            with open(a.out, "wb") as f:
-                f.write(exp.serialize())
-            got = load_stablehlo(a.out).call(jnp.asarray(x))
-        else:
-            write, run = EXPORTERS[a.format]
-            write(ext, h, w, a.out)
-            got = run(a.out, x)
+        write(ext, h, w, a.out)
+        got = run(a.out, x)
     except ImportError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

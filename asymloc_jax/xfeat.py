@@ -97,6 +97,26 @@ def dense_scores(out, shape):
     return K, score
 
 
+def sparse(det_out, desc_out, shape, *, top_k, threshold):
+    """XFeat's sparse step on one image's network outputs (no batch axis): 5x5 NMS on the
+    keypoint probability above `threshold`, top-K of probability x reliability, bicubic
+    descriptors. Keypoints come from det_out and descriptors from desc_out (the same
+    outputs for detectAndCompute; two networks for the swap diagnostic).
+
+    shape: (H, W) of the network input. Returns (xy [K, 2] int32 pixels of the input,
+    scores [K], mask [K] bool, descriptors [K, D] L2-normalised).
+    """
+    H, W = shape
+    K, score = dense_scores(det_out, (H, W))
+    cand = kp_lib.nms_mask(K, 2) & (K > threshold)
+    xy, vals, mask = kp_lib.top_k_positions(score, cand, top_k)
+    mask = mask & (vals > 0)
+    h, w = desc_out["descriptors"].shape[:2]
+    uv = xy.astype(jnp.float32) * jnp.array([w / (W - 1), h / (H - 1)]) - 0.5
+    desc = sampling.l2_normalize(sampling.bicubic(desc_out["descriptors"], uv))
+    return xy, vals, mask, desc
+
+
 def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None,
                        pixel_centre=False):
     """XFeat detectAndCompute for ONE image (jittable; vmap for batches).
@@ -112,15 +132,8 @@ def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None
     """
     net = net or XFeatNet()
     x, (rh, rw) = preprocess(image)
-    H, W = x.shape[:2]
     out = jax.tree.map(lambda a: a[0], net.apply(variables, x[None]))
-    K, score = dense_scores(out, (H, W))
-    cand = kp_lib.nms_mask(K, 2) & (K > threshold)
-    xy, vals, mask = kp_lib.top_k_positions(score, cand, top_k)
-    mask = mask & (vals > 0)
-    h, w = out["descriptors"].shape[:2]
-    uv = xy.astype(jnp.float32) * jnp.array([w / (W - 1), h / (H - 1)]) - 0.5
-    desc = sampling.l2_normalize(sampling.bicubic(out["descriptors"], uv))
+    xy, vals, mask, desc = sparse(out, out, x.shape[:2], top_k=top_k, threshold=threshold)
     r = jnp.array([rw, rh], jnp.float32)
     kpts = xy.astype(jnp.float32) * r
     if pixel_centre:

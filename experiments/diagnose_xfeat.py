@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
-from asymloc_jax import evaluation, keypoints as kp_lib, sampling, xfeat  # noqa: E402
+from asymloc_jax import evaluation, xfeat  # noqa: E402
 from results_xfeat import heldout_set  # noqa: E402
 
 COMBOS = {"tt": ("TT", "TT"), "st": ("SS", "TT"), "ss": ("SS", "SS"),
@@ -33,20 +33,15 @@ COMBOS = {"tt": ("TT", "TT"), "st": ("SS", "TT"), "ss": ("SS", "SS"),
 
 
 def hybrid(det, desc, k=2048):
-    """jitted image [H, W] -> features with det's keypoints and desc's descriptors (the
-    XFeat pipeline of xfeat.detect_and_compute, images already multiples of 32)."""
+    """jitted image [H, W] -> features with det's keypoints and desc's descriptors
+    (xfeat.sparse; images already multiples of 32, so no rescale)."""
 
     def one(img):
         x, _ = xfeat.preprocess(img[..., None])
-        H, W = x.shape[:2]
         o1 = jax.tree.map(lambda a: a[0], det.net.apply(det.variables, x[None]))
         o2 = jax.tree.map(lambda a: a[0], desc.net.apply(desc.variables, x[None]))
-        K, score = xfeat.dense_scores(o1, (H, W))
-        xy, vals, mask = kp_lib.top_k_positions(score, kp_lib.nms_mask(K, 2) & (K > 0.05), k)
-        h, w = o2["descriptors"].shape[:2]
-        uv = xy.astype(jnp.float32) * jnp.array([w / (W - 1), h / (H - 1)]) - 0.5
-        d = sampling.l2_normalize(sampling.bicubic(o2["descriptors"], uv))
-        return xy.astype(jnp.float32), d, mask & (vals > 0)
+        xy, _, mask, d = xfeat.sparse(o1, o2, x.shape[:2], top_k=k, threshold=0.05)
+        return xy.astype(jnp.float32), d, mask
 
     fn = jax.jit(one)
 

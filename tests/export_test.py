@@ -67,6 +67,11 @@ def _roundtrip(fmt, model, tmp_path, need):
             np.testing.assert_allclose(g, rr, atol=1e-4)
 
 
+@pytest.mark.parametrize("model", ["xfeat-s50k", "silk-s20k"])
+def test_stablehlo_file_roundtrip_for_students(model, tmp_path):
+    _roundtrip("stablehlo", model, tmp_path, [])
+
+
 @pytest.mark.parametrize("model", ["xfeat-s50k", "superpoint-s60k", "silk-s20k"])
 def test_onnx_export_matches_jax_forward_with_symbolic_batch(model, tmp_path):
     _roundtrip("onnx", model, tmp_path, ["jax2onnx", "onnx", "onnxruntime"])
