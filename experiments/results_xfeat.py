@@ -7,6 +7,8 @@ r"""Regenerates the XFeat tables of RESULTS.md from trained workdirs.
 in training) under known homographies, with the paper's random teacher/student
 assignment; (b) the real boat pair of ../shared/data/boat. For every student:
 teacher-teacher (tt), student-teacher (st, asymmetric) and student-student (ss).
+`experiments/tables_xfeat.py` reuses `eval_sets` and `evaluate_student` for the method
+and ablation tables.
 """
 
 import argparse
@@ -19,6 +21,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import data, hpatches  # noqa: E402
 from asymloc_jax.evaluate import hpatches_eval  # noqa: E402
+
+DEFAULT_SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                              "..", "shared")
+BOAT = "boat (real, 1 pair)"
 
 
 def heldout_set(root, seqs_per_image, seed=0):
@@ -39,11 +45,50 @@ def boat_set(root, shared):
     return root
 
 
+def heldout_name(seqs_per_image):
+    return f"held-out synthetic ({15 * seqs_per_image} pairs, 384x512)"
+
+
+def eval_sets(seqs_per_image, shared):
+    """{set name: HPatches-format root} in a fresh temporary folder (boat only when
+    `shared` holds it)."""
+    tmp = tempfile.mkdtemp()
+    sets = {heldout_name(seqs_per_image): heldout_set(os.path.join(tmp, "h"),
+                                                      seqs_per_image)}
+    b = boat_set(os.path.join(tmp, "b"), shared)
+    if b:
+        sets[BOAT] = b
+    return sets
+
+
+def evaluate_pairing(query, db, root, max_keypoints, assign="random"):
+    return hpatches_eval(query, db, root, assign=assign, resize="none",
+                         max_keypoints=max_keypoints, progress=False)["overall"]
+
+
+def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss")):
+    """{set name: {pairing: overall metrics}} for pairings among st (student query,
+    teacher map, random assignment) and ss."""
+    out = {}
+    for set_name, root in sets.items():
+        rows = {}
+        if "st" in pairings:
+            rows["st"] = evaluate_pairing(student, teacher, root, max_keypoints)
+        if "ss" in pairings:
+            rows["ss"] = evaluate_pairing(student, student, root, max_keypoints)
+        out[set_name] = rows
+    return out
+
+
+def acc3_se(r):
+    """Binomial standard error of acc@3 over the set's pairs."""
+    return (r["acc@3"] * (1 - r["acc@3"]) / r["num_pairs"]) ** 0.5
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
-    ap.add_argument("--shared", default=os.path.join(os.path.dirname(os.path.dirname(
-        os.path.abspath(__file__))), "..", "shared"))
+    ap.add_argument("--shared", default=DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4,
                     help="sequences (5 pairs each) per held-out photo")
@@ -51,42 +96,28 @@ def main():
     ap.add_argument("--json-out", default=None,
                     help="also write {label: {set: {pairing: metrics}}} as JSON")
     a = ap.parse_args()
-    tmp = tempfile.mkdtemp()
-    n = 15 * a.seqs_per_image
-    sets = {f"held-out synthetic ({n} pairs, 384x512)": (
-        heldout_set(os.path.join(tmp, "h"), a.seqs_per_image), "none")}
-    b = boat_set(os.path.join(tmp, "b"), a.shared)
-    if b:
-        sets["boat (real, 1 pair)"] = (b, "none")
+    from asymloc_jax import models
+
+    sets = eval_sets(a.seqs_per_image, a.shared)
     teacher = asymloc_jax.load_extractor("xfeat")
+    tt = {name: evaluate_pairing(teacher, teacher, root, a.max_keypoints)
+          for name, root in sets.items()}
     lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 |",
              "|---|---|---|---|---|---|---|---|"]
-    tt_cache, records = {}, {}
+    records = {}
     for item in a.students:
         label, wd = item.split("=", 1)
         s = asymloc_jax.load_extractor(wd)
-        from asymloc_jax import models
         params = models.stats(s.info["preset"])["params"]
-        for set_name, (root, resize) in sets.items():
-            if set_name not in tt_cache:
-                tt_cache[set_name] = hpatches_eval(teacher, teacher, root, resize=resize,
-                                                   max_keypoints=a.max_keypoints,
-                                                   progress=False)["overall"]
-            rows = {"tt": tt_cache[set_name],
-                    "st": hpatches_eval(s, teacher, root, assign="random", resize=resize,
-                                        max_keypoints=a.max_keypoints,
-                                        progress=False)["overall"],
-                    "ss": hpatches_eval(s, s, root, resize=resize,
-                                        max_keypoints=a.max_keypoints,
-                                        progress=False)["overall"]}
-            records.setdefault(label, {"workdir": wd})[set_name] = rows
-            n_pairs = rows["tt"]["num_pairs"]
+        res = evaluate_student(s, teacher, sets, a.max_keypoints)
+        records[label] = {"workdir": wd}
+        for set_name, rows in res.items():
+            rows = {"tt": tt[set_name], **rows}
+            records[label][set_name] = rows
             for pairing, r in rows.items():
-                se = (r["acc@3"] * (1 - r["acc@3"]) / n_pairs) ** 0.5  # binomial s.e.
                 lines.append(f"| {label} | {params:,} | {set_name} | {pairing} | "
-                             f"{r['acc@1']:.2f} | {r['acc@3']:.2f} +- {se:.2f} | "
-                             f"{r['acc@5']:.2f} | "
-                             f"{r['auc@3']:.2f} |")
+                             f"{r['acc@1']:.2f} | {r['acc@3']:.2f} +- {acc3_se(r):.2f} | "
+                             f"{r['acc@5']:.2f} | {r['auc@3']:.2f} |")
     table = "\n".join(lines)
     print(table)
     if a.out:

@@ -1,0 +1,201 @@
+r"""One command per table: the 0.17M XFeat-family method comparison (the paper's Table 1)
+and the appendix ablations, all at one short step budget, same data, steps and seed.
+
+    python experiments/tables_xfeat.py --table methods  [--steps 2000] [--workdir runs/xfeat_tables]
+    python experiments/tables_xfeat.py --table terms    # L_match only / L_KD only / both
+    python experiments/tables_xfeat.py --table lambda   # lambda_KD in {0, 1, 2, 4}
+    python experiments/tables_xfeat.py --table tau      # (tau_s, tau_t) as in the appendix
+    python experiments/tables_xfeat.py --table all
+
+Each setting trains (through `asymloc_jax.sweep`) into its own sub-folder of --workdir
+(`method=csd`, `lambda_kd=0`, ...; a setting shared by two tables trains once, and an
+interrupted run resumes), then is evaluated with `results_xfeat.py`'s protocol: the
+held-out set (random teacher/student assignment) and the boat pair. Evaluations are
+cached per folder in `heldout_eval.json`. `--eval-only` tabulates the finished folders
+and lists the missing ones without training. Writes `<workdir>/table_<name>.md`.
+"""
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import results_xfeat as rx  # noqa: E402
+
+ASYMLOC = {"loss.method": "asymloc"}  # the default setting, shared by every ablation
+# (label, asymmetric, setting, pairing reported): Table 1 reports naive both ways.
+METHODS = [
+    ("Standard", False, {"loss.method": "standard"}, "ss"),
+    ("Naive", False, {"loss.method": "naive"}, "ss"),
+    ("Naive", True, {"loss.method": "naive"}, "st"),
+    ("AML", True, {"loss.method": "aml"}, "st"),
+    ("RKD", True, {"loss.method": "rkd"}, "st"),
+    ("CSD", True, {"loss.method": "csd"}, "st"),
+    ("D3still", True, {"loss.method": "d3still"}, "st"),
+    ("AsymLoc", True, ASYMLOC, "st"),
+]
+TERMS = [("L_match only", {"loss.lambda_kd": "0"}),
+         ("L_KD only", {"loss.use_match": "False"}),
+         ("L_match + L_KD", ASYMLOC)]
+LAMBDA = [("0", {"loss.lambda_kd": "0"}), ("1", {"loss.lambda_kd": "1"}),
+          ("2", ASYMLOC), ("4", {"loss.lambda_kd": "4"})]
+TAU = [("1 / 1", {"loss.tau_s": "1", "loss.tau_t": "1"}), ("0.5 / 0.5", ASYMLOC),
+       ("0.1 / 0.1", {"loss.tau_s": "0.1", "loss.tau_t": "0.1"}),
+       ("0.5 / 0.1", {"loss.tau_t": "0.1"})]
+TABLES = {"methods": [m[2] for m in METHODS], "terms": [t[1] for t in TERMS],
+          "lambda": [t[1] for t in LAMBDA], "tau": [t[1] for t in TAU]}
+
+
+def settings_of(names):
+    """Distinct settings of the named tables, in order (shared ones once)."""
+    out = []
+    for n in names:
+        for s in TABLES[n]:
+            if s not in out:
+                out.append(s)
+    return out
+
+
+def folder(workdir, setting):
+    from asymloc_jax import sweep
+
+    return os.path.join(workdir, sweep.setting_name(setting))
+
+
+def finished(wd, steps):
+    """True when `wd` holds an exported student trained for exactly `steps` steps."""
+    if not os.path.exists(os.path.join(wd, "export", "student.json")):
+        return False
+    cfg = json.load(open(os.path.join(wd, "config.json")))
+    if cfg["train"]["steps"] != steps:
+        raise ValueError(f"{wd} was trained for {cfg['train']['steps']} steps, not "
+                         f"--steps {steps}; use another --workdir")
+    return True
+
+
+def cached_eval(wd, student_loader, teacher, sets, key, max_keypoints):
+    """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
+    this protocol's `key`."""
+    path = os.path.join(wd, "heldout_eval.json")
+    cache = json.load(open(path)) if os.path.exists(path) else {}
+    if key not in cache:
+        cache[key] = rx.evaluate_student(student_loader(wd), teacher, sets, max_keypoints)
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(cache, f, indent=1)
+        os.replace(tmp, path)
+    return cache[key]
+
+
+def fmt_metrics(r, se=True):
+    a3 = f"{r['acc@3']:.2f} +- {rx.acc3_se(r):.2f}" if se else f"{r['acc@3']:.2f}"
+    return [f"{r['acc@1']:.2f}", a3, f"{r['acc@5']:.2f}"]
+
+
+def methods_table(res, tt, sets):
+    """Table 1 layout: one row per (method, asymmetric or not), the pairing that row
+    reports (ss for symmetric, st for asymmetric), plus the other pairing's acc@3."""
+    names = list(sets)
+    head = ["Method", "Asym.", "pairing"]
+    for n in names:
+        head += [f"{n} acc@1", "acc@3", "acc@5"]
+    head += [f"other pairing acc@3 ({names[0]})"]
+    rows = [["Teacher (XFeat)", "", "tt"] + sum((fmt_metrics(tt[n]) for n in names), [])
+            + [""]]
+    for label, asym, setting, pairing in METHODS:
+        r = res.get(json.dumps(setting, sort_keys=True))
+        if r is None:
+            rows.append([label, "yes" if asym else "no", pairing] + ["not run"] * 3 * len(names)
+                        + [""])
+            continue
+        other = "ss" if pairing == "st" else "st"
+        rows.append([label, "yes" if asym else "no", pairing]
+                    + sum((fmt_metrics(r[n][pairing]) for n in names), [])
+                    + [f"{other} {r[names[0]][other]['acc@3']:.2f}"])
+    return markdown(head, rows)
+
+
+def ablation_table(entries, res, sets, first_col):
+    """One row per setting: st acc@1/3/5 on each set, ss acc@3 on the held-out set."""
+    names = list(sets)
+    head = [first_col]
+    for n in names:
+        head += [f"{n} st acc@1", "st acc@3", "st acc@5"]
+    head += [f"ss acc@3 ({names[0]})"]
+    rows = []
+    for label, setting in entries:
+        r = res.get(json.dumps(setting, sort_keys=True))
+        if r is None:
+            rows.append([label] + ["not run"] * (3 * len(names) + 1))
+            continue
+        rows.append([label] + sum((fmt_metrics(r[n]["st"]) for n in names), [])
+                    + [f"{r[names[0]]['ss']['acc@3']:.2f}"])
+    return markdown(head, rows)
+
+
+def markdown(head, rows):
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--table", choices=list(TABLES) + ["all"], required=True)
+    ap.add_argument("--steps", type=int, default=2000, help="student steps per setting")
+    ap.add_argument("--workdir", default=os.path.join("runs", "xfeat_tables"))
+    ap.add_argument("--eval-only", action="store_true",
+                    help="tabulate finished settings only; train nothing")
+    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--seqs-per-image", type=int, default=4)
+    a = ap.parse_args(argv)
+    import asymloc_jax
+    from asymloc_jax import sweep
+
+    names = list(TABLES) if a.table == "all" else [a.table]
+    settings = settings_of(names)
+    spec = f"experiments/xfeat.py:steps={a.steps}"
+    if not a.eval_only:
+        sweep.run(spec, settings, a.workdir)
+    sets = rx.eval_sets(a.seqs_per_image, a.shared)
+    key = f"seqs_per_image={a.seqs_per_image},max_keypoints={a.max_keypoints}," \
+          f"sets={'+'.join(sets)}"
+    teacher = asymloc_jax.load_extractor("xfeat")
+    tt = {n: rx.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
+          for n, root in sets.items()}
+    res, missing = {}, []
+    for s in settings:
+        wd = folder(a.workdir, s)
+        if not finished(wd, a.steps):
+            missing.append(wd)
+            continue
+        res[json.dumps(s, sort_keys=True)] = cached_eval(
+            wd, asymloc_jax.load_extractor, teacher, sets, key, a.max_keypoints)
+    budget = (f"0.17M XFeat-family students, {a.steps} steps each at 128x128, batch 4, "
+              f"seed 0; teacher-teacher acc@3 on {list(sets)[0]}: "
+              f"{tt[list(sets)[0]]['acc@3']:.2f}\n\n")
+    out = []
+    for n in names:
+        if n == "methods":
+            md = methods_table(res, tt, sets)
+        else:
+            entries, col = {"terms": (TERMS, "loss terms"),
+                            "lambda": (LAMBDA, "lambda_KD"),
+                            "tau": (TAU, "tau_s / tau_t")}[n]
+            md = ablation_table(entries, res, sets, col)
+        md = f"### {n}\n\n{budget}{md}"
+        os.makedirs(a.workdir, exist_ok=True)
+        with open(os.path.join(a.workdir, f"table_{n}.md"), "w") as f:
+            f.write(md)
+        out.append(md)
+    print("\n".join(out))
+    if missing:
+        print("not finished (train them without --eval-only):", *missing, sep="\n  ")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
