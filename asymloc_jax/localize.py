@@ -101,7 +101,7 @@ def _colmap_camera(cam):
 
 
 def build_map_pycolmap(db_feats, db_cams, db_poses, db_pairs, workdir, *,
-                       max_reproj=4.0):
+                       max_reproj=4.0, colmap_log_level=2):
     """The map through COLMAP's triangulator (pycolmap.triangulate_points), as hloc's
     triangulation does: a COLMAP database with the teacher keypoints (+0.5), the
     teacher-teacher MNN matches as CALIBRATED two-view geometries (an UNDEFINED config
@@ -109,6 +109,8 @@ def build_map_pycolmap(db_feats, db_cams, db_poses, db_pairs, workdir, *,
     the known poses; COLMAP triangulates, merges tracks and filters (max reprojection
     error `max_reproj` px). Returns the same {"points", "obs"} as build_map, plus the
     pycolmap Reconstruction under "reconstruction" (also written to workdir/sfm).
+    colmap_log_level: COLMAP's glog minloglevel while it runs (0 INFO, 1 WARNING,
+    2 ERROR: the default keeps its per-image INFO/WARNING lines out of CLI output).
     """
     import os
 
@@ -154,7 +156,12 @@ def build_map_pycolmap(db_feats, db_cams, db_poses, db_pairs, workdir, *,
     opts.mapper.filter_max_reproj_error = max_reproj
     out_dir = os.path.join(workdir, "sfm")
     os.makedirs(out_dir, exist_ok=True)
-    rec = pycolmap.triangulate_points(rec, db_path, workdir, out_dir, options=opts)
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = colmap_log_level
+    try:
+        rec = pycolmap.triangulate_points(rec, db_path, workdir, out_dir, options=opts)
+    finally:
+        pycolmap.logging.minloglevel = before
     points, obs = [], {}
     for pid, p3 in rec.points3D.items():
         idx = len(points)

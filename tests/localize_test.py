@@ -1,6 +1,8 @@
 """Asymmetric localisation end to end on a rendered scene: a textured plane seen by
 database cameras with known poses; query poses recovered within (0.25 m, 2 deg)."""
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -56,7 +58,7 @@ def test_rendered_plane_scene_localises_queries(scene, triangulation, tmp_path):
     assert out["recall"]["(0.25m,2.0deg)"] == 100.0, out["errors"]
 
 
-def test_pycolmap_map_points_lie_on_the_rendered_plane(scene, tmp_path):
+def test_pycolmap_map_points_lie_on_the_rendered_plane(scene, tmp_path, capfd):
     """COLMAP's triangulation of teacher matches recovers the scene: the plane z = 0
     (the texture spans +-5 m), observations reproject within a pixel."""
     require_xfeat_weights()
@@ -68,6 +70,11 @@ def test_pycolmap_map_points_lie_on_the_rendered_plane(scene, tmp_path):
     feats = {n: x.extract(imgs[n], 2048) for n in db}
     pairs = [(a, b) for i, a in enumerate(db) for b in db[i + 1:]]
     m = localize.build_map_pycolmap(feats, cams, poses, pairs, str(tmp_path))
+    glog = re.compile(r"^[IW]\d{8} ", re.M)  # COLMAP's INFO / WARNING lines
+    assert not glog.search(capfd.readouterr().err)  # quiet by default
+    localize.build_map_pycolmap(feats, cams, poses, pairs[:1], str(tmp_path / "v"),
+                                colmap_log_level=0)
+    assert glog.search(capfd.readouterr().err)  # and the level is honoured
     P = m["points"]
     assert len(P) > 500 and (tmp_path / "sfm" / "points3D.bin").exists()
     assert np.median(np.abs(P[:, 2])) < 0.05
