@@ -44,14 +44,14 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
             f1, fk = db.extract(i1, max_keypoints), query.extract(ik, max_keypoints)
         else:
             f1, fk = query.extract(i1, max_keypoints), db.extract(ik, max_keypoints)
-        err, n = evaluation.pair_error(f1, fk, H, size, ransac_threshold)
-        recs.append({"seq": seq, "k": k, "error": err, "matches": n, "db_image": 1 if
-                     db_first else k})
+        r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold)
+        recs.append({"seq": seq, "k": k, **r, "db_image": 1 if db_first else k})
     out = {"pairs": recs}
     for split in ("overall", "i", "v"):
-        e = [r["error"] for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
-        if e:
-            out[split] = evaluation.homography_summary(e)
+        sel = [r for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
+        if sel:
+            out[split] = {**evaluation.homography_summary([r["error"] for r in sel]),
+                          **evaluation.matching_summary(sel)}
     return out
 
 

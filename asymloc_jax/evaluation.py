@@ -69,9 +69,40 @@ def homography_summary(errors, thresholds=(1, 3, 5)):
     return out
 
 
-def pair_error(feats0, feats1, H_gt, size, ransac_threshold=3.0):
-    """features of image 0 and 1 (api dicts) -> corner error of the MNN+RANSAC estimate."""
+def correct_matches(kpts0, kpts1, pairs, H_gt, threshold=3.0):
+    """Number of matches (pairs [M, 2] into kpts0 [N0, 2] / kpts1 [N1, 2]) whose image-0
+    keypoint, warped by the ground truth H_gt, lands within `threshold` px of its
+    image-1 keypoint (the MMA numerator of D2-Net's HPatches protocol)."""
+    if len(pairs) == 0:
+        return 0
+    p = np.concatenate([kpts0[pairs[:, 0]].astype(np.float64),
+                        np.ones((len(pairs), 1))], 1) @ np.asarray(H_gt, np.float64).T
+    with np.errstate(all="ignore"):
+        d = np.linalg.norm(p[:, :2] / p[:, 2:3] - kpts1[pairs[:, 1]], axis=1)
+    return int(np.sum(d <= threshold))
+
+
+def pair_eval(feats0, feats1, H_gt, size, ransac_threshold=3.0):
+    """features of image 0 and 1 (api dicts) -> {"error": corner error of the MNN+RANSAC
+    estimate, "matches": MNN matches, "correct": those within 3 px under H_gt}."""
     pairs = matching.match_mnn_numpy(feats0["descriptors"], feats1["descriptors"])
     H = estimate_homography(feats0["keypoints"], feats1["keypoints"], pairs,
                             ransac_threshold)
-    return corner_error(H, H_gt, size[0], size[1]), len(pairs)
+    return {"error": corner_error(H, H_gt, size[0], size[1]), "matches": len(pairs),
+            "correct": correct_matches(feats0["keypoints"], feats1["keypoints"], pairs,
+                                       H_gt)}
+
+
+def pair_error(feats0, feats1, H_gt, size, ransac_threshold=3.0):
+    """(corner error of the MNN+RANSAC estimate, number of MNN matches)."""
+    r = pair_eval(feats0, feats1, H_gt, size, ransac_threshold)
+    return r["error"], r["matches"]
+
+
+def matching_summary(records):
+    """Per-pair {"matches", "correct"} -> mma@3 (mean over pairs of correct / matches,
+    0 for a pair without matches) and the mean number of correct matches."""
+    if not records:
+        return {"mma@3": 0.0, "correct@3": 0.0}
+    return {"mma@3": float(np.mean([r["correct"] / max(r["matches"], 1) for r in records])),
+            "correct@3": float(np.mean([r["correct"] for r in records]))}

@@ -102,8 +102,8 @@ def main():
     teacher = asymloc_jax.load_extractor("xfeat")
     tt = {name: evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for name, root in sets.items()}
-    lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 "
+             "| MMA@3 |", "|---|---|---|---|---|---|---|---|---|"]
     records = {}
     for item in a.students:
         label, wd = item.split("=", 1)
@@ -117,7 +117,8 @@ def main():
             for pairing, r in rows.items():
                 lines.append(f"| {label} | {params:,} | {set_name} | {pairing} | "
                              f"{r['acc@1']:.2f} | {r['acc@3']:.2f} +- {acc3_se(r):.2f} | "
-                             f"{r['acc@5']:.2f} | {r['auc@3']:.2f} |")
+                             f"{r['acc@5']:.2f} | {r['auc@3']:.2f} | "
+                             f"{r['mma@3']:.3f} |")
     table = "\n".join(lines)
     print(table)
     if a.out:

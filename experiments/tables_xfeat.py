@@ -89,9 +89,12 @@ def cached_eval(wd, student_loader, teacher, sets, key, max_keypoints):
     return cache[key]
 
 
-def fmt_metrics(r, se=True):
-    a3 = f"{r['acc@3']:.2f} +- {rx.acc3_se(r):.2f}" if se else f"{r['acc@3']:.2f}"
-    return [f"{r['acc@1']:.2f}", a3, f"{r['acc@5']:.2f}"]
+def fmt_metrics(r):
+    """acc@1, acc@3 (+- binomial s.e.), acc@5, MMA@3 (the fraction of MNN matches within
+    3 px, averaged over pairs: a finer signal than acc when budgets are short)."""
+    mma = f"{r['mma@3']:.3f}" if "mma@3" in r else ""
+    return [f"{r['acc@1']:.2f}", f"{r['acc@3']:.2f} +- {rx.acc3_se(r):.2f}",
+            f"{r['acc@5']:.2f}", mma]
 
 
 def methods_table(res, tt, sets):
@@ -100,14 +103,14 @@ def methods_table(res, tt, sets):
     names = list(sets)
     head = ["Method", "Asym.", "pairing"]
     for n in names:
-        head += [f"{n} acc@1", "acc@3", "acc@5"]
+        head += [f"{n} acc@1", "acc@3", "acc@5", "MMA@3"]
     head += [f"other pairing acc@3 ({names[0]})"]
     rows = [["Teacher (XFeat)", "", "tt"] + sum((fmt_metrics(tt[n]) for n in names), [])
             + [""]]
     for label, asym, setting, pairing in METHODS:
         r = res.get(json.dumps(setting, sort_keys=True))
         if r is None:
-            rows.append([label, "yes" if asym else "no", pairing] + ["not run"] * 3 * len(names)
+            rows.append([label, "yes" if asym else "no", pairing] + ["not run"] * 4 * len(names)
                         + [""])
             continue
         other = "ss" if pairing == "st" else "st"
@@ -118,17 +121,18 @@ def methods_table(res, tt, sets):
 
 
 def ablation_table(entries, res, sets, first_col):
-    """One row per setting: st acc@1/3/5 on each set, ss acc@3 on the held-out set."""
+    """One row per setting: st acc@1/3/5 and MMA@3 on each set, ss acc@3 on the held-out
+    set."""
     names = list(sets)
     head = [first_col]
     for n in names:
-        head += [f"{n} st acc@1", "st acc@3", "st acc@5"]
+        head += [f"{n} st acc@1", "st acc@3", "st acc@5", "st MMA@3"]
     head += [f"ss acc@3 ({names[0]})"]
     rows = []
     for label, setting in entries:
         r = res.get(json.dumps(setting, sort_keys=True))
         if r is None:
-            rows.append([label] + ["not run"] * (3 * len(names) + 1))
+            rows.append([label] + ["not run"] * (4 * len(names) + 1))
             continue
         rows.append([label] + sum((fmt_metrics(r[n]["st"]) for n in names), [])
                     + [f"{r[names[0]]['ss']['acc@3']:.2f}"])

@@ -28,6 +28,23 @@ def test_corner_error_accuracy_and_auc_hand_cases():
                                           np.array([[0, 0], [1, 1], [2, 2]])) is None
 
 
+def test_correct_matches_and_mma_hand_cases():
+    # H_gt: x + 10, y * 2. Match 0 lands exactly; match 1 is 2.9 px off (counts);
+    # match 2 is 3.1 px off (does not); match 3's image-1 point is 5 px off.
+    H = np.array([[1, 0, 10.0], [0, 2, 0], [0, 0, 1]])
+    k0 = np.array([[0, 0], [1, 1], [2, 2], [3, 3]], np.float32)
+    k1 = np.array([[10, 0], [11, 4.9], [12 + 3.1, 4], [13, 11]], np.float32)
+    pairs = np.array([[0, 0], [1, 1], [2, 2], [3, 3]])
+    assert evaluation.correct_matches(k0, k1, pairs, H) == 2
+    assert evaluation.correct_matches(k0, k1, pairs[:1], H, threshold=0.5) == 1
+    assert evaluation.correct_matches(k0, k1, pairs[:0], H) == 0
+    s = evaluation.matching_summary([{"matches": 4, "correct": 2},
+                                     {"matches": 0, "correct": 0},
+                                     {"matches": 10, "correct": 10}])
+    assert s["mma@3"] == pytest.approx((0.5 + 0 + 1) / 3)
+    assert s["correct@3"] == pytest.approx(4.0)
+
+
 def test_synthetic_hpatches_through_loader_and_cli(tmp_path):
     require_xfeat_weights()
     imgs, names = data.builtin_images("heldout")

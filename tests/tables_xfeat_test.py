@@ -17,8 +17,8 @@ def _module():
     return mod
 
 
-def _metrics(a1, a3, a5, n=4):
-    return {"acc@1": a1, "acc@3": a3, "acc@5": a5, "num_pairs": n}
+def _metrics(a1, a3, a5, n=4, mma=0.125):
+    return {"acc@1": a1, "acc@3": a3, "acc@5": a5, "num_pairs": n, "mma@3": mma}
 
 
 def test_shared_settings_train_once_under_the_sweep_folder_names():
@@ -42,7 +42,7 @@ def test_methods_table_reports_ss_for_symmetric_rows_and_st_for_asymmetric():
     res.pop(json.dumps({"loss.method": "rkd"}, sort_keys=True))
     md = t.methods_table(res, {"H": _metrics(0.5, 0.75, 1.0)}, sets).splitlines()
     rows = {(r.split(" | ")[0].lstrip("| "), r.split(" | ")[1]): r for r in md[2:]}
-    assert "| tt | 0.50 | 0.75 +- 0.22 |" in rows[("Teacher (XFeat)", "")]
+    assert "| tt | 0.50 | 0.75 +- 0.22 | 1.00 | 0.125 |" in rows[("Teacher (XFeat)", "")]
     # Naive is METHODS index 1 and 2 but one training (the entry written last, i = 2):
     # the sym row shows its ss (0.25), the asym row its st (0.20); hand-computed s.e.
     # sqrt(.25 * .75 / 4) = 0.22 and sqrt(.2 * .8 / 4) = 0.20
