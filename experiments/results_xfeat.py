@@ -7,6 +7,8 @@ r"""Regenerates the XFeat tables of RESULTS.md from trained workdirs.
 in training) under known homographies, with the paper's random teacher/student
 assignment; (b) the real boat pair of ../shared/data/boat. For every student:
 teacher-teacher (tt), student-teacher (st, asymmetric) and student-student (ss).
+`--teacher` takes another map model (a preset or a workdir, e.g. a SiLK teacher trained
+by the teacher stage: `--teacher runs/silk_t/teacher`).
 `experiments/tables_xfeat.py` reuses `eval_sets` and `evaluate_student` for the method
 and ablation tables.
 """
@@ -89,6 +91,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
     ap.add_argument("--shared", default=DEFAULT_SHARED)
+    ap.add_argument("--teacher", default="xfeat", help="map model: preset or workdir")
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4,
                     help="sequences (5 pairs each) per held-out photo")
@@ -99,7 +102,7 @@ def main():
     from asymloc_jax import models
 
     sets = eval_sets(a.seqs_per_image, a.shared)
-    teacher = asymloc_jax.load_extractor("xfeat")
+    teacher = asymloc_jax.load_extractor(a.teacher)
     tt = {name: evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for name, root in sets.items()}
     lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 "
