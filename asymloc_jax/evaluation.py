@@ -29,18 +29,22 @@ def estimate_homography(kpts0, kpts1, pairs, threshold=3.0):
     return H
 
 
+def warp_points(H, pts):
+    """NumPy float64 twin of geometry.apply_homography for host-side metrics:
+    H [3, 3], pts [N, 2] -> [N, 2] (inf/nan where a point maps to infinity)."""
+    p = np.concatenate([np.asarray(pts, np.float64), np.ones((len(pts), 1))], 1)
+    p = p @ np.asarray(H, np.float64).T
+    with np.errstate(all="ignore"):
+        return p[:, :2] / p[:, 2:3]
+
+
 def corner_error(H_est, H_gt, width, height, convention="superpoint"):
     """Mean corner error in pixels (inf for a missing or degenerate estimate)."""
     if H_est is None:
         return float("inf")
     c = np.asarray(geometry.image_corners(width, height, convention), np.float64)
-
-    def warp(H):
-        p = np.concatenate([c, np.ones((4, 1))], 1) @ np.asarray(H, np.float64).T
-        return p[:, :2] / p[:, 2:3]
-
     with np.errstate(all="ignore"):
-        e = np.linalg.norm(warp(H_est) - warp(H_gt), axis=1).mean()
+        e = np.linalg.norm(warp_points(H_est, c) - warp_points(H_gt, c), axis=1).mean()
     return float(e) if np.isfinite(e) else float("inf")
 
 
@@ -75,10 +79,8 @@ def correct_matches(kpts0, kpts1, pairs, H_gt, threshold=3.0):
     image-1 keypoint (the MMA numerator of D2-Net's HPatches protocol)."""
     if len(pairs) == 0:
         return 0
-    p = np.concatenate([kpts0[pairs[:, 0]].astype(np.float64),
-                        np.ones((len(pairs), 1))], 1) @ np.asarray(H_gt, np.float64).T
     with np.errstate(all="ignore"):
-        d = np.linalg.norm(p[:, :2] / p[:, 2:3] - kpts1[pairs[:, 1]], axis=1)
+        d = np.linalg.norm(warp_points(H_gt, kpts0[pairs[:, 0]]) - kpts1[pairs[:, 1]], axis=1)
     return int(np.sum(d <= threshold))
 
 

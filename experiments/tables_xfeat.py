@@ -22,6 +22,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 
 ASYMLOC = {"loss.method": "asymloc"}  # the default setting, shared by every ablation
@@ -75,13 +76,14 @@ def finished(wd, steps):
     return True
 
 
-def cached_eval(wd, student_loader, teacher, sets, key, max_keypoints):
+def cached_eval(wd, teacher, sets, key, max_keypoints):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
     this protocol's `key`."""
     path = os.path.join(wd, "heldout_eval.json")
     cache = json.load(open(path)) if os.path.exists(path) else {}
     if key not in cache:
-        cache[key] = rx.evaluate_student(student_loader(wd), teacher, sets, max_keypoints)
+        cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
+                                         max_keypoints)
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
             json.dump(cache, f, indent=1)
@@ -156,7 +158,6 @@ def main(argv=None):
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
     a = ap.parse_args(argv)
-    import asymloc_jax
     from asymloc_jax import sweep
 
     names = list(TABLES) if a.table == "all" else [a.table]
@@ -176,8 +177,8 @@ def main(argv=None):
         if not finished(wd, a.steps):
             missing.append(wd)
             continue
-        res[json.dumps(s, sort_keys=True)] = cached_eval(
-            wd, asymloc_jax.load_extractor, teacher, sets, key, a.max_keypoints)
+        res[json.dumps(s, sort_keys=True)] = cached_eval(wd, teacher, sets, key,
+                                                         a.max_keypoints)
     budget = (f"0.17M XFeat-family students, {a.steps} steps each at 128x128, batch 4, "
               f"seed 0; teacher-teacher acc@3 on {list(sets)[0]}: "
               f"{tt[list(sets)[0]]['acc@3']:.2f}\n\n")

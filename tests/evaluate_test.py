@@ -36,6 +36,10 @@ def test_correct_matches_and_mma_hand_cases():
     k1 = np.array([[10, 0], [11, 4.9], [12 + 3.1, 4], [13, 11]], np.float32)
     pairs = np.array([[0, 0], [1, 1], [2, 2], [3, 3]])
     assert evaluation.correct_matches(k0, k1, pairs, H) == 2
+    import cv2  # warp_points against OpenCV on a projective H
+    Hp = np.array([[1.1, 0.2, 3.0], [-0.1, 0.9, 5.0], [1e-3, 2e-3, 1.0]])
+    ref = cv2.perspectiveTransform(k1[None].astype(np.float64), Hp)[0]
+    np.testing.assert_allclose(evaluation.warp_points(Hp, k1), ref, rtol=1e-9)
     assert evaluation.correct_matches(k0, k1, pairs[:1], H, threshold=0.5) == 1
     assert evaluation.correct_matches(k0, k1, pairs[:0], H) == 0
     s = evaluation.matching_summary([{"matches": 4, "correct": 2},
