@@ -103,8 +103,12 @@ def pair_error(feats0, feats1, H_gt, size, ransac_threshold=3.0):
 
 def matching_summary(records):
     """Per-pair {"matches", "correct"} -> mma@3 (mean over pairs of correct / matches,
-    0 for a pair without matches) and the mean number of correct matches."""
+    0 for a pair without matches), its standard error over pairs (mma@3_se: sample
+    standard deviation / sqrt(pairs), 0 below two pairs) and the mean number of
+    correct matches."""
     if not records:
-        return {"mma@3": 0.0, "correct@3": 0.0}
-    return {"mma@3": float(np.mean([r["correct"] / max(r["matches"], 1) for r in records])),
+        return {"mma@3": 0.0, "mma@3_se": 0.0, "correct@3": 0.0}
+    per = np.array([r["correct"] / max(r["matches"], 1) for r in records], np.float64)
+    se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
+    return {"mma@3": float(np.mean(per)), "mma@3_se": se,
             "correct@3": float(np.mean([r["correct"] for r in records]))}

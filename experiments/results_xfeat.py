@@ -22,6 +22,7 @@ import tempfile
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import data, hpatches  # noqa: E402
+from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
 from asymloc_jax.evaluate import hpatches_eval  # noqa: E402
 
 DEFAULT_SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
@@ -70,7 +71,9 @@ def evaluate_pairing(query, db, root, max_keypoints, assign="random"):
 
 def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss")):
     """{set name: {pairing: overall metrics}} for pairings among st (student query,
-    teacher map, random assignment) and ss."""
+    teacher map, random assignment) and ss. Each image's features are computed once
+    per model (pass the teacher as a CachedExtractor to share it across students)."""
+    student = CachedExtractor(student)
     out = {}
     for set_name, root in sets.items():
         rows = {}
@@ -85,6 +88,13 @@ def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss"
 def acc3_se(r):
     """Binomial standard error of acc@3 over the set's pairs."""
     return (r["acc@3"] * (1 - r["acc@3"]) / r["num_pairs"]) ** 0.5
+
+
+def fmt_mma(r):
+    """MMA@3 with its standard error over pairs when the record has one."""
+    if "mma@3" not in r:
+        return ""
+    return f"{r['mma@3']:.3f}" + (f" +- {r['mma@3_se']:.3f}" if "mma@3_se" in r else "")
 
 
 def main():
@@ -102,11 +112,11 @@ def main():
     from asymloc_jax import models
 
     sets = eval_sets(a.seqs_per_image, a.shared)
-    teacher = asymloc_jax.load_extractor(a.teacher)
+    teacher = CachedExtractor(asymloc_jax.load_extractor(a.teacher))
     tt = {name: evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for name, root in sets.items()}
     lines = ["| student | params | set | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | AUC@3 "
-             "| MMA@3 |", "|---|---|---|---|---|---|---|---|---|"]
+             "| MMA@3 (+- s.e.) |", "|---|---|---|---|---|---|---|---|---|"]
     records = {}
     for item in a.students:
         label, wd = item.split("=", 1)
@@ -121,7 +131,7 @@ def main():
                 lines.append(f"| {label} | {params:,} | {set_name} | {pairing} | "
                              f"{r['acc@1']:.2f} | {r['acc@3']:.2f} +- {acc3_se(r):.2f} | "
                              f"{r['acc@5']:.2f} | {r['auc@3']:.2f} | "
-                             f"{r['mma@3']:.3f} |")
+                             f"{fmt_mma(r)} |")
     table = "\n".join(lines)
     print(table)
     if a.out:

@@ -78,10 +78,12 @@ def finished(wd, steps):
 
 def cached_eval(wd, teacher, sets, key, max_keypoints):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
-    this protocol's `key`."""
+    this protocol's `key` (entries written before MMA had a standard error are redone)."""
     path = os.path.join(wd, "heldout_eval.json")
     cache = json.load(open(path)) if os.path.exists(path) else {}
-    if key not in cache:
+    stale = key in cache and any("mma@3_se" not in r for rows in cache[key].values()
+                                 for r in rows.values())
+    if key not in cache or stale:
         cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
                                          max_keypoints)
         tmp = path + ".tmp"
@@ -92,11 +94,11 @@ def cached_eval(wd, teacher, sets, key, max_keypoints):
 
 
 def fmt_metrics(r):
-    """acc@1, acc@3 (+- binomial s.e.), acc@5, MMA@3 (the fraction of MNN matches within
-    3 px, averaged over pairs: a finer signal than acc when budgets are short)."""
-    mma = f"{r['mma@3']:.3f}" if "mma@3" in r else ""
+    """acc@1, acc@3 (+- binomial s.e.), acc@5, MMA@3 (+- s.e. over pairs; the fraction
+    of MNN matches within 3 px, averaged over pairs: a finer signal than acc when
+    budgets are short)."""
     return [f"{r['acc@1']:.2f}", f"{r['acc@3']:.2f} +- {rx.acc3_se(r):.2f}",
-            f"{r['acc@5']:.2f}", mma]
+            f"{r['acc@5']:.2f}", rx.fmt_mma(r)]
 
 
 def methods_table(res, tt, sets):
@@ -105,7 +107,7 @@ def methods_table(res, tt, sets):
     names = list(sets)
     head = ["Method", "Asym.", "pairing"]
     for n in names:
-        head += [f"{n} acc@1", "acc@3", "acc@5", "MMA@3"]
+        head += [f"{n} acc@1", "acc@3", "acc@5", "MMA@3 (+- s.e.)"]
     head += [f"other pairing acc@3 ({names[0]})"]
     rows = [["Teacher (XFeat)", "", "tt"] + sum((fmt_metrics(tt[n]) for n in names), [])
             + [""]]
@@ -128,7 +130,7 @@ def ablation_table(entries, res, sets, first_col):
     names = list(sets)
     head = [first_col]
     for n in names:
-        head += [f"{n} st acc@1", "st acc@3", "st acc@5", "st MMA@3"]
+        head += [f"{n} st acc@1", "st acc@3", "st acc@5", "st MMA@3 (+- s.e.)"]
     head += [f"ss acc@3 ({names[0]})"]
     rows = []
     for label, setting in entries:
@@ -168,7 +170,7 @@ def main(argv=None):
     sets = rx.eval_sets(a.seqs_per_image, a.shared)
     key = f"seqs_per_image={a.seqs_per_image},max_keypoints={a.max_keypoints}," \
           f"sets={'+'.join(sets)}"
-    teacher = asymloc_jax.load_extractor("xfeat")
+    teacher = rx.CachedExtractor(asymloc_jax.load_extractor("xfeat"))
     tt = {n: rx.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for n, root in sets.items()}
     res, missing = {}, []

@@ -51,6 +51,9 @@ def test_methods_table_reports_ss_for_symmetric_rows_and_st_for_asymmetric():
     assert "| st | 0.00 | 0.20 +- 0.20 |" in rows[("Naive", "yes")]
     assert rows[("Naive", "yes")].endswith("| ss 0.25 |")
     assert "not run" in rows[("RKD", "yes")]
+    # with a standard error over pairs, MMA@3 carries it
+    cells = t.fmt_metrics({**_metrics(0.0, 0.5, 1.0), "mma@3_se": 0.0104})
+    assert cells == ["0.00", "0.50 +- 0.25", "1.00", "0.125 +- 0.010"]
 
 
 def test_a_folder_trained_for_another_budget_is_refused(tmp_path):
