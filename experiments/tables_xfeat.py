@@ -12,7 +12,9 @@ Each setting trains (through `asymloc_jax.sweep`) into its own sub-folder of --w
 interrupted run resumes), then is evaluated with `results_xfeat.py`'s protocol: the
 held-out set (random teacher/student assignment) and the boat pair. Evaluations are
 cached per folder in `heldout_eval.json`. `--eval-only` tabulates the finished folders
-and lists the missing ones without training. Writes `<workdir>/table_<name>.md`.
+and lists the missing ones without training. `--only method=csd method=asymloc` trains
+and evaluates just those rows (folder names; the others read "not run"), e.g. to test a
+ranking at a longer budget. Writes `<workdir>/table_<name>.md`.
 """
 
 import argparse
@@ -57,6 +59,20 @@ def settings_of(names):
             if s not in out:
                 out.append(s)
     return out
+
+
+def select(settings, only):
+    """The settings whose folder names are in `only` (all when `only` is empty)."""
+    from asymloc_jax import sweep
+
+    if not only:
+        return settings
+    names = {sweep.setting_name(s): s for s in settings}
+    unknown = [o for o in only if o not in names]
+    if unknown:
+        raise SystemExit(f"--only {' '.join(unknown)}: not a row of these tables; "
+                         f"choose from {' '.join(names)}")
+    return [names[o] for o in only]
 
 
 def folder(workdir, setting):
@@ -156,6 +172,8 @@ def main(argv=None):
     ap.add_argument("--workdir", default=os.path.join("runs", "xfeat_tables"))
     ap.add_argument("--eval-only", action="store_true",
                     help="tabulate finished settings only; train nothing")
+    ap.add_argument("--only", nargs="*", default=(),
+                    help="folder names of the rows to train / evaluate (method=csd ...)")
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
@@ -163,7 +181,7 @@ def main(argv=None):
     from asymloc_jax import sweep
 
     names = list(TABLES) if a.table == "all" else [a.table]
-    settings = settings_of(names)
+    settings = select(settings_of(names), a.only)
     spec = f"experiments/xfeat.py:steps={a.steps}"
     if not a.eval_only:
         sweep.run(spec, settings, a.workdir)

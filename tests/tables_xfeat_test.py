@@ -65,3 +65,13 @@ def test_a_folder_trained_for_another_budget_is_refused(tmp_path):
     with pytest.raises(ValueError, match="12000 steps"):
         t.finished(str(tmp_path), 2000)
     assert not t.finished(str(tmp_path / "nothing"), 2000)
+
+
+def test_only_selects_rows_by_folder_name_and_rejects_unknown_ones():
+    t = _module()
+    s = t.settings_of(["methods"])
+    assert t.select(s, ()) == s
+    assert t.select(s, ["method=csd", "method=asymloc"]) == [
+        {"loss.method": "csd"}, {"loss.method": "asymloc"}]
+    with pytest.raises(SystemExit, match="lambda_kd=4: not a row.*method=rkd"):
+        t.select(s, ["lambda_kd=4"])
