@@ -17,6 +17,10 @@ frozen teacher runs on both images and the loss's own positions are drawn
 
 A target near uniform, or one whose mass sits on high-confidence columns rather than on
 the correspondence, gives L_KD little to teach about matching.
+
+It also reports w at the teacher's own `--keypoints` (default 2048) detections on the
+first `--photos` full training photos: the fraction above tau_d is the share of the
+keypoints used at test time whose descriptors L_match supervises.
 """
 
 import argparse
@@ -83,6 +87,27 @@ def teacher_samples(cfg, batches, per_cell, num_positions):
     return out
 
 
+def keypoint_confidence(cfg, tvars, photos, k):
+    """w [sum of keypoints] of the teacher at its own top-k keypoints on `photos` full
+    training photos (cropped to the family's input multiple)."""
+    from asymloc_jax import api
+
+    tnet, fam = models.build(cfg.teacher.preset)
+    ex = api.Extractor(cfg.teacher.preset, tvars, info={"preset": cfg.teacher.preset})
+    src = data.ImageSource(cfg.data.folder or None, "train")
+    m = max(fam.input_multiple, 32 if fam.name == "xfeat" else 1)
+    out = []
+    for i in range(min(photos, len(src))):
+        g = np.asarray(src.get(i), np.float32)
+        g = g[: g.shape[0] // m * m, : g.shape[1] // m * m]
+        arr, consts = ts.split_dense(fam.dense(tnet, tnet.apply(
+            tvars, jnp.asarray(g)[None, ..., None], train=False)))
+        dense = {k_: v[0] for k_, v in arr.items()} | consts
+        kp = ex.extract(g, k)["keypoints"]
+        out.append(np.asarray(objectives.sample_features(dense, jnp.asarray(kp))["w"]))
+    return np.concatenate(out)
+
+
 def report(samples, tau_d, taus):
     """Markdown lines for one position mode."""
     w = np.concatenate([s[0] for s in samples])
@@ -105,6 +130,8 @@ def main(argv=None):
     ap.add_argument("--config", default="experiments/xfeat.py")
     ap.add_argument("--batches", type=int, default=6)
     ap.add_argument("--taus", default="1,0.5,0.25,0.1")
+    ap.add_argument("--keypoints", type=int, default=2048)
+    ap.add_argument("--photos", type=int, default=8)
     a, rest = ap.parse_known_args(argv)
     cfg, _ = config_lib.load_config(a.config)
     for item in rest:  # --config.key=value overrides, as for train
@@ -122,6 +149,12 @@ def main(argv=None):
         lines += [f"### {name}", ""]
         lines += report(teacher_samples(cfg, a.batches, per_cell, n), cfg.loss.tau_d, taus)
         lines.append("")
+    tvars = train.load_teacher(cfg, None)
+    w = keypoint_confidence(cfg, tvars, a.photos, a.keypoints)
+    thr = sorted({cfg.loss.tau_d, 0.25, 0.1, 0.05}, reverse=True)
+    lines += [f"### w at the teacher's top-{a.keypoints} keypoints ({a.photos} training "
+              f"photos, full size)", "", f"median {np.median(w):.3f}; "
+              + ", ".join(f"fraction > {t:g}: {np.mean(w > t):.3f}" for t in thr), ""]
     print("\n".join(lines))
 
 

@@ -5,6 +5,7 @@ and the appendix ablations, all at one short step budget, same data, steps and s
     python experiments/tables_xfeat.py --table terms    # L_match only / L_KD only / both
     python experiments/tables_xfeat.py --table lambda   # lambda_KD in {0, 1, 2, 4}
     python experiments/tables_xfeat.py --table tau      # (tau_s, tau_t) as in the appendix
+    python experiments/tables_xfeat.py --table tau_d    # the L_match confidence threshold
     python experiments/tables_xfeat.py --table all
 
 Each setting trains (through `asymloc_jax.sweep`) into its own sub-folder of --workdir
@@ -47,8 +48,12 @@ LAMBDA = [("0", {"loss.lambda_kd": "0"}), ("1", {"loss.lambda_kd": "1"}),
 TAU = [("1 / 1", {"loss.tau_s": "1", "loss.tau_t": "1"}), ("0.5 / 0.5", ASYMLOC),
        ("0.1 / 0.1", {"loss.tau_s": "0.1", "loss.tau_t": "0.1"}),
        ("0.5 / 0.1", {"loss.tau_t": "0.1"})]
+# tau_d: our XFeat default 0.25 keeps about half of the teacher's 2048 keypoints per
+# training photo, 0.1 nearly all (experiments/diagnose_kd.py); the paper uses 0.65 (SiLK).
+TAU_D = [("0.25", ASYMLOC), ("0.1", {"loss.tau_d": "0.1"})]
 TABLES = {"methods": [m[2] for m in METHODS], "terms": [t[1] for t in TERMS],
-          "lambda": [t[1] for t in LAMBDA], "tau": [t[1] for t in TAU]}
+          "lambda": [t[1] for t in LAMBDA], "tau": [t[1] for t in TAU],
+          "tau_d": [t[1] for t in TAU_D]}
 
 
 def settings_of(names):
@@ -209,7 +214,8 @@ def main(argv=None):
         else:
             entries, col = {"terms": (TERMS, "loss terms"),
                             "lambda": (LAMBDA, "lambda_KD"),
-                            "tau": (TAU, "tau_s / tau_t")}[n]
+                            "tau": (TAU, "tau_s / tau_t"),
+                            "tau_d": (TAU_D, "tau_d")}[n]
             md = ablation_table(entries, res, sets, col)
         md = f"### {n}\n\n{budget}{md}"
         os.makedirs(a.workdir, exist_ok=True)
