@@ -111,6 +111,7 @@ def pareto_figure(rows, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker as mticker
 
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
     methods = sorted({r["method"] for r in rows})
@@ -135,6 +136,11 @@ def pareto_figure(rows, path):
             ax.set_yticks([])
             continue
         ax.set_xscale("log")
+        # ticks at 1, 2, 5 x 10^k with plain labels (the default crowds 2-9 x 10^k)
+        ax.xaxis.set_major_locator(mticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_minor_formatter(mticker.NullFormatter())
+        ax.xaxis.set_major_formatter(mticker.FuncFormatter(
+            (lambda v, _: f"{v:g}") if kind == "gmacs" else (lambda v, _: f"{v / 1e6:g}M")))
         ax.set_xlabel("online GMACs at 480x640" if kind == "gmacs" else
                       "online parameters")
         ax.set_ylabel(metric if kind == "gmacs" else f"{metric} / GMAC")
