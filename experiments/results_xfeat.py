@@ -85,6 +85,15 @@ def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss"
     return out
 
 
+def release_compiled():
+    """Drop JAX's compiled functions after a student is done. Each student compiles its
+    own XLA executables; a dozen in one process exhausted this VM's memory-map limit
+    (LLVM "Cannot allocate memory") in session 4. Cached features are kept."""
+    import jax
+
+    jax.clear_caches()
+
+
 def acc3_se(r):
     """Binomial standard error of acc@3 over the set's pairs."""
     return (r["acc@3"] * (1 - r["acc@3"]) / r["num_pairs"]) ** 0.5
@@ -123,6 +132,7 @@ def main():
         s = asymloc_jax.load_extractor(wd)
         params = models.stats(s.info["preset"])["params"]
         res = evaluate_student(s, teacher, sets, a.max_keypoints)
+        release_compiled()
         records[label] = {"workdir": wd}
         for set_name, rows in res.items():
             rows = {"tt": tt[set_name], **rows}

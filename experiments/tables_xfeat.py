@@ -107,6 +107,7 @@ def cached_eval(wd, teacher, sets, key, max_keypoints):
     if key not in cache or stale:
         cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
                                          max_keypoints)
+        rx.release_compiled()
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
             json.dump(cache, f, indent=1)
