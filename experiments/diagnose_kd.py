@@ -56,16 +56,23 @@ def weighted(S, wa, wb, tau_t):
     return (wa / tau_t)[:, None] * S * (wb / tau_t)[None, :]
 
 
-def teacher_samples(cfg, batches, per_cell, num_positions):
-    """[(wa [n], wb [n], S [n, n])] at valid positions of `batches` training batches."""
-    tnet, fam = models.build(cfg.teacher.preset)
+def load_frozen_teacher(cfg):
+    """(net, family, variables) of the config's teacher."""
     if not cfg.teacher.checkpoint and cfg.teacher.preset != "xfeat":
         raise SystemExit(f"teacher {cfg.teacher.preset!r} has no pretrained weights: pass "
                          "--config.teacher.checkpoint=WORKDIR (a teacher-stage workdir)")
-    tvars = train.load_teacher(cfg, None)
+    tnet, fam = models.build(cfg.teacher.preset)
+    return tnet, fam, train.load_teacher(cfg, None)
+
+
+def teacher_samples(cfg, teacher, batches, modes):
+    """{mode name: [(wa [n], wb [n], S [n, n])]} at the valid positions of `batches`
+    training batches; modes: [(name, per_cell, num_positions)]. The teacher runs once
+    per batch for all modes."""
+    tnet, fam, tvars = teacher
     src = data.ImageSource(cfg.data.folder or None, "train")
     bsz = cfg.data.batch_size
-    out = []
+    out = {name: [] for name, _, _ in modes}
     for step in range(batches):
         batch = data.make_batch(src, cfg.seed, step, bsz, cfg.data)
         images = jnp.concatenate([batch["image_a"], batch["image_b"]], 0)
@@ -74,25 +81,26 @@ def teacher_samples(cfg, batches, per_cell, num_positions):
             ta = {k: v[i] for k, v in arr.items()} | consts
             tb = {k: v[bsz + i] for k, v in arr.items()} | consts
             key = jax.random.PRNGKey(1000 * step + i)
-            pa, pb, mask = objectives.pair_positions(
-                key, ta, batch["valid_b"][i].shape, batch["H_ab"][i], batch["valid_b"][i],
-                num_positions, per_cell)
-            fa, fb = objectives.sample_features(ta, pa), objectives.sample_features(tb, pb)
-            m = np.asarray(mask & fa["inside"] & fb["inside"])
-            if m.sum() < 2:
-                continue
-            S = (np.asarray(fa["desc"])[m] @ np.asarray(fb["desc"])[m].T
-                 / cfg.loss.temperature)
-            out.append((np.asarray(fa["w"])[m], np.asarray(fb["w"])[m], S))
+            for name, per_cell, num_positions in modes:
+                pa, pb, mask = objectives.pair_positions(
+                    key, ta, batch["valid_b"][i].shape, batch["H_ab"][i],
+                    batch["valid_b"][i], num_positions, per_cell)
+                fa, fb = objectives.sample_features(ta, pa), objectives.sample_features(tb, pb)
+                m = np.asarray(mask & fa["inside"] & fb["inside"])
+                if m.sum() < 2:
+                    continue
+                S = (np.asarray(fa["desc"])[m] @ np.asarray(fb["desc"])[m].T
+                     / cfg.loss.temperature)
+                out[name].append((np.asarray(fa["w"])[m], np.asarray(fb["w"])[m], S))
     return out
 
 
-def keypoint_confidence(cfg, tvars, photos, k):
+def keypoint_confidence(cfg, teacher, photos, k):
     """w [sum of keypoints] of the teacher at its own top-k keypoints on `photos` full
     training photos (cropped to the family's input multiple)."""
     from asymloc_jax import api
 
-    tnet, fam = models.build(cfg.teacher.preset)
+    tnet, fam, tvars = teacher
     ex = api.Extractor(cfg.teacher.preset, tvars, info={"preset": cfg.teacher.preset})
     src = data.ImageSource(cfg.data.folder or None, "train")
     m = max(fam.input_multiple, 32 if fam.name == "xfeat" else 1)
@@ -142,15 +150,15 @@ def main(argv=None):
     taus = [float(t) for t in a.taus.split(",")]
     lines = [f"## L_KD target of {cfg.teacher.preset} ({a.config}; temperature "
              f"{cfg.loss.temperature}, {a.batches} training batches)", ""]
+    teacher = load_frozen_teacher(cfg)
     modes = [("pixel positions", False, cfg.loss.num_positions)]
-    if models.build(cfg.teacher.preset)[1].name in ("xfeat", "superpoint"):  # cell families
+    if teacher[1].name in ("xfeat", "superpoint"):  # cell families
         modes.append(("per-cell positions", True, cfg.loss.num_positions // 4))
-    for name, per_cell, n in modes:
+    for name, samples in teacher_samples(cfg, teacher, a.batches, modes).items():
         lines += [f"### {name}", ""]
-        lines += report(teacher_samples(cfg, a.batches, per_cell, n), cfg.loss.tau_d, taus)
+        lines += report(samples, cfg.loss.tau_d, taus)
         lines.append("")
-    tvars = train.load_teacher(cfg, None)
-    w = keypoint_confidence(cfg, tvars, a.photos, a.keypoints)
+    w = keypoint_confidence(cfg, teacher, a.photos, a.keypoints)
     thr = sorted({cfg.loss.tau_d, 0.25, 0.1, 0.05}, reverse=True)
     lines += [f"### w at the teacher's top-{a.keypoints} keypoints ({a.photos} training "
               f"photos, full size)", "", f"median {np.median(w):.3f}; "

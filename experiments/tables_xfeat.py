@@ -27,6 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
+from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
 
 ASYMLOC = {"loss.method": "asymloc"}  # the default setting, shared by every ablation
 # (label, asymmetric, setting, pairing reported): Table 1 reports naive both ways.
@@ -194,7 +195,7 @@ def main(argv=None):
     sets = rx.eval_sets(a.seqs_per_image, a.shared)
     key = f"seqs_per_image={a.seqs_per_image},max_keypoints={a.max_keypoints}," \
           f"sets={'+'.join(sets)}"
-    teacher = rx.CachedExtractor(asymloc_jax.load_extractor("xfeat"))
+    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
     tt = {n: rx.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for n, root in sets.items()}
     res, missing = {}, []

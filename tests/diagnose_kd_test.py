@@ -1,21 +1,15 @@
 """experiments/diagnose_kd.py: the target statistics on hand-computed cases."""
 
-import importlib.util
 import math
-import os
 
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_experiment
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location(
-        "diagnose_kd", os.path.join(ROOT, "experiments", "diagnose_kd.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_experiment("diagnose_kd")
 
 
 def test_target_stats_hand_cases():

@@ -1,20 +1,15 @@
 """experiments/tables_xfeat.py: which settings train, and which pairing each row reports."""
 
-import importlib.util
 import json
 import os
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_experiment
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location(
-        "tables_xfeat", os.path.join(ROOT, "experiments", "tables_xfeat.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_experiment("tables_xfeat")
 
 
 def _metrics(a1, a3, a5, n=4, mma=0.125):
