@@ -57,7 +57,7 @@ class Extractor:
     def __init__(self, name, variables, *, max_num_keypoints=4096, resize=None,
                  resize_max=None,
                  nms_radius=None, border=None, threshold=_RAISE, subpixel=None,
-                 dense_fn=None, info=None):
+                 dense_fn=None, info=None, max_compiled_shapes=64):
         self.name = name
         self.preset = models.get_preset(name) if name in models.PRESETS else None
         self.net, self.family = models.build(info["preset"] if info else name)
@@ -73,6 +73,15 @@ class Extractor:
         self.info = info or {}
         self._dense_fn = dense_fn
         self._fns = {}
+        # Each new (keypoint budget, batch shape) compiles once. A long run over photos
+        # of many sizes would otherwise accumulate executables without bound (about 165
+        # memory maps each on CPU; Linux's vm.max_map_count is often 65530, past which
+        # LLVM fails with "Cannot allocate memory"). Past this many, the compiled
+        # functions are dropped (jax.clear_caches(), process-wide) and rebuilt on demand.
+        self.max_compiled_shapes = int(max_compiled_shapes)
+        if self.max_compiled_shapes < 1:
+            raise ValueError(f"max_compiled_shapes must be >= 1, got {max_compiled_shapes}")
+        self._shapes = set()
 
     @property
     def descriptor_dim(self):
@@ -108,6 +117,15 @@ class Extractor:
         self._fns[k] = fn
         return fn
 
+    def _note_shape(self, key):
+        if key in self._shapes:
+            return
+        if len(self._shapes) >= self.max_compiled_shapes:
+            self._fns.clear()
+            self._shapes.clear()
+            jax.clear_caches()
+        self._shapes.add(key)
+
     def _prepare(self, image):
         x = _to_gray_float(image)
         h, w = x.shape
@@ -142,10 +160,10 @@ class Extractor:
         groups = {}
         for i, (x, _, _) in enumerate(prepared):
             groups.setdefault(x.shape, []).append(i)
-        fn = self._batch_fn(k)
         for shape, idx in groups.items():
             batch = jnp.asarray(np.stack([prepared[i][0] for i in idx]))
-            out = jax.device_get(fn(self.variables, batch))
+            self._note_shape((k, batch.shape))
+            out = jax.device_get(self._batch_fn(k)(self.variables, batch))
             for j, i in enumerate(idx):
                 _, (sx, sy), (w, h) = prepared[i]
                 m = out["mask"][j]
@@ -191,7 +209,7 @@ def load_extractor(name_or_workdir, weights=_RAISE, **options):
         (SiLK .ckpt, SuperPoint .pth, XFeat .pt) or None for RANDOM weights (explicit
         only, never silent).
       **options: max_num_keypoints, resize, resize_max, nms_radius, border, threshold,
-        subpixel.
+        subpixel, max_compiled_shapes.
     """
     n = name_or_workdir
     if isinstance(n, (str, os.PathLike)) and os.path.isdir(n):

@@ -104,7 +104,7 @@ def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
 
 def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperature=0.05,
                  tau_d=0.65, tau_s=0.5, tau_t=0.5, lambda_kd=2.0, use_match=True,
-                 use_kd=True, one_sided=False):
+                 use_kd=True, one_sided=False, kd_conf_power=1.0):
     """L_AsymLoc for one pair at N corresponding positions.
 
     Args:
@@ -114,6 +114,9 @@ def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperatur
       mask: [N] bool, the correspondence is valid in both images.
       temperature: descriptor temperature (SiLK: 0.05 on cosine).
       one_sided: Figure 2's variant, student on B only (TS terms).
+      kd_conf_power: L_KD weights positions by w ** kd_conf_power (1: the paper's
+        eq. 5; 0: plain similarities, no detector weighting; in between flattens the
+        spread of w). L_match always uses w itself.
     Returns:
       dict with "total", "match_ts", "match_st", "kd_st", "kd_ts".
     """
@@ -134,8 +137,9 @@ def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperatur
     def kd(s_rows, t_rows, t_cols):
         sim_st = s_rows["desc"] @ t_cols["desc"].T / temperature
         sim_tt = jax.lax.stop_gradient(t_rows["desc"] @ t_cols["desc"].T / temperature)
-        return joint_distillation_kl(sim_st, s_rows["w"], sim_tt, t_rows["w"], t_cols["w"],
-                                     tau_s, tau_t, mask, mask)
+        w_s, w_tr, w_tc = (x["w"] ** kd_conf_power for x in (s_rows, t_rows, t_cols))
+        return joint_distillation_kl(sim_st, w_s, sim_tt, w_tr, w_tc, tau_s, tau_t, mask,
+                                     mask)
 
     kd_st = zero if one_sided else kd(student_a, teacher_a, teacher_b)
     kd_ts = kd(student_b, teacher_b, teacher_a)

@@ -11,7 +11,8 @@ frozen teacher runs on both images and the loss's own positions are drawn
   * the teacher's confidence w (mean, median, 90th percentile) and the fraction above
     tau_d: the positions L_match supervises;
   * for the row softmax of S_bar^TT_ij = (w_i / tau_t) S^TT_ij (w_j / tau_t) (paper
-    eq. 5, S = <d_i, d_j> / temperature) and, for comparison, of S^TT alone:
+    eq. 5, S = <d_i, d_j> / temperature), of S^TT alone and of S_bar^TT with w
+    replaced by w ** p (`--powers`, the loss.kd_conf_power variant):
       - entropy / log N (1 = uniform: the target says nothing),
       - the fraction of rows whose most likely column is the true correspondence.
 
@@ -116,8 +117,9 @@ def keypoint_confidence(cfg, teacher, photos, k):
     return np.concatenate(out)
 
 
-def report(samples, tau_d, taus):
-    """Markdown lines for one position mode."""
+def report(samples, tau_d, taus, powers=(), tau_t=0.5):
+    """Markdown lines for one position mode; `powers`: extra rows for L_KD with
+    w ** power (loss.kd_conf_power) at the config's tau_t."""
     w = np.concatenate([s[0] for s in samples])
     lines = [f"positions per pair (valid): {np.mean([len(s[0]) for s in samples]):.0f}; "
              f"teacher w mean {w.mean():.3f}, median {np.median(w):.3f}, "
@@ -127,6 +129,8 @@ def report(samples, tau_d, taus):
     rows = [("S^TT alone", lambda s: s[2])]
     rows += [(f"S_bar^TT, tau_t = {t:g}", lambda s, t=t: weighted(s[2], s[0], s[1], t))
              for t in taus]
+    rows += [(f"S_bar^TT with w^{p:g}, tau_t = {tau_t:g}",
+              lambda s, p=p: weighted(s[2], s[0] ** p, s[1] ** p, tau_t)) for p in powers]
     for label, f in rows:
         st = np.array([target_stats(f(s)) for s in samples])
         lines.append(f"| {label} | {st[:, 0].mean():.3f} | {st[:, 1].mean():.3f} |")
@@ -138,6 +142,8 @@ def main(argv=None):
     ap.add_argument("--config", default="experiments/xfeat.py")
     ap.add_argument("--batches", type=int, default=6)
     ap.add_argument("--taus", default="1,0.5,0.25,0.1")
+    ap.add_argument("--powers", default="0.5,0",
+                    help="loss.kd_conf_power values for extra target rows ('' for none)")
     ap.add_argument("--keypoints", type=int, default=2048)
     ap.add_argument("--photos", type=int, default=8)
     a, rest = ap.parse_known_args(argv)
@@ -148,6 +154,7 @@ def main(argv=None):
         k, v = item[len("--config."):].split("=", 1)
         config_lib.set_override(cfg, k, v)
     taus = [float(t) for t in a.taus.split(",")]
+    powers = [float(p) for p in a.powers.split(",") if p]
     lines = [f"## L_KD target of {cfg.teacher.preset} ({a.config}; temperature "
              f"{cfg.loss.temperature}, {a.batches} training batches)", ""]
     teacher = load_frozen_teacher(cfg)
@@ -156,7 +163,7 @@ def main(argv=None):
         modes.append(("per-cell positions", True, cfg.loss.num_positions // 4))
     for name, samples in teacher_samples(cfg, teacher, a.batches, modes).items():
         lines += [f"### {name}", ""]
-        lines += report(samples, cfg.loss.tau_d, taus)
+        lines += report(samples, cfg.loss.tau_d, taus, powers, cfg.loss.tau_t)
         lines.append("")
     w = keypoint_confidence(cfg, teacher, a.photos, a.keypoints)
     thr = sorted({cfg.loss.tau_d, 0.25, 0.1, 0.05}, reverse=True)

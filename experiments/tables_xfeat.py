@@ -6,6 +6,7 @@ and the appendix ablations, all at one short step budget, same data, steps and s
     python experiments/tables_xfeat.py --table lambda   # lambda_KD in {0, 1, 2, 4}
     python experiments/tables_xfeat.py --table tau      # (tau_s, tau_t) as in the appendix
     python experiments/tables_xfeat.py --table tau_d    # the L_match confidence threshold
+    python experiments/tables_xfeat.py --table kd_conf  # L_KD's detector weighting w ** p
     python experiments/tables_xfeat.py --table all
 
 Each setting trains (through `asymloc_jax.sweep`) into its own sub-folder of --workdir
@@ -52,9 +53,16 @@ TAU = [("1 / 1", {"loss.tau_s": "1", "loss.tau_t": "1"}), ("0.5 / 0.5", ASYMLOC)
 # tau_d: our XFeat default 0.25 keeps about half of the teacher's 2048 keypoints per
 # training photo, 0.1 nearly all (experiments/diagnose_kd.py); the paper uses 0.65 (SiLK).
 TAU_D = [("0.25", ASYMLOC), ("0.1", {"loss.tau_d": "0.1"})]
+# kd_conf: L_KD's detector weighting. With XFeat's w (mean 0.12) the paper's target is
+# near uniform and ranks confident columns first; w ** 0 keeps the similarity ranking at
+# a SiLK-like sharpness (experiments/diagnose_kd.py, training pairs).
+KD_CONF = [("L_match only (lambda_KD = 0)", {"loss.lambda_kd": "0"}),
+           ("w (paper, eq. 5)", ASYMLOC),
+           ("w^0.5", {"loss.kd_conf_power": "0.5"}),
+           ("1 (no detector weighting)", {"loss.kd_conf_power": "0"})]
 TABLES = {"methods": [m[2] for m in METHODS], "terms": [t[1] for t in TERMS],
           "lambda": [t[1] for t in LAMBDA], "tau": [t[1] for t in TAU],
-          "tau_d": [t[1] for t in TAU_D]}
+          "tau_d": [t[1] for t in TAU_D], "kd_conf": [t[1] for t in KD_CONF]}
 
 
 def settings_of(names):
@@ -217,7 +225,8 @@ def main(argv=None):
             entries, col = {"terms": (TERMS, "loss terms"),
                             "lambda": (LAMBDA, "lambda_KD"),
                             "tau": (TAU, "tau_s / tau_t"),
-                            "tau_d": (TAU_D, "tau_d")}[n]
+                            "tau_d": (TAU_D, "tau_d"),
+                            "kd_conf": (KD_CONF, "L_KD confidence")}[n]
             md = ablation_table(entries, res, sets, col)
         md = f"### {n}\n\n{budget}{md}"
         os.makedirs(a.workdir, exist_ok=True)

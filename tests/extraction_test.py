@@ -31,6 +31,27 @@ def test_subpixel_blob_survives_resize_extract_and_scale_back(x0, y0):
     np.testing.assert_allclose(f["keypoints"][0], [x0, y0], atol=0.1)
 
 
+def test_compiled_shapes_stay_bounded_and_results_survive_the_reset(monkeypatch):
+    # Blobs at known pixels in images of 4 sizes; with room for 2 compiled shapes the
+    # extractor must drop its compilations (jax.clear_caches) and still find each blob.
+    import jax
+
+    cleared = []
+    real = jax.clear_caches
+    monkeypatch.setattr(api.jax, "clear_caches", lambda: (cleared.append(1), real())[1])
+    ext = api.Extractor("silk-s5k", {}, nms_radius=3, dense_fn=_identity_dense,
+                        threshold=None, max_compiled_shapes=2)
+    sizes = [(40, 50), (44, 50), (40, 56), (48, 60), (40, 50)]
+    for h, w in sizes:
+        f = ext.extract(_blob(h, w, 20.3, 17.6, sigma=3.0), max_num_keypoints=1)
+        np.testing.assert_allclose(f["keypoints"][0], [20.3, 17.6], atol=0.1)
+        assert len(ext._shapes) <= 2
+    # shapes 1, 2 fill the budget; 3 resets (-> {3}), 4 fits, 5 (= 1) resets again
+    assert len(cleared) == 2
+    with pytest.raises(ValueError, match="max_compiled_shapes"):
+        api.Extractor("silk-s5k", {}, dense_fn=_identity_dense, max_compiled_shapes=0)
+
+
 def test_topk_nms_border_and_masking():
     s = jnp.zeros((10, 12)).at[2, 3].set(0.9).at[2, 4].set(0.8).at[7, 8].set(0.5)
     xy, vals, mask = keypoints.detect(s, k=5, nms_radius=1, border=0, threshold=0.1)

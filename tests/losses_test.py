@@ -144,6 +144,34 @@ def test_asymloc_loss_terms_match_the_equations():
     assert float(kd_only["total"]) == pytest.approx(2 * (kd_st + kd_ts), rel=1e-3)
 
 
+def test_kd_conf_power_reweights_only_the_kd_terms():
+    rng = np.random.default_rng(6)
+    ta, tb, sa, sb = _features(rng, 9)
+    mask = jnp.ones(9, bool)
+    kw = dict(temperature=0.1, tau_d=0.5, lambda_kd=2.0)
+    paper = losses.asymloc_loss(ta, tb, sa, sb, mask, **kw)
+    npf = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in
+           zip("ta tb sa sb".split(), (ta, tb, sa, sb))}
+    S = lambda a, b: npf[a]["desc"] @ npf[b]["desc"].T / 0.1  # noqa: E731
+    for p in (0.0, 0.5):
+        out = losses.asymloc_loss(ta, tb, sa, sb, mask, kd_conf_power=p, **kw)
+        w = {k: npf[k]["w"] ** p for k in npf}
+        # p = 0: no detector weighting at all, S_bar = S / (tau_s tau_t)
+        kd_st = _np_kl(S("sa", "tb"), w["sa"], S("ta", "tb"), w["ta"], w["tb"], 0.5, 0.5)
+        kd_ts = _np_kl(S("sb", "ta"), w["sb"], S("tb", "ta"), w["tb"], w["ta"], 0.5, 0.5)
+        assert float(out["kd_st"]) == pytest.approx(kd_st, rel=1e-3)
+        assert float(out["kd_ts"]) == pytest.approx(kd_ts, rel=1e-3)
+        # L_match keeps the paper's w-weighted P and threshold
+        assert float(out["match_ts"]) == pytest.approx(float(paper["match_ts"]), rel=1e-6)
+        assert float(out["match_st"]) == pytest.approx(float(paper["match_st"]), rel=1e-6)
+        assert float(out["kd_st"]) != pytest.approx(float(paper["kd_st"]), rel=1e-3)
+    # p = 0: the student's confidence gets no gradient from L_KD (finite, not NaN)
+    g = jax.grad(lambda w: losses.asymloc_loss(
+        ta, tb, dict(sa, w=w), sb, mask, use_match=False, kd_conf_power=0.0,
+        **kw)["total"])(sa["w"])
+    assert np.all(np.asarray(g) == 0.0)
+
+
 def test_kd_zero_when_student_equals_teacher():
     rng = np.random.default_rng(5)
     ta, tb, _, _ = _features(rng, 8)
