@@ -55,10 +55,10 @@ TAU = [("1 / 1", {"loss.tau_s": "1", "loss.tau_t": "1"}), ("0.5 / 0.5", ASYMLOC)
 TAU_D = [("0.25", ASYMLOC), ("0.1", {"loss.tau_d": "0.1"})]
 # kd_conf: L_KD's detector weighting. With XFeat's w (mean 0.12) the paper's target is
 # near uniform and ranks confident columns first; w ** 0 keeps the similarity ranking at
-# a SiLK-like sharpness (experiments/diagnose_kd.py, training pairs).
+# a SiLK-like sharpness (experiments/diagnose_kd.py, training pairs; w ** 0.5 keeps
+# only 0.021 of it, so it was not trained).
 KD_CONF = [("L_match only (lambda_KD = 0)", {"loss.lambda_kd": "0"}),
            ("w (paper, eq. 5)", ASYMLOC),
-           ("w^0.5", {"loss.kd_conf_power": "0.5"}),
            ("1 (no detector weighting)", {"loss.kd_conf_power": "0"})]
 TABLES = {"methods": [m[2] for m in METHODS], "terms": [t[1] for t in TERMS],
           "lambda": [t[1] for t in LAMBDA], "tau": [t[1] for t in TAU],

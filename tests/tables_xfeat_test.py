@@ -70,3 +70,18 @@ def test_only_selects_rows_by_folder_name_and_rejects_unknown_ones():
         {"loss.method": "csd"}, {"loss.method": "asymloc"}]
     with pytest.raises(SystemExit, match="lambda_kd=4: not a row.*method=rkd"):
         t.select(s, ["lambda_kd=4"])
+
+
+def test_every_table_setting_is_a_real_config_key():
+    # a misspelt key in a table would train the default under a misleading folder name
+    from asymloc_jax import config_lib
+
+    t = _module()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for s in t.settings_of(list(t.TABLES)):
+        cfg, _ = config_lib.load_config(os.path.join(root, "experiments", "xfeat.py"))
+        for k, v in s.items():
+            config_lib.set_override(cfg, k, v)
+    cfg, _ = config_lib.load_config(os.path.join(root, "experiments", "xfeat.py"))
+    with pytest.raises(KeyError, match="unknown config key"):
+        config_lib.set_override(cfg, "loss.kd_conf_pwr", "0")
