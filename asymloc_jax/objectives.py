@@ -142,7 +142,7 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
     """Loss dict of `cfg.method` for one pair (dense views without batch axis).
 
     cfg: the config's `loss` section (method, temperature, tau_d, tau_s, tau_t,
-    lambda_kd, use_match, use_kd, one_sided, kd_conf_power, num_positions,
+    lambda_kd, use_match, use_kd, one_sided, kd_conf_power, csd_weight, num_positions,
     per_cell_positions, block_size).
     """
     method = cfg.method
@@ -172,6 +172,12 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
                    + _detector_distillation(student_b, teacher_b, s_b, t_b, mask))
             out["detector"] = det
             out["total"] = out["total"] + cfg.cell_detector_weight * det
+        if cfg.csd_weight:
+            # Beyond the paper: CSD's same-image contextual similarity distillation
+            # added to L_AsymLoc (the strongest baseline here; RESULTS.md, session 5).
+            out["csd"] = (baselines.csd(s_a["desc"], t_a["desc"], mask)
+                          + baselines.csd(s_b["desc"], t_b["desc"], mask))
+            out["total"] = out["total"] + cfg.csd_weight * out["csd"]
     else:
         ld = (baselines.descriptor_loss(method, s_a["desc"], t_a["desc"], mask)
               + baselines.descriptor_loss(method, s_b["desc"], t_b["desc"], mask))

@@ -7,6 +7,7 @@ and the appendix ablations, all at one short step budget, same data, steps and s
     python experiments/tables_xfeat.py --table tau      # (tau_s, tau_t) as in the appendix
     python experiments/tables_xfeat.py --table tau_d    # the L_match confidence threshold
     python experiments/tables_xfeat.py --table kd_conf  # L_KD's detector weighting w ** p
+    python experiments/tables_xfeat.py --table beyond   # AsymLoc + CSD's same-image term
     python experiments/tables_xfeat.py --table all
 
 Each setting trains (through `asymloc_jax.sweep`) into its own sub-folder of --workdir
@@ -60,9 +61,13 @@ TAU_D = [("0.25", ASYMLOC), ("0.1", {"loss.tau_d": "0.1"})]
 KD_CONF = [("L_match only (lambda_KD = 0)", {"loss.lambda_kd": "0"}),
            ("w (paper, eq. 5)", ASYMLOC),
            ("1 (no detector weighting)", {"loss.kd_conf_power": "0"})]
+# beyond: the strongest baseline's same-image term added to L_AsymLoc (not in the paper).
+BEYOND = [("CSD", {"loss.method": "csd"}), ("AsymLoc (paper)", ASYMLOC),
+          ("AsymLoc + CSD term (csd_weight 1)", {"loss.csd_weight": "1"})]
 TABLES = {"methods": [m[2] for m in METHODS], "terms": [t[1] for t in TERMS],
           "lambda": [t[1] for t in LAMBDA], "tau": [t[1] for t in TAU],
-          "tau_d": [t[1] for t in TAU_D], "kd_conf": [t[1] for t in KD_CONF]}
+          "tau_d": [t[1] for t in TAU_D], "kd_conf": [t[1] for t in KD_CONF],
+          "beyond": [t[1] for t in BEYOND]}
 
 
 def settings_of(names):
@@ -226,7 +231,8 @@ def main(argv=None):
                             "lambda": (LAMBDA, "lambda_KD"),
                             "tau": (TAU, "tau_s / tau_t"),
                             "tau_d": (TAU_D, "tau_d"),
-                            "kd_conf": (KD_CONF, "L_KD confidence")}[n]
+                            "kd_conf": (KD_CONF, "L_KD confidence"),
+                            "beyond": (BEYOND, "objective")}[n]
             md = ablation_table(entries, res, sets, col)
         md = f"### {n}\n\n{budget}{md}"
         os.makedirs(a.workdir, exist_ok=True)

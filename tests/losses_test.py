@@ -239,3 +239,54 @@ def test_cell_positions_are_distinct_cells_at_the_teacher_argmax_pixel():
     first = np.asarray(draw(jax.random.split(jax.random.key(0), 400))) // 8
     hit = np.mean((first[:, 0] == 2) & (first[:, 1] == 1))
     assert 0.45 < hit < 0.60
+
+
+def _np_csd(s, t, mask, tau=0.05, k=64):
+    """CSD re-derived: per valid anchor, KL over its k most teacher-similar valid items."""
+    idx = np.flatnonzero(mask)
+    s, t = s[idx], t[idx]
+    tt, st = t @ t.T, s @ t.T
+    out = []
+    for i in range(len(idx)):
+        ctx = np.argsort(-tt[i], kind="stable")[:min(k, len(idx))]
+        p, q = _np_softmax(tt[i, ctx] / tau, 0), _np_softmax(st[i, ctx] / tau, 0)
+        out.append(np.sum(p * (np.log(p) - np.log(q))))
+    return float(np.mean(out))
+
+
+def test_csd_weight_adds_same_image_csd_to_the_asymloc_loss():
+    from asymloc_jax import config_lib, objectives
+
+    rng = np.random.default_rng(7)
+    h, w, d = 12, 14, 8
+
+    def dense():
+        desc = rng.normal(size=(h, w, d))
+        desc /= np.linalg.norm(desc, axis=-1, keepdims=True)
+        conf = rng.uniform(0.2, 0.9, (h, w))
+        return {"desc": jnp.asarray(desc, jnp.float32), "conf": jnp.asarray(conf, jnp.float32),
+                "score": jnp.asarray(conf, jnp.float32),
+                "logits": jnp.asarray(np.log(conf / (1 - conf)), jnp.float32),
+                "score_offset": 0.0, "desc_offset": 0.0, "desc_stride": 1.0}
+
+    ta, tb, sa, sb = dense(), dense(), dense(), dense()
+    H, valid = jnp.eye(3), jnp.ones((h, w), bool)
+    cfg = config_lib.base_config(name="t", teacher="silk", student="silk-s5k",
+                                 method="asymloc", crop=(h, w), batch_size=1, steps=1,
+                                 stages="student").loss
+    with cfg.unlocked():
+        cfg.num_positions = 40
+    key = jax.random.key(0)
+    base = objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
+    cfg.csd_weight = 0.5
+    out = objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
+    pa, pb, mask = objectives.pair_positions(key, ta, (h, w), H, valid, 40)
+    f = {n: objectives.sample_features(v, p) for n, v, p in
+         (("ta", ta, pa), ("tb", tb, pb), ("sa", sa, pa), ("sb", sb, pb))}
+    m = np.asarray(mask & f["ta"]["inside"] & f["tb"]["inside"] & f["sa"]["inside"]
+                   & f["sb"]["inside"])
+    g = {n: np.asarray(v["desc"], np.float64) for n, v in f.items()}
+    ref = _np_csd(g["sa"], g["ta"], m) + _np_csd(g["sb"], g["tb"], m)
+    assert "csd" not in base
+    assert float(out["csd"]) == pytest.approx(ref, rel=1e-3)
+    assert float(out["total"]) == pytest.approx(float(base["total"]) + 0.5 * ref, rel=1e-4)
