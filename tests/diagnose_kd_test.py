@@ -36,3 +36,17 @@ def test_weighted_is_the_papers_detector_weighted_similarity():
     S = np.array([[2.0, 1.5], [1.5, 2.0]])
     assert d.target_stats(S)[1] == 1.0
     assert d.target_stats(d.weighted(S, np.ones(2), np.array([0.1, 0.5]), 0.5))[1] == 0.5
+
+
+def test_power_rows_drop_the_detector_weighting():
+    d = _module()
+    # row 0 has its correspondence at S = 2 but a confident wrong column; with w ** 0
+    # the weighting is gone and the argmax is the correspondence again
+    S = np.array([[2.0, 1.5], [1.5, 2.0]])
+    wa, wb = np.ones(2), np.array([0.1, 0.5])
+    lines = d.report([(wa, wb, S)], 0.25, [0.5], powers=[0.0], tau_t=0.5)
+    rows = {ln.split("|")[1].strip(): ln.split("|")[2:4] for ln in lines if ln.startswith("| S")}
+    ent, acc = d.target_stats(S / 0.25)  # (1 / tau_t)^2 S
+    assert float(rows["S_bar^TT with w^0, tau_t = 0.5"][0]) == pytest.approx(ent, abs=1e-3)
+    assert float(rows["S_bar^TT with w^0, tau_t = 0.5"][1]) == 1.0
+    assert float(rows["S_bar^TT, tau_t = 0.5"][1]) == 0.5
