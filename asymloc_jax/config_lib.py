@@ -52,8 +52,8 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
                      noise_var=(10.0, 50.0)))
     c.loss = dict(method=method, temperature=0.05, tau_d=0.65, tau_s=0.5, tau_t=0.5,
                   lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
-                  kd_conf_power=1.0, num_positions=512, per_cell_positions=False, block_size=1024,
-                  cell_detector_weight=0.0, csd_weight=0.0)
+                  kd_conf_power=1.0, num_positions=512, per_cell_positions=False,
+                  block_size=1024, cell_detector_weight=0.0, csd_weight=0.0)
     c.opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
     c.teacher_opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
     c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)

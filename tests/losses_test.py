@@ -290,3 +290,6 @@ def test_csd_weight_adds_same_image_csd_to_the_asymloc_loss():
     assert "csd" not in base
     assert float(out["csd"]) == pytest.approx(ref, rel=1e-3)
     assert float(out["total"]) == pytest.approx(float(base["total"]) + 0.5 * ref, rel=1e-4)
+    cfg.method = "naive"  # silently ignoring the weight would mislabel a run
+    with pytest.raises(ValueError, match="csd_weight"):
+        objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
