@@ -17,7 +17,8 @@ held-out set (random teacher/student assignment) and the boat pair. Evaluations 
 cached per folder in `heldout_eval.json`. `--eval-only` tabulates the finished folders
 and lists the missing ones without training. `--only method=csd method=asymloc` trains
 and evaluates just those rows (folder names; the others read "not run"), e.g. to test a
-ranking at a longer budget. Writes `<workdir>/table_<name>.md`.
+ranking at a longer budget. `--set data.builtin=wheels` applies config overrides to
+every row (use a separate --workdir: the folder names do not carry them). Writes `<workdir>/table_<name>.md`.
 """
 
 import argparse
@@ -194,6 +195,8 @@ def main(argv=None):
                     help="tabulate finished settings only; train nothing")
     ap.add_argument("--only", nargs="*", default=(),
                     help="folder names of the rows to train / evaluate (method=csd ...)")
+    ap.add_argument("--set", nargs="*", default=(), metavar="KEY=VALUE",
+                    help="config overrides for every row, e.g. data.builtin=wheels")
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
@@ -204,7 +207,7 @@ def main(argv=None):
     settings = select(settings_of(names), a.only)
     spec = f"experiments/xfeat.py:steps={a.steps}"
     if not a.eval_only:
-        sweep.run(spec, settings, a.workdir)
+        sweep.run(spec, settings, a.workdir, overrides=a.set)
     sets = rx.eval_sets(a.seqs_per_image, a.shared)
     key = f"seqs_per_image={a.seqs_per_image},max_keypoints={a.max_keypoints}," \
           f"sets={'+'.join(sets)}"
@@ -220,7 +223,7 @@ def main(argv=None):
         res[json.dumps(s, sort_keys=True)] = cached_eval(wd, teacher, sets, key,
                                                          a.max_keypoints)
     budget = (f"0.17M XFeat-family students, {a.steps} steps each at 128x128, batch 4, "
-              f"seed 0; teacher-teacher acc@3 on {list(sets)[0]}: "
+              f"seed 0{''.join(', ' + o for o in a.set)}; teacher-teacher acc@3 on {list(sets)[0]}: "
               f"{tt[list(sets)[0]]['acc@3']:.2f}\n\n")
     out = []
     for n in names:
