@@ -18,7 +18,8 @@ cached per folder in `heldout_eval.json`. `--eval-only` tabulates the finished f
 and lists the missing ones without training. `--only method=csd method=asymloc` trains
 and evaluates just those rows (folder names; the others read "not run"), e.g. to test a
 ranking at a longer budget. `--set data.builtin=wheels` applies config overrides to
-every row (use a separate --workdir: the folder names do not carry them). Writes `<workdir>/table_<name>.md`.
+every row (use a separate --workdir: the folder names do not carry them).
+Writes `<workdir>/table_<name>.md`.
 """
 
 import argparse
@@ -222,8 +223,9 @@ def main(argv=None):
             continue
         res[json.dumps(s, sort_keys=True)] = cached_eval(wd, teacher, sets, key,
                                                          a.max_keypoints)
+    overrides = "".join(", " + o for o in a.set)
     budget = (f"0.17M XFeat-family students, {a.steps} steps each at 128x128, batch 4, "
-              f"seed 0{''.join(', ' + o for o in a.set)}; teacher-teacher acc@3 on {list(sets)[0]}: "
+              f"seed 0{overrides}; teacher-teacher acc@3 on {list(sets)[0]}: "
               f"{tt[list(sets)[0]]['acc@3']:.2f}\n\n")
     out = []
     for n in names:
