@@ -196,6 +196,11 @@ class ImageSource:
         raise ValueError("no readable image left in the data source")
 
 
+def training_source(data_cfg):
+    """The training images a config names: data.folder, else built-in set data.builtin."""
+    return ImageSource(data_cfg.folder or None, "train", builtin=data_cfg.builtin)
+
+
 # ----------------------------------------------------------------------------- augmentation
 def random_crop(rng, img, size):
     """Crop of (h, w); smaller images are reflect-padded first."""

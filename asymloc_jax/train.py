@@ -144,7 +144,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
                                         teacher_net=teacher_net, family=family, tx=tx,
                                         loss_cfg=loss_cfg),
                       donate_argnames=("state",), out_shardings=(rep, rep))
-    source = data.ImageSource(cfg.data.folder or None, "train", builtin=cfg.data.builtin)
+    source = data.training_source(cfg.data)
     total = scfg.steps
     stop = total if stop_after is None else min(total, stop_after)
     writer = MetricWriter(workdir, stage)

@@ -71,7 +71,7 @@ def teacher_samples(cfg, teacher, batches, modes):
     training batches; modes: [(name, per_cell, num_positions)]. The teacher runs once
     per batch for all modes."""
     tnet, fam, tvars = teacher
-    src = data.ImageSource(cfg.data.folder or None, "train", builtin=cfg.data.builtin)
+    src = data.training_source(cfg.data)
     bsz = cfg.data.batch_size
     out = {name: [] for name, _, _ in modes}
     for step in range(batches):
@@ -103,7 +103,7 @@ def keypoint_confidence(cfg, teacher, photos, k):
 
     tnet, fam, tvars = teacher
     ex = api.Extractor(cfg.teacher.preset, tvars, info={"preset": cfg.teacher.preset})
-    src = data.ImageSource(cfg.data.folder or None, "train", builtin=cfg.data.builtin)
+    src = data.training_source(cfg.data)
     m = max(fam.input_multiple, 32 if fam.name == "xfeat" else 1)
     out = []
     for i in range(min(photos, len(src))):

@@ -97,7 +97,10 @@ def _have_photo_wheels():
     return ""
 
 
-@pytest.mark.skipif(bool(_have_photo_wheels()), reason=_have_photo_wheels() or "-")
+_NO_PHOTO_WHEELS = _have_photo_wheels()
+
+
+@pytest.mark.skipif(bool(_NO_PHOTO_WHEELS), reason=_NO_PHOTO_WHEELS or "-")
 def test_wheel_photos_match_their_packages_own_readers():
     import matplotlib.cbook
     import pywt.data  # PyWavelets imports with NumPy alone
@@ -113,7 +116,9 @@ def test_wheel_photos_match_their_packages_own_readers():
     assert not set(names) & set(data.BUILTIN_HELDOUT)
     for img, n in list(zip(imgs, names))[16:]:  # real photos: large, grey [0, 1], not flat
         assert img.ndim == 2 and min(img.shape) >= 300 and img.std() > 0.05, n
-    src = data.ImageSource(None, "train", builtin="wheels")
+    with silk_cfg.get_config("smoke").unlocked() as c:
+        c.data.builtin = "wheels"
+        src = data.training_source(c.data)
     assert len(src) == 23 and src.get(22).shape == (886, 1280)
 
 
