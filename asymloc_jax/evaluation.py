@@ -112,3 +112,31 @@ def matching_summary(records):
     se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
     return {"mma@3": float(np.mean(per)), "mma@3_se": se,
             "correct@3": float(np.mean([r["correct"] for r in records]))}
+
+
+def per_pair_values(records, metric):
+    """Per-pair {"error", "matches", "correct"} records -> [N] float64 values of `metric`:
+    "acc@T" gives 1.0 where the corner error is <= T px (else 0.0), "mma@3" the pair's
+    correct / matches (0 without matches), as in homography_summary / matching_summary."""
+    if metric.startswith("acc@"):
+        t = float(metric[4:])
+        return np.array([float(r["error"] <= t) for r in records], np.float64)
+    if metric == "mma@3":
+        return np.array([r["correct"] / max(r["matches"], 1) for r in records], np.float64)
+    raise ValueError(f"unknown per-pair metric {metric!r} (acc@T or mma@3)")
+
+
+def paired_difference(a, b):
+    """Values a [N] and b [N] of two models on the same N pairs -> {"diff": mean(a - b),
+    "se": the paired standard error (sample std of a - b / sqrt(N), 0 below two pairs),
+    "a_better" / "b_better": pairs where a > b / b > a, "n": N}. Pairing removes the
+    pair-to-pair difficulty both models share, so two models are told apart on fewer
+    pairs than by comparing their two unpaired standard errors."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired values need the same pairs: shapes {a.shape} and {b.shape}")
+    d = a - b
+    n = len(d)
+    return {"diff": float(np.mean(d)) if n else 0.0,
+            "se": float(np.std(d, ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+            "a_better": int(np.sum(d > 0)), "b_better": int(np.sum(d < 0)), "n": int(n)}

@@ -65,8 +65,12 @@ def eval_sets(seqs_per_image, shared):
 
 
 def evaluate_pairing(query, db, root, max_keypoints, assign="random"):
-    return hpatches_eval(query, db, root, assign=assign, resize="none",
-                         max_keypoints=max_keypoints, progress=False)["overall"]
+    """Overall metrics of one pairing, with its per-pair records under "pairs" ({"seq",
+    "k", "error", "matches", "correct"}: what experiments/paired_xfeat.py compares)."""
+    out = hpatches_eval(query, db, root, assign=assign, resize="none",
+                        max_keypoints=max_keypoints, progress=False)
+    keep = ("seq", "k", "error", "matches", "correct")
+    return {**out["overall"], "pairs": [{n: r[n] for n in keep} for r in out["pairs"]]}
 
 
 def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss")):

@@ -113,13 +113,21 @@ def finished(wd, steps):
     return True
 
 
-def cached_eval(wd, teacher, sets, key, max_keypoints):
+def protocol_key(seqs_per_image, max_keypoints, sets):
+    """The `heldout_eval.json` key of one evaluation protocol."""
+    return f"seqs_per_image={seqs_per_image},max_keypoints={max_keypoints}," \
+           f"sets={'+'.join(sets)}"
+
+
+def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
-    this protocol's `key` (entries written before MMA had a standard error are redone)."""
+    this protocol's `key` (entries written before MMA had a standard error, or before
+    per-pair records were kept when `need_pairs`, are redone)."""
     path = os.path.join(wd, "heldout_eval.json")
     cache = json.load(open(path)) if os.path.exists(path) else {}
-    stale = key in cache and any("mma@3_se" not in r for rows in cache[key].values()
-                                 for r in rows.values())
+    needed = ("mma@3_se", "pairs") if need_pairs else ("mma@3_se",)
+    stale = key in cache and any(n not in r for rows in cache[key].values()
+                                 for r in rows.values() for n in needed)
     if key not in cache or stale:
         cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
                                          max_keypoints)
@@ -210,8 +218,7 @@ def main(argv=None):
     if not a.eval_only:
         sweep.run(spec, settings, a.workdir, overrides=a.set)
     sets = rx.eval_sets(a.seqs_per_image, a.shared)
-    key = f"seqs_per_image={a.seqs_per_image},max_keypoints={a.max_keypoints}," \
-          f"sets={'+'.join(sets)}"
+    key = protocol_key(a.seqs_per_image, a.max_keypoints, sets)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
     tt = {n: rx.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for n, root in sets.items()}

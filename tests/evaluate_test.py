@@ -52,6 +52,26 @@ def test_correct_matches_and_mma_hand_cases():
     assert evaluation.matching_summary([{"matches": 2, "correct": 1}])["mma@3_se"] == 0.0
 
 
+def test_per_pair_values_and_paired_difference_hand_cases():
+    recs = [{"error": 0.5, "matches": 4, "correct": 2}, {"error": 4.0, "matches": 0, "correct": 0},
+            {"error": np.inf, "matches": 10, "correct": 1}, {"error": 3.0, "matches": 5, "correct": 5}]
+    np.testing.assert_array_equal(evaluation.per_pair_values(recs, "acc@3"), [1, 0, 0, 1])
+    np.testing.assert_array_equal(evaluation.per_pair_values(recs, "acc@5"), [1, 1, 0, 1])
+    np.testing.assert_allclose(evaluation.per_pair_values(recs, "mma@3"), [0.5, 0, 0.1, 1])
+    with pytest.raises(ValueError, match="unknown per-pair metric 'auc@3'"):
+        evaluation.per_pair_values(recs, "auc@3")
+    # differences 1, 0, 0, 1: mean 0.5, sample sd sqrt(1 / 3), s.e. sqrt(1 / 3) / 2
+    d = evaluation.paired_difference([1, 0, 1, 1], [0, 0, 1, 0])
+    assert d["diff"] == 0.5 and d["se"] == pytest.approx((1 / 3) ** 0.5 / 2)
+    assert (d["a_better"], d["b_better"], d["n"]) == (2, 0, 4)
+    # a shared per-pair offset cancels: the paired s.e. is 0 where the unpaired is not
+    assert evaluation.paired_difference([0.9, 0.1, 0.5], [0.8, 0.0, 0.4])["se"] == \
+        pytest.approx(0.0, abs=1e-12)
+    assert evaluation.paired_difference([0.3], [0.1])["se"] == 0.0
+    with pytest.raises(ValueError, match="same pairs"):
+        evaluation.paired_difference([1, 0], [1, 0, 1])
+
+
 def test_synthetic_hpatches_through_loader_and_cli(tmp_path):
     require_xfeat_weights()
     imgs, names = data.builtin_images("heldout")

@@ -1,0 +1,110 @@
+r"""Paired comparison of trained students on the same held-out pairs.
+
+    python experiments/paired_xfeat.py --students csd=runs/w/method=csd \
+        asymloc=runs/w/method=asymloc [--baseline csd] [--pairing st] [--seqs-per-image 4]
+
+Every student is evaluated on the same pairs with the same teacher/student assignment
+(`results_xfeat.py`'s protocol; evaluations are cached in each folder's
+`heldout_eval.json`, as `tables_xfeat.py` does, and redone once when they predate the
+per-pair records). Two students' per-pair outcomes are then compared pair by pair:
+acc@T differences are counted on the pairs where exactly one of them is within T px
+(the discordant pairs), MMA@3 differences carry the paired standard error. Because the
+pairs' difficulty is shared, this separates students that the unpaired
+standard errors of the tables cannot. Each student is also compared with the
+teacher-teacher result on the same pairs (its gap to the teacher). Per-photo MMA@3
+differences show whether a gap holds on each held-out photo or comes from one.
+Writes the table to stdout (and `--out`).
+"""
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import asymloc_jax  # noqa: E402
+import results_xfeat as rx  # noqa: E402
+import tables_xfeat as tx  # noqa: E402
+from asymloc_jax import evaluation  # noqa: E402
+from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
+
+
+def photo_of(seq):
+    """'v_coffee-3' -> 'coffee' (write_synthetic's sequence names)."""
+    name = seq[2:] if seq[:2] in ("v_", "i_") else seq
+    head, _, tail = name.rpartition("-")
+    return head if head and tail.isdigit() else name
+
+
+def compare(a, b, thresholds=(3, 5)):
+    """Per-pair records a and b (same pairs, same order) -> {"acc@T": paired difference,
+    "mma@3": paired difference, "photos": {photo: mean MMA@3 difference}}."""
+    if [(r["seq"], r["k"]) for r in a] != [(r["seq"], r["k"]) for r in b]:
+        raise ValueError("the two evaluations are not on the same pairs; evaluate both "
+                         "with the same --seqs-per-image and --max-keypoints")
+    out = {f"acc@{t}": evaluation.paired_difference(
+        evaluation.per_pair_values(a, f"acc@{t}"), evaluation.per_pair_values(b, f"acc@{t}"))
+        for t in thresholds}
+    ma, mb = evaluation.per_pair_values(a, "mma@3"), evaluation.per_pair_values(b, "mma@3")
+    out["mma@3"] = evaluation.paired_difference(ma, mb)
+    photos = [photo_of(r["seq"]) for r in a]
+    out["photos"] = {p: float((ma - mb)[[q == p for q in photos]].mean())
+                     for p in dict.fromkeys(photos)}
+    return out
+
+
+def row(label, ref, c):
+    a3, m = c["acc@3"], c["mma@3"]
+    photos = ", ".join(f"{p} {d:+.3f}" for p, d in c["photos"].items())
+    return (f"| {label} | {ref} | {a3['diff']:+.2f} +- {a3['se']:.2f} | "
+            f"{a3['a_better']} / {a3['b_better']} | {c['acc@5']['diff']:+.2f} +- "
+            f"{c['acc@5']['se']:.2f} | {m['diff']:+.3f} +- {m['se']:.3f} | "
+            f"{m['a_better']} / {m['b_better']} | {photos} |")
+
+
+def table(records, tt, baseline, pairing):
+    """records {label: per-pair records of `pairing`}, tt: the teacher's -> markdown."""
+    lines = ["| student | compared with | d acc@3 (+- paired s.e.) | pairs better at 3 px "
+             "(student / other) | d acc@5 | d MMA@3 (+- paired s.e.) | pairs with higher "
+             "MMA (student / other) | d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|"]
+    for label, recs in records.items():
+        lines.append(row(f"{label} ({pairing})", "teacher (tt)", compare(recs, tt)))
+        if baseline and label != baseline:
+            lines.append(row(f"{label} ({pairing})", f"{baseline} ({pairing})",
+                             compare(recs, records[baseline])))
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
+    ap.add_argument("--baseline", default=None, help="label every student is compared with")
+    ap.add_argument("--pairing", choices=["st", "ss"], default="st")
+    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--seqs-per-image", type=int, default=4)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    students = dict(s.split("=", 1) for s in a.students)
+    if a.baseline is not None and a.baseline not in students:
+        ap.error(f"--baseline {a.baseline!r} is not one of the --students labels "
+                 f"{sorted(students)}")
+    sets = rx.eval_sets(a.seqs_per_image, a.shared)
+    name = rx.heldout_name(a.seqs_per_image)
+    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
+    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
+    tt = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)["pairs"]
+    records = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints,
+                                     need_pairs=True)[name][a.pairing]["pairs"]
+               for label, wd in students.items()}
+    md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
+        records, tt, a.baseline, a.pairing)
+    print(md)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

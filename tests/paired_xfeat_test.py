@@ -1,0 +1,69 @@
+"""experiments/paired_xfeat.py: pair-by-pair comparison of two students' evaluations."""
+
+import json
+
+import pytest
+
+from conftest import load_experiment
+
+
+def _rec(seq, k, error, matches, correct):
+    return {"seq": seq, "k": k, "error": error, "matches": matches, "correct": correct}
+
+
+def test_photo_names_come_from_the_synthetic_sequence_names():
+    p = load_experiment("paired_xfeat")
+    assert p.photo_of("v_coffee-3") == "coffee"
+    assert p.photo_of("v_coffee") == "coffee"
+    assert p.photo_of("v_boat") == "boat"
+    assert p.photo_of("v_motorcycle_left-11") == "motorcycle_left"
+    assert p.photo_of("i_ajuntament") == "ajuntament"
+
+
+def test_compare_counts_discordant_pairs_and_splits_mma_by_photo():
+    p = load_experiment("paired_xfeat")
+    a = [_rec("v_coffee-0", 2, 1.0, 10, 8), _rec("v_coffee-0", 3, 9.0, 10, 2),
+         _rec("v_rocket-0", 2, 2.0, 4, 4), _rec("v_rocket-1", 2, float("inf"), 0, 0)]
+    b = [_rec("v_coffee-0", 2, 4.0, 10, 6), _rec("v_coffee-0", 3, 2.5, 10, 2),
+         _rec("v_rocket-0", 2, 2.9, 4, 2), _rec("v_rocket-1", 2, 6.0, 5, 1)]
+    c = p.compare(a, b)
+    # at 3 px: a within on pairs 0, 2; b on pairs 1, 2 -> one pair each way, mean 0
+    assert (c["acc@3"]["a_better"], c["acc@3"]["b_better"], c["acc@3"]["diff"]) == (1, 1, 0.0)
+    # at 5 px: a on 0, 2; b on 0, 1, 2 -> b better on pair 1 only
+    assert c["acc@5"]["diff"] == pytest.approx(-0.25)
+    # MMA per pair a: .8 .2 1 0; b: .6 .2 .5 .2 -> differences .2 0 .5 -.2
+    assert c["mma@3"]["diff"] == pytest.approx(0.125)
+    assert (c["mma@3"]["a_better"], c["mma@3"]["b_better"]) == (2, 1)
+    assert c["photos"] == pytest.approx({"coffee": 0.1, "rocket": 0.15})
+    line = p.row("A (st)", "B (st)", c)
+    assert "| +0.00 +- " in line and "| 1 / 1 |" in line and "coffee +0.100, rocket +0.150" in line
+    with pytest.raises(ValueError, match="not on the same pairs"):
+        p.compare(a, b[::-1])
+
+
+def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, monkeypatch):
+    p = load_experiment("paired_xfeat")
+    tx = p.tx
+    wd = tmp_path / "run"
+    wd.mkdir()
+    old = {"H": {"st": {"acc@3": 0.5, "mma@3": 0.4, "mma@3_se": 0.1}}}
+    (wd / "heldout_eval.json").write_text(json.dumps({"K": old}))
+    calls = []
+    fresh = {"H": {"st": {"acc@3": 0.5, "mma@3": 0.4, "mma@3_se": 0.1,
+                          "pairs": [_rec("v_x-0", 2, 1.0, 2, 1)]}}}
+    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w: "student")
+    monkeypatch.setattr(tx.rx, "evaluate_student", lambda *a: calls.append(a) or fresh)
+    monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
+    # the tables do not need per-pair records: the old entry is used as it is
+    assert tx.cached_eval(str(wd), "t", {}, "K", 2048) == old and not calls
+    # the paired comparison does: evaluated once, then read from the cache
+    assert tx.cached_eval(str(wd), "t", {}, "K", 2048, need_pairs=True) == fresh
+    assert tx.cached_eval(str(wd), "t", {}, "K", 2048, need_pairs=True) == fresh
+    assert len(calls) == 1
+    assert json.loads((wd / "heldout_eval.json").read_text())["K"] == fresh
+
+
+def test_an_unknown_baseline_label_is_refused():
+    p = load_experiment("paired_xfeat")
+    with pytest.raises(SystemExit):
+        p.main(["--students", "a=x", "--baseline", "b"])
