@@ -11,7 +11,8 @@ acc@T differences are counted on the pairs where exactly one of them is within T
 (the discordant pairs), MMA@3 differences carry the paired standard error. Because the
 pairs' difficulty is shared, this separates students that the unpaired
 standard errors of the tables cannot. Each student is also compared with the
-teacher-teacher result on the same pairs (its gap to the teacher). Per-photo MMA@3
+teacher-teacher result on the same pairs (its gap to the teacher) and with its own
+other pairing (st against ss: asymmetric against symmetric use). Per-photo MMA@3
 differences show whether a gap holds on each held-out photo or comes from one.
 Writes the table to stdout (and `--out`).
 """
@@ -62,13 +63,18 @@ def row(label, ref, c):
             f"{m['a_better']} / {m['b_better']} | {photos} |")
 
 
-def table(records, tt, baseline, pairing):
-    """records {label: per-pair records of `pairing`}, tt: the teacher's -> markdown."""
+def table(records, tt, baseline, pairing, own=None):
+    """records {label: per-pair records of `pairing`}, tt: the teacher's, own {label:
+    records of the other pairing} (st against the same student's ss) -> markdown."""
     lines = ["| student | compared with | d acc@3 (+- paired s.e.) | pairs better at 3 px "
              "(student / other) | d acc@5 | d MMA@3 (+- paired s.e.) | pairs with higher "
              "MMA (student / other) | d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|"]
+    other = {"st": "ss", "ss": "st"}[pairing]
     for label, recs in records.items():
         lines.append(row(f"{label} ({pairing})", "teacher (tt)", compare(recs, tt)))
+        if own:
+            lines.append(row(f"{label} ({pairing})", f"itself ({other})",
+                             compare(recs, own[label])))
         if baseline and label != baseline:
             lines.append(row(f"{label} ({pairing})", f"{baseline} ({pairing})",
                              compare(recs, records[baseline])))
@@ -94,11 +100,13 @@ def main(argv=None):
     key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
     tt = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)["pairs"]
-    records = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints,
-                                     need_pairs=True)[name][a.pairing]["pairs"]
-               for label, wd in students.items()}
+    evals = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints,
+                                   need_pairs=True)[name] for label, wd in students.items()}
+    records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
+    other = {"st": "ss", "ss": "st"}[a.pairing]
+    own = {label: e[other]["pairs"] for label, e in evals.items()}
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
-        records, tt, a.baseline, a.pairing)
+        records, tt, a.baseline, a.pairing, own)
     print(md)
     if a.out:
         with open(a.out, "w") as f:

@@ -67,3 +67,17 @@ def test_an_unknown_baseline_label_is_refused():
     p = load_experiment("paired_xfeat")
     with pytest.raises(SystemExit):
         p.main(["--students", "a=x", "--baseline", "b"])
+
+
+def test_table_rows_compare_with_the_teacher_the_own_other_pairing_and_the_baseline():
+    p = load_experiment("paired_xfeat")
+    good = [_rec("v_a-0", 2, 1.0, 10, 9), _rec("v_a-0", 3, 1.0, 10, 9)]
+    bad = [_rec("v_a-0", 2, 9.0, 10, 1), _rec("v_a-0", 3, 9.0, 10, 1)]
+    md = p.table({"x": good, "y": bad}, good, "x", "st", own={"x": bad, "y": good})
+    rows = md.splitlines()[2:]
+    assert [r.split(" | ")[:2] for r in rows] == [
+        ["| x (st)", "teacher (tt)"], ["| x (st)", "itself (ss)"],
+        ["| y (st)", "teacher (tt)"], ["| y (st)", "itself (ss)"], ["| y (st)", "x (st)"]]
+    # y loses both pairs at 3 px to the teacher: -1.00, s.e. 0, 0 / 2 pairs won
+    assert "| -1.00 +- 0.00 | 0 / 2 |" in rows[2] and "| -0.800 +- 0.000 |" in rows[2]
+    assert "| +1.00 +- 0.00 | 2 / 0 |" in rows[1]
