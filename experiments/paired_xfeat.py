@@ -48,6 +48,9 @@ def compare(a, b, thresholds=(3, 5)):
         for t in thresholds}
     ma, mb = evaluation.per_pair_values(a, "mma@3"), evaluation.per_pair_values(b, "mma@3")
     out["mma@3"] = evaluation.paired_difference(ma, mb)
+    out["values"] = {"acc@3": (float(evaluation.per_pair_values(a, "acc@3").mean()),
+                               float(evaluation.per_pair_values(b, "acc@3").mean())),
+                     "mma@3": (float(ma.mean()), float(mb.mean()))}
     photos = [photo_of(r["seq"]) for r in a]
     out["photos"] = {p: float((ma - mb)[[q == p for q in photos]].mean())
                      for p in dict.fromkeys(photos)}
@@ -57,7 +60,9 @@ def compare(a, b, thresholds=(3, 5)):
 def row(label, ref, c):
     a3, m = c["acc@3"], c["mma@3"]
     photos = ", ".join(f"{p} {d:+.3f}" for p, d in c["photos"].items())
-    return (f"| {label} | {ref} | {a3['diff']:+.2f} +- {a3['se']:.2f} | "
+    (a_acc, b_acc), (a_mma, b_mma) = c["values"]["acc@3"], c["values"]["mma@3"]
+    return (f"| {label} | {ref} | {a_acc:.2f} / {b_acc:.2f} | {a_mma:.3f} / {b_mma:.3f} | "
+            f"{a3['diff']:+.2f} +- {a3['se']:.2f} | "
             f"{a3['a_better']} / {a3['b_better']} | {c['acc@5']['diff']:+.2f} +- "
             f"{c['acc@5']['se']:.2f} | {m['diff']:+.3f} +- {m['se']:.3f} | "
             f"{m['a_better']} / {m['b_better']} | {photos} |")
@@ -66,9 +71,10 @@ def row(label, ref, c):
 def table(records, tt, baseline, pairing, own=None):
     """records {label: per-pair records of `pairing`}, tt: the teacher's, own {label:
     records of the other pairing} (st against the same student's ss) -> markdown."""
-    lines = ["| student | compared with | d acc@3 (+- paired s.e.) | pairs better at 3 px "
-             "(student / other) | d acc@5 | d MMA@3 (+- paired s.e.) | pairs with higher "
-             "MMA (student / other) | d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| student | compared with | acc@3 (student / other) | MMA@3 (student / other) "
+             "| d acc@3 (+- paired s.e.) | pairs better at 3 px (student / other) | d acc@5 "
+             "| d MMA@3 (+- paired s.e.) | pairs with higher MMA (student / other) "
+             "| d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|---|---|"]
     other = {"st": "ss", "ss": "st"}[pairing]
     for label, recs in records.items():
         lines.append(row(f"{label} ({pairing})", "teacher (tt)", compare(recs, tt)))

@@ -37,6 +37,8 @@ def test_compare_counts_discordant_pairs_and_splits_mma_by_photo():
     assert c["photos"] == pytest.approx({"coffee": 0.1, "rocket": 0.15})
     line = p.row("A (st)", "B (st)", c)
     assert "| +0.00 +- " in line and "| 1 / 1 |" in line and "coffee +0.100, rocket +0.150" in line
+    # absolute values beside the differences: acc@3 2/4 each, MMA@3 .5 and .375
+    assert "| A (st) | B (st) | 0.50 / 0.50 | 0.500 / 0.375 |" in line
     with pytest.raises(ValueError, match="not on the same pairs"):
         p.compare(a, b[::-1])
 
@@ -75,7 +77,7 @@ def test_table_rows_compare_with_the_teacher_the_own_other_pairing_and_the_basel
     bad = [_rec("v_a-0", 2, 9.0, 10, 1), _rec("v_a-0", 3, 9.0, 10, 1)]
     md = p.table({"x": good, "y": bad}, good, "x", "st", own={"x": bad, "y": good})
     rows = md.splitlines()[2:]
-    assert [r.split(" | ")[:2] for r in rows] == [
+    assert [r.split(" | ")[:2] for r in rows] == [  # noqa: E501
         ["| x (st)", "teacher (tt)"], ["| x (st)", "itself (ss)"],
         ["| y (st)", "teacher (tt)"], ["| y (st)", "itself (ss)"], ["| y (st)", "x (st)"]]
     # y loses both pairs at 3 px to the teacher: -1.00, s.e. 0, 0 / 2 pairs won
