@@ -77,7 +77,7 @@ def test_table_rows_compare_with_the_teacher_the_own_other_pairing_and_the_basel
     bad = [_rec("v_a-0", 2, 9.0, 10, 1), _rec("v_a-0", 3, 9.0, 10, 1)]
     md = p.table({"x": good, "y": bad}, good, "x", "st", own={"x": bad, "y": good})
     rows = md.splitlines()[2:]
-    assert [r.split(" | ")[:2] for r in rows] == [  # noqa: E501
+    assert [r.split(" | ")[:2] for r in rows] == [
         ["| x (st)", "teacher (tt)"], ["| x (st)", "itself (ss)"],
         ["| y (st)", "teacher (tt)"], ["| y (st)", "itself (ss)"], ["| y (st)", "x (st)"]]
     # y loses both pairs at 3 px to the teacher: -1.00, s.e. 0, 0 / 2 pairs won
