@@ -39,7 +39,8 @@ def photo_of(seq):
 
 def compare(a, b, thresholds=(3, 5)):
     """Per-pair records a and b (same pairs, same order) -> {"acc@T": paired difference,
-    "mma@3": paired difference, "photos": {photo: mean MMA@3 difference}}."""
+    "mma@3": paired difference, "values": {"acc@3" / "mma@3": (a's mean, b's mean)},
+    "photos": {photo: mean MMA@3 difference}}."""
     if [(r["seq"], r["k"]) for r in a] != [(r["seq"], r["k"]) for r in b]:
         raise ValueError("the two evaluations are not on the same pairs; evaluate both "
                          "with the same --seqs-per-image and --max-keypoints")
