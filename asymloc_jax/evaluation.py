@@ -108,7 +108,7 @@ def matching_summary(records):
     correct matches."""
     if not records:
         return {"mma@3": 0.0, "mma@3_se": 0.0, "correct@3": 0.0}
-    per = np.array([r["correct"] / max(r["matches"], 1) for r in records], np.float64)
+    per = per_pair_values(records, "mma@3")
     se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
     return {"mma@3": float(np.mean(per)), "mma@3_se": se,
             "correct@3": float(np.mean([r["correct"] for r in records]))}
@@ -117,7 +117,7 @@ def matching_summary(records):
 def per_pair_values(records, metric):
     """Per-pair {"error", "matches", "correct"} records -> [N] float64 values of `metric`:
     "acc@T" gives 1.0 where the corner error is <= T px (else 0.0), "mma@3" the pair's
-    correct / matches (0 without matches), as in homography_summary / matching_summary."""
+    correct / matches (0 without matches, what matching_summary averages)."""
     if metric.startswith("acc@"):
         t = float(metric[4:])
         return np.array([float(r["error"] <= t) for r in records], np.float64)

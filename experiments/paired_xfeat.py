@@ -21,6 +21,8 @@ import argparse
 import os
 import sys
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
@@ -28,6 +30,8 @@ import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
 from asymloc_jax import evaluation  # noqa: E402
 from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
+
+OTHER = {"st": "ss", "ss": "st"}  # a pairing's counterpart for the own-use comparison
 
 
 def photo_of(seq):
@@ -38,23 +42,20 @@ def photo_of(seq):
 
 
 def compare(a, b, thresholds=(3, 5)):
-    """Per-pair records a and b (same pairs, same order) -> {"acc@T": paired difference,
-    "mma@3": paired difference, "values": {"acc@3" / "mma@3": (a's mean, b's mean)},
-    "photos": {photo: mean MMA@3 difference}}."""
+    """Per-pair records a and b (same pairs, same order) -> {"acc@T" / "mma@3": paired
+    difference, "values": {metric: (a's mean, b's mean)}, "photos": {photo: mean MMA@3
+    difference}}."""
     if [(r["seq"], r["k"]) for r in a] != [(r["seq"], r["k"]) for r in b]:
         raise ValueError("the two evaluations are not on the same pairs; evaluate both "
                          "with the same --seqs-per-image and --max-keypoints")
-    out = {f"acc@{t}": evaluation.paired_difference(
-        evaluation.per_pair_values(a, f"acc@{t}"), evaluation.per_pair_values(b, f"acc@{t}"))
-        for t in thresholds}
-    ma, mb = evaluation.per_pair_values(a, "mma@3"), evaluation.per_pair_values(b, "mma@3")
-    out["mma@3"] = evaluation.paired_difference(ma, mb)
-    out["values"] = {"acc@3": (float(evaluation.per_pair_values(a, "acc@3").mean()),
-                               float(evaluation.per_pair_values(b, "acc@3").mean())),
-                     "mma@3": (float(ma.mean()), float(mb.mean()))}
-    photos = [photo_of(r["seq"]) for r in a]
-    out["photos"] = {p: float((ma - mb)[[q == p for q in photos]].mean())
-                     for p in dict.fromkeys(photos)}
+    metrics = [f"acc@{t}" for t in thresholds] + ["mma@3"]
+    vals = {m: (evaluation.per_pair_values(a, m), evaluation.per_pair_values(b, m))
+            for m in metrics}
+    out = {m: evaluation.paired_difference(va, vb) for m, (va, vb) in vals.items()}
+    out["values"] = {m: (float(va.mean()), float(vb.mean())) for m, (va, vb) in vals.items()}
+    d = vals["mma@3"][0] - vals["mma@3"][1]
+    photos = np.array([photo_of(r["seq"]) for r in a])
+    out["photos"] = {p: float(d[photos == p].mean()) for p in dict.fromkeys(photos)}
     return out
 
 
@@ -76,7 +77,7 @@ def table(records, tt, baseline, pairing, own=None):
              "| d acc@3 (+- paired s.e.) | pairs better at 3 px (student / other) | d acc@5 "
              "| d MMA@3 (+- paired s.e.) | pairs with higher MMA (student / other) "
              "| d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|---|---|"]
-    other = {"st": "ss", "ss": "st"}[pairing]
+    other = OTHER[pairing]
     for label, recs in records.items():
         lines.append(row(f"{label} ({pairing})", "teacher (tt)", compare(recs, tt)))
         if own:
@@ -110,8 +111,7 @@ def main(argv=None):
     evals = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints,
                                    need_pairs=True)[name] for label, wd in students.items()}
     records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
-    other = {"st": "ss", "ss": "st"}[a.pairing]
-    own = {label: e[other]["pairs"] for label, e in evals.items()}
+    own = {label: e[OTHER[a.pairing]]["pairs"] for label, e in evals.items()}
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
         records, tt, a.baseline, a.pairing, own)
     print(md)
