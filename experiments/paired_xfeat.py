@@ -1,7 +1,7 @@
 r"""Paired comparison of trained students on the same held-out pairs.
 
     python experiments/paired_xfeat.py --students csd=runs/w/method=csd \
-        asymloc=runs/w/method=asymloc [--baseline csd] [--pairing st] [--seqs-per-image 4]
+        asymloc=runs/w/method=asymloc [--baseline csd[:ss]] [--pairing st] [--seqs-per-image 4]
 
 Every student is evaluated on the same pairs with the same teacher/student assignment
 (`results_xfeat.py`'s protocol; evaluations are cached in each folder's
@@ -12,7 +12,9 @@ acc@T differences are counted on the pairs where exactly one of them is within T
 pairs' difficulty is shared, this separates students that the unpaired
 standard errors of the tables cannot. Each student is also compared with the
 teacher-teacher result on the same pairs (its gap to the teacher) and with its own
-other pairing (st against ss: asymmetric against symmetric use). Per-photo MMA@3
+other pairing (st against ss: asymmetric against symmetric use). `--baseline
+standard:ss` compares every student's `--pairing` with the baseline used the other way
+(the paper's asymmetric student against the symmetric Standard one). Per-photo MMA@3
 differences show whether a gap holds on each held-out photo or comes from one.
 Writes the table to stdout (and `--out`).
 """
@@ -70,29 +72,37 @@ def row(label, ref, c):
             f"{m['a_better']} / {m['b_better']} | {photos} |")
 
 
-def table(records, tt, baseline, pairing, own=None):
+def table(records, tt, baseline, pairing, own=None, baseline_pairing=None):
     """records {label: per-pair records of `pairing`}, tt: the teacher's, own {label:
-    records of the other pairing} (st against the same student's ss) -> markdown."""
+    records of the other pairing} (st against the same student's ss) -> markdown.
+    The baseline is used with `baseline_pairing` (default `pairing`; the other pairing
+    reads its records from `own`)."""
     lines = ["| student | compared with | acc@3 (student / other) | MMA@3 (student / other) "
              "| d acc@3 (+- paired s.e.) | pairs better at 3 px (student / other) | d acc@5 "
              "| d MMA@3 (+- paired s.e.) | pairs with higher MMA (student / other) "
              "| d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|---|---|"]
     other = OTHER[pairing]
+    bp = baseline_pairing or pairing
+    if baseline and bp != pairing and not (own and baseline in own):
+        raise ValueError(f"the baseline {baseline!r} has no {bp} records")
+    base = (records if bp == pairing else own or {}).get(baseline)
     for label, recs in records.items():
         lines.append(row(f"{label} ({pairing})", "teacher (tt)", compare(recs, tt)))
         if own:
             lines.append(row(f"{label} ({pairing})", f"itself ({other})",
                              compare(recs, own[label])))
         if baseline and label != baseline:
-            lines.append(row(f"{label} ({pairing})", f"{baseline} ({pairing})",
-                             compare(recs, records[baseline])))
+            lines.append(row(f"{label} ({pairing})", f"{baseline} ({bp})",
+                             compare(recs, base)))
     return "\n".join(lines)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
-    ap.add_argument("--baseline", default=None, help="label every student is compared with")
+    ap.add_argument("--baseline", default=None, metavar="LABEL[:st|ss]",
+                    help="student every student is compared with, used with --pairing "
+                         "or, after a colon, the other way")
     ap.add_argument("--pairing", choices=["st", "ss"], default="st")
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
@@ -100,9 +110,12 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     students = dict(s.split("=", 1) for s in a.students)
-    if a.baseline is not None and a.baseline not in students:
-        ap.error(f"--baseline {a.baseline!r} is not one of the --students labels "
+    baseline, _, bpairing = (a.baseline or "").partition(":")
+    if a.baseline is not None and baseline not in students:
+        ap.error(f"--baseline {baseline!r} is not one of the --students labels "
                  f"{sorted(students)}")
+    if bpairing not in ("", "st", "ss"):
+        ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared)
     name = rx.heldout_name(a.seqs_per_image)
     key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
@@ -113,7 +126,7 @@ def main(argv=None):
     records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
     own = {label: e[OTHER[a.pairing]]["pairs"] for label, e in evals.items()}
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
-        records, tt, a.baseline, a.pairing, own)
+        records, tt, baseline or None, a.pairing, own, bpairing or None)
     print(md)
     if a.out:
         with open(a.out, "w") as f:

@@ -83,3 +83,24 @@ def test_table_rows_compare_with_the_teacher_the_own_other_pairing_and_the_basel
     # y loses both pairs at 3 px to the teacher: -1.00, s.e. 0, 0 / 2 pairs won
     assert "| -1.00 +- 0.00 | 0 / 2 |" in rows[2] and "| -0.800 +- 0.000 |" in rows[2]
     assert "| +1.00 +- 0.00 | 2 / 0 |" in rows[1]
+
+
+def test_a_baseline_used_the_other_way_is_read_from_its_other_pairing():
+    p = load_experiment("paired_xfeat")
+    good = [_rec("v_a-0", 2, 1.0, 10, 9), _rec("v_a-0", 3, 1.0, 10, 9)]
+    bad = [_rec("v_a-0", 2, 9.0, 10, 1), _rec("v_a-0", 3, 9.0, 10, 1)]
+    # x's st records are good, its ss bad; y's st bad, ss good. Against "x used ss",
+    # y (st) ties it (both bad) and x (st) gets no baseline row (that is its own row).
+    md = p.table({"x": good, "y": bad}, good, "x", "st", own={"x": bad, "y": good},
+                 baseline_pairing="ss")
+    rows = md.splitlines()[2:]
+    assert [r.split(" | ")[:2] for r in rows][-1] == ["| y (st)", "x (ss)"]
+    assert "| 0.00 / 0.00 | 0.100 / 0.100 | +0.00 +- 0.00 | 0 / 0 |" in rows[-1]
+    with pytest.raises(ValueError, match="no ss records"):
+        p.table({"x": good, "y": bad}, good, "x", "st", baseline_pairing="ss")
+
+
+def test_a_baseline_pairing_other_than_st_or_ss_is_refused():
+    p = load_experiment("paired_xfeat")
+    with pytest.raises(SystemExit):
+        p.main(["--students", "a=x", "--baseline", "a:tt"])
