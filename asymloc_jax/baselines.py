@@ -154,7 +154,10 @@ def rkd(s, t, mask, lambda_d=1.0, lambda_a=2.0, n_angle=48):
 
     def angles(x):
         e = x[:k, None, :] - x[None, :k, :]  # [k, k, D]: e_ij = x_i - x_j
-        e = e / jnp.maximum(jnp.linalg.norm(e, axis=-1, keepdims=True), 1e-6)
+        # sqrt(|e|^2 + eps), not jnp.linalg.norm: the norm's gradient is NaN at e = 0
+        # (the diagonal e_jj), and 0 * NaN poisons the whole gradient
+        n = jnp.sqrt(jnp.sum(e * e, axis=-1, keepdims=True) + 1e-12)
+        e = e / jnp.maximum(n, 1e-6)
         return jnp.einsum("ijd,kjd->ijk", e, e)  # cos of angle at j between i and k
 
     m = mask[:k]

@@ -76,3 +76,20 @@ def test_soft_bce_and_cell_ce():
     assert float(baselines.soft_bce(jnp.zeros(4), jnp.full(4, 0.5))) == pytest.approx(np.log(2))
     logits = jnp.zeros((2, 2, 65))
     assert float(baselines.soft_cell_ce(logits, logits)) == pytest.approx(np.log(65), rel=1e-5)
+
+
+def test_rkd_gradient_is_finite_with_zero_and_duplicate_difference_vectors():
+    # the angle term's difference vectors are zero on the diagonal (and for duplicate
+    # descriptors); a plain vector norm has a NaN gradient there
+    rng = np.random.default_rng(3)
+    s = _norm(rng.normal(size=(12, 8)))
+    s[1] = s[0]
+    t = jnp.asarray(_norm(rng.normal(size=(12, 8))), jnp.float32)
+    g = jax.grad(lambda x: baselines.rkd(x, t, jnp.ones(12, bool)))(jnp.asarray(s, jnp.float32))
+    assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).max()) > 0
+    # central finite difference on one coordinate of a non-duplicate row
+    f = lambda x: float(baselines.rkd(jnp.asarray(x, jnp.float32), t, jnp.ones(12, bool)))
+    h = 1e-2
+    e = np.zeros_like(s)
+    e[5, 2] = h
+    assert float(g[5, 2]) == pytest.approx((f(s + e) - f(s - e)) / (2 * h), rel=0.1, abs=1e-3)
