@@ -1,6 +1,7 @@
 r"""Which half limits student-teacher matching, the detector or the descriptor?
 
-    python experiments/diagnose_xfeat.py runs/x_asym [--seqs-per-image 4]
+    python experiments/diagnose_xfeat.py asymloc=runs/w/method=asymloc \
+        csd=runs/w/method=csd [--baseline asymloc] [--seqs-per-image 4] [--out F.md]
 
 On the held-out synthetic set of results_xfeat.py (student on image 1, teacher on the
 others, 2048 keypoints, MNN + RANSAC 3 px), besides tt / st / ss it swaps one half:
@@ -8,7 +9,11 @@ others, 2048 keypoints, MNN + RANSAC 3 px), besides tt / st / ss it swaps one ha
   st_descT  TEACHER descriptors sampled at the student's keypoints, vs the teacher
   ss_kpT    student descriptors at the teacher's keypoints on both sides
 st_kpT close to tt means the detector is the limit; st_descT close to tt means the
-descriptor is.
+descriptor is. Each row gives acc@1/3/5 and MMA@3 (with standard errors over pairs).
+`--baseline LABEL` adds, for every other student and swap, the paired difference with
+that student on the same pairs (paired_xfeat.compare), which tells whether a gap
+between two students lies in the detector or in the descriptor. A bare workdir or
+preset is labelled by its folder name.
 """
 
 import argparse
@@ -26,8 +31,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import evaluation, xfeat  # noqa: E402
+from paired_xfeat import compare  # noqa: E402
 from results_xfeat import heldout_set  # noqa: E402
 
+# pairing -> (image-1 features, image-j features); "SS" = student keypoints and
+# descriptors, "TS" = teacher keypoints with student descriptors, and so on
 COMBOS = {"tt": ("TT", "TT"), "st": ("SS", "TT"), "ss": ("SS", "SS"),
           "st_kpT": ("TS", "TT"), "st_descT": ("ST", "TT"), "ss_kpT": ("TS", "TS")}
 
@@ -52,16 +60,68 @@ def hybrid(det, desc, k=2048):
     return run
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("student")
-    ap.add_argument("--seqs-per-image", type=int, default=4)
-    a = ap.parse_args()
-    nets = {"T": asymloc_jax.load_extractor("xfeat"),
-            "S": asymloc_jax.load_extractor(a.student)}
+def parse_students(specs):
+    """['label=workdir' or 'workdir', ...] -> {label: workdir}. A bare path (an existing
+    one, or one whose text before the first '=' holds a '/': sweep folders are named
+    'method=csd') is labelled by its last folder name; repeated labels are an error."""
+    out = {}
+    for s in specs:
+        label, sep, wd = s.partition("=")
+        if not sep or "/" in label or os.path.exists(s):
+            label, wd = os.path.basename(os.path.normpath(s)), s
+        if label in out:
+            raise ValueError(f"student label {label!r} given twice; name them label=workdir")
+        out[label] = wd
+    return out
+
+
+def _fmt_rate(v):
+    return f"{v.mean():.2f} +- {v.std(ddof=1) / np.sqrt(len(v)):.2f}" if len(v) > 1 else \
+        f"{v.mean():.2f}"
+
+
+def summary_table(records):
+    """{student: {pairing: per-pair records}} -> markdown: one row per student and
+    pairing with acc@1 / acc@3 (+- s.e.) / acc@5 and MMA@3 (+- s.e.)."""
+    lines = ["| student | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | MMA@3 (+- s.e.) |",
+             "|---|---|---|---|---|---|"]
+    for label, by in records.items():
+        for name, recs in by.items():
+            acc = {t: evaluation.per_pair_values(recs, f"acc@{t}") for t in (1, 3, 5)}
+            m = evaluation.matching_summary(recs)
+            lines.append(f"| {label} | {name} | {acc[1].mean():.2f} | {_fmt_rate(acc[3])} | "
+                         f"{acc[5].mean():.2f} | {m['mma@3']:.3f} +- {m['mma@3_se']:.3f} |")
+    return "\n".join(lines)
+
+
+def baseline_table(records, baseline):
+    """Paired differences (student - baseline) per pairing on the same pairs ->
+    markdown; the teacher-only pairing tt is left out (it is the same for all)."""
+    if baseline not in records:
+        raise ValueError(f"baseline {baseline!r} is not one of the students {sorted(records)}")
+    lines = [f"| student - {baseline} | pairing | d acc@3 (+- paired s.e.) | pairs better "
+             "at 3 px (student / baseline) | d MMA@3 (+- paired s.e.) | pairs with higher "
+             "MMA (student / baseline) |", "|---|---|---|---|---|---|"]
+    for label, by in records.items():
+        if label == baseline:
+            continue
+        for name, recs in by.items():
+            if name == "tt":
+                continue
+            c = compare(recs, records[baseline][name])
+            a3, m = c["acc@3"], c["mma@3"]
+            lines.append(f"| {label} | {name} | {a3['diff']:+.2f} +- {a3['se']:.2f} | "
+                         f"{a3['a_better']} / {a3['b_better']} | {m['diff']:+.3f} +- "
+                         f"{m['se']:.3f} | {m['a_better']} / {m['b_better']} |")
+    return "\n".join(lines)
+
+
+def evaluate(teacher, student, root):
+    """Extractors -> {pairing: per-pair records {"seq", "k", "error", "matches",
+    "correct"}} over the HPatches-format folder `root`."""
+    nets = {"T": teacher, "S": student}
     fns = {dd: hybrid(nets[dd[0]], nets[dd[1]]) for dd in ("TT", "SS", "TS", "ST")}
-    root = heldout_set(tempfile.mkdtemp(), a.seqs_per_image)
-    errs = {k: [] for k in COMBOS}
+    recs = {k: [] for k in COMBOS}
     for seq in sorted(glob.glob(os.path.join(root, "v_*"))):
         im1 = cv2.imread(os.path.join(seq, "1.png"), 0) / 255.0
         f1 = {dd: fn(im1) for dd, fn in fns.items()}
@@ -70,14 +130,39 @@ def main():
             H = np.loadtxt(os.path.join(seq, f"H_1_{j}"))
             f2 = {dd: fn(im2) for dd, fn in fns.items()}
             for name, (q, d) in COMBOS.items():
-                errs[name].append(evaluation.pair_error(
-                    f1[q], f2[d], H, (im1.shape[1], im1.shape[0]))[0])
-    print(f"| pairing | acc@1 | acc@3 | acc@5 |  ({len(errs['tt'])} pairs, {a.student})")
-    print("|---|---|---|---|")
-    for name, e in errs.items():
-        e = np.asarray(e)
-        print(f"| {name} | " + " | ".join(f"{np.mean(e <= t):.2f}" for t in (1, 3, 5)) + " |")
+                r = evaluation.pair_eval(f1[q], f2[d], H, (im1.shape[1], im1.shape[0]))
+                recs[name].append({"seq": os.path.basename(seq), "k": j, **r})
+    return recs
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("students", nargs="+", help="label=workdir (or a workdir / preset)")
+    ap.add_argument("--baseline", default=None, help="a student label to compare with")
+    ap.add_argument("--seqs-per-image", type=int, default=4)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    try:
+        students = parse_students(a.students)
+    except ValueError as e:
+        ap.error(str(e))
+    if a.baseline is not None and a.baseline not in students:
+        ap.error(f"--baseline {a.baseline!r} is not one of the students {sorted(students)}")
+    teacher = asymloc_jax.load_extractor("xfeat")
+    root = heldout_set(tempfile.mkdtemp(), a.seqs_per_image)
+    records = {label: evaluate(teacher, asymloc_jax.load_extractor(wd), root)
+               for label, wd in students.items()}
+    n = len(records[next(iter(records))]["tt"])
+    md = (f"held-out synthetic, {n} pairs, student on image 1, 2048 keypoints\n\n"
+          + summary_table(records))
+    if a.baseline:
+        md += "\n\n" + baseline_table(records, a.baseline)
+    print(md)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(md + "\n")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
