@@ -97,9 +97,32 @@ def match_mnn(desc0, desc1, mask0=None, mask1=None, min_similarity=None, *,
 
 
 @functools.partial(jax.jit, static_argnames=("block_size",))
-def _jit_match(desc0, desc1, min_similarity, block_size):
-    return match_mnn(desc0, desc1, min_similarity=min_similarity, block_size=block_size,
-                     return_scores=True)
+def _jit_match(desc0, desc1, mask0, mask1, min_similarity, block_size):
+    return match_mnn(desc0, desc1, mask0, mask1, min_similarity=min_similarity,
+                     block_size=block_size, return_scores=True)
+
+
+HOST_MIN_ROWS = 256
+
+
+def padded_rows(n, minimum=HOST_MIN_ROWS):
+    """Row bucket of the host helper: the smallest minimum * 2^k or 1.5 * minimum * 2^k
+    that holds n rows. Keypoint counts vary from image to image, and each new (N, M)
+    would compile (and keep) another program; with the buckets a few dozen cover every
+    size up to 10^5 rows, for at most 1.5x the rows."""
+    p = minimum
+    while True:
+        if n <= p:
+            return p
+        if n <= p * 3 // 2:
+            return p * 3 // 2
+        p *= 2
+
+
+def _pad_rows(x, rows):
+    out = np.zeros((rows, x.shape[1]), np.float32)
+    out[:len(x)] = x
+    return out, np.arange(rows) < len(x)
 
 
 def matches_to_pairs(matches0):
@@ -111,7 +134,11 @@ def matches_to_pairs(matches0):
 
 def match_mnn_numpy(desc0, desc1, min_similarity=None, block_size=DEFAULT_BLOCK,
                     return_scores=False):
-    """Host helper: NumPy [N, D], [M, D] -> [K, 2] int64 index pairs (and [K] scores)."""
+    """Host helper: NumPy [N, D], [M, D] -> [K, 2] int64 index pairs (and [K] scores).
+
+    Both sides are zero-padded to `padded_rows` buckets with masks (padded rows never
+    match), so matching many images with different keypoint counts reuses a bounded set
+    of compiled programs."""
     desc0 = np.asarray(desc0, np.float32)
     desc1 = np.asarray(desc1, np.float32)
     for name, d in (("desc0", desc0), ("desc1", desc1)):
@@ -124,6 +151,7 @@ def match_mnn_numpy(desc0, desc1, min_similarity=None, block_size=DEFAULT_BLOCK,
         pairs = np.zeros((0, 2), np.int64)
         return (pairs, np.zeros((0,), np.float32)) if return_scores else pairs
     ms = -np.inf if min_similarity is None else float(min_similarity)
-    m0, s0 = jax.device_get(_jit_match(desc0, desc1, ms, block_size))
-    pairs = matches_to_pairs(m0)
+    (d0, mask0), (d1, mask1) = (_pad_rows(d, padded_rows(len(d))) for d in (desc0, desc1))
+    m0, s0 = jax.device_get(_jit_match(d0, d1, mask0, mask1, ms, block_size))
+    pairs = matches_to_pairs(m0[:len(desc0)])
     return (pairs, s0[pairs[:, 0]]) if return_scores else pairs

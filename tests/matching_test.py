@@ -61,3 +61,29 @@ def test_empty_nan_and_public_pairs():
     np.testing.assert_array_equal(pairs[:, 0], pairs[:, 1])
     with pytest.raises(ValueError, match="dimensions differ"):
         asymloc_jax.match_mnn(d, d[:, :8])
+
+
+def test_row_buckets_by_hand():
+    got = {n: matching.padded_rows(n) for n in (1, 256, 257, 384, 385, 513, 1000, 1025,
+                                                1537, 2048, 2049, 100_000)}
+    assert got == {1: 256, 256: 256, 257: 384, 384: 384, 385: 512, 513: 768, 1000: 1024,
+                   1025: 1536, 1537: 2048, 2048: 2048, 2049: 3072, 100_000: 131072}
+
+
+def test_host_helper_pads_to_buckets_so_compilations_stay_bounded():
+    # keypoint counts differ per image; every (N, M) used to compile (and keep) a new
+    # program, which on a long run exhausts the process's memory maps
+    rng = np.random.default_rng(4)
+    sizes = [(300, 310), (301, 333), (350, 299), (384, 290), (290, 384), (1000, 900),
+             (1020, 800), (999, 1024), (5, 7), (1, 200)]
+    before = matching._jit_match._cache_size()
+    for n, m in sizes:
+        d0, d1 = _desc(rng, n), _desc(rng, m)
+        d1[: min(n, m) // 2] = d0[: min(n, m) // 2]  # some true matches among the noise
+        pairs, scores = matching.match_mnn_numpy(d0, d1, return_scores=True)
+        ref = _np_mnn(d0, d1)
+        i = np.nonzero(ref >= 0)[0]
+        np.testing.assert_array_equal(pairs, np.stack([i, ref[i]], 1))
+        np.testing.assert_allclose(scores, np.sum(d0[i] * d1[ref[i]], 1), atol=1e-5)
+    # buckets: (384, 384) x5, (1024, 1024) x2, (1024, 768), (256, 256) x2 -> 3 programs
+    assert matching._jit_match._cache_size() - before <= 3
