@@ -82,15 +82,19 @@ def _fmt_rate(v):
 
 def summary_table(records):
     """{student: {pairing: per-pair records}} -> markdown: one row per student and
-    pairing with acc@1 / acc@3 (+- s.e.) / acc@5 and MMA@3 (+- s.e.)."""
-    lines = ["| student | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | MMA@3 (+- s.e.) |",
-             "|---|---|---|---|---|---|"]
+    pairing with acc@1 / acc@3 (+- s.e.) / acc@5, MMA@3 (+- s.e.) and the mean numbers
+    of MNN matches and of correct ones (RANSAC needs many correct matches, not only a
+    high fraction)."""
+    lines = ["| student | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | MMA@3 (+- s.e.) | "
+             "matches | correct@3 |", "|---|---|---|---|---|---|---|---|"]
     for label, by in records.items():
         for name, recs in by.items():
             acc = {t: evaluation.per_pair_values(recs, f"acc@{t}") for t in (1, 3, 5)}
             m = evaluation.matching_summary(recs)
             lines.append(f"| {label} | {name} | {acc[1].mean():.2f} | {_fmt_rate(acc[3])} | "
-                         f"{acc[5].mean():.2f} | {m['mma@3']:.3f} +- {m['mma@3_se']:.3f} |")
+                         f"{acc[5].mean():.2f} | {m['mma@3']:.3f} +- {m['mma@3_se']:.3f} | "
+                         f"{np.mean([r['matches'] for r in recs]):.0f} | "
+                         f"{m['correct@3']:.0f} |")
     return "\n".join(lines)
 
 
