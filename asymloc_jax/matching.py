@@ -108,8 +108,8 @@ HOST_MIN_ROWS = 256
 def padded_rows(n, minimum=HOST_MIN_ROWS):
     """Row bucket of the host helper: the smallest minimum * 2^k or 1.5 * minimum * 2^k
     that holds n rows. Keypoint counts vary from image to image, and each new (N, M)
-    would compile (and keep) another program; with the buckets a few dozen cover every
-    size up to 10^5 rows, for at most 1.5x the rows."""
+    would compile (and keep) another program; with the buckets 19 sizes per side cover
+    everything up to 131,072 rows, for at most 1.5x the rows."""
     p = minimum
     while True:
         if n <= p:
