@@ -1,6 +1,7 @@
-"""Periodic validation on held-out built-in photos: homography accuracy at 1/3/5 px for
-teacher-teacher, student-teacher (asymmetric: teacher on the map image A, student on
-the query B) and student-student, plus the end-of-run summary table (results.json)."""
+"""Periodic validation on held-out built-in photos: homography accuracy at 1/3/5 px,
+MMA@3 and the mean numbers of MNN matches and correct ones for teacher-teacher,
+student-teacher (asymmetric: teacher on the map image A, student on the query B) and
+student-student, plus the end-of-run summary table (results.json)."""
 
 from __future__ import annotations
 
@@ -60,10 +61,17 @@ class Validator:
         out = {}
         h, w = self.pairs[0]["image_a"].shape[:2]
         for name, (fa, fb) in combos.items():
-            errs = [evaluation.pair_error(a, b, p["H_ab"], (w, h))[0]
+            recs = [evaluation.pair_eval(a, b, p["H_ab"], (w, h))
                     for a, b, p in zip(fa, fb, self.pairs)]
-            s = evaluation.homography_summary(errs)
+            s = evaluation.homography_summary([r["error"] for r in recs])
             out.update({f"val_{name}_{k}": v for k, v in s.items() if k != "num_pairs"})
+            # MNN matches per pair and the correct ones: a student can be as precise as
+            # another against the teacher yet form fewer mutual matches (RESULTS.md,
+            # session 9), which costs RANSAC accuracy
+            m = evaluation.matching_summary(recs)
+            out[f"val_{name}_mma@3"] = m["mma@3"]
+            out[f"val_{name}_correct@3"] = m["correct@3"]
+            out[f"val_{name}_matches"] = float(sum(r["matches"] for r in recs) / len(recs))
         return out
 
 
@@ -78,13 +86,17 @@ def summary_table(workdir):
                 last[r["stage"]] = r
     with open(os.path.join(workdir, "results.json"), "w") as f:
         json.dump(last, f, indent=1)
-    lines = ["| stage | pairing | acc@1 | acc@3 | acc@5 |", "|---|---|---|---|---|"]
+    lines = ["| stage | pairing | acc@1 | acc@3 | acc@5 | MMA@3 | matches |",
+             "|---|---|---|---|---|---|---|"]
     for stage, r in last.items():
         for combo, label in (("tt", "teacher-teacher"), ("st", "student-teacher (asym)"),
                              ("ss", "student-student (sym)")):
             if f"val_{combo}_acc@1" in r:
-                lines.append(f"| {stage} | {label} | " + " | ".join(
-                    f"{r[f'val_{combo}_acc@{t}']:.3f}" for t in (1, 3, 5)) + " |")
+                # MMA and match counts are absent from runs logged before session 9
+                mma, nm = r.get(f"val_{combo}_mma@3"), r.get(f"val_{combo}_matches")
+                cells = [f"{r[f'val_{combo}_acc@{t}']:.3f}" for t in (1, 3, 5)] + [
+                    "-" if mma is None else f"{mma:.3f}", "-" if nm is None else f"{nm:.0f}"]
+                lines.append(f"| {stage} | {label} | " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     with open(os.path.join(workdir, "results.md"), "w") as f:
         f.write(table + "\n")

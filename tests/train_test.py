@@ -130,6 +130,13 @@ def test_teacher_then_student_stages_with_validation(tmp_path):
     res = json.load(open(tmp_path / "w" / "results.json"))
     assert {"teacher", "student"} <= set(res)
     assert "val_st_acc@3" in res["student"] and "student-teacher" in table
+    r = res["student"]
+    for combo in ("tt", "st", "ss"):
+        # the globally most similar pair is always mutual, so non-empty features give
+        # at least one match per pair; correct ones are a subset
+        assert r[f"val_{combo}_matches"] >= 1
+        assert 0 <= r[f"val_{combo}_correct@3"] <= r[f"val_{combo}_matches"]
+        assert 0 <= r[f"val_{combo}_mma@3"] <= 1
     card = json.load(open(tmp_path / "w" / "export" / "student.json"))
     assert card["preset"] == "silk-s5k" and card["method"] == "asymloc"
     assert os.path.exists(tmp_path / "w" / "teacher" / "export" / "student.msgpack")
@@ -195,3 +202,23 @@ def test_per_cell_positions_train_a_cell_family_and_reject_others():
     fn, state, tv, batch, _ = _setup(c, sharding.make_mesh(1))
     with pytest.raises(ValueError, match="cell-family teacher"):
         fn(state, tv, batch)
+
+
+def test_summary_table_reads_the_last_validation_of_each_stage(tmp_path):
+    from asymloc_jax import validation
+
+    acc = {"val_st_acc@1": 0.0, "val_st_acc@3": 0.25, "val_st_acc@5": 0.5}
+    recs = [{"stage": "student", "step": 10, "loss": 1.0},
+            {"stage": "teacher", "step": 5, "val_tt_acc@1": 0.1, "val_tt_acc@3": 0.2,
+             "val_tt_acc@5": 0.3},  # logged before MMA and match counts existed
+            {"stage": "student", "step": 20, **acc, "val_st_mma@3": 0.4,
+             "val_st_matches": 123.4},
+            {"stage": "student", "step": 30, **acc, "val_st_acc@3": 0.75,
+             "val_st_mma@3": 0.5, "val_st_matches": 99.6}]
+    with open(tmp_path / "metrics.jsonl", "w") as f:
+        f.write("\n".join(json.dumps(r) for r in recs) + "\n")
+    lines = validation.summary_table(str(tmp_path)).splitlines()
+    assert lines[2] == "| teacher | teacher-teacher | 0.100 | 0.200 | 0.300 | - | - |"
+    assert lines[3] == ("| student | student-teacher (asym) | 0.000 | 0.750 | 0.500 | "
+                        "0.500 | 100 |")
+    assert json.load(open(tmp_path / "results.json"))["student"]["step"] == 30
