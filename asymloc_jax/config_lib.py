@@ -60,8 +60,11 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     c.teacher_opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
     c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
     c.teacher_train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
-    # Validation pairs: held-out photos under milder, HPatches-like viewpoint changes.
-    c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024,
+    # Validation pairs under milder, HPatches-like viewpoint changes, from the held-out
+    # photos (eval.photos="heldout") or from the training images ("train": other crops
+    # and homographies of data.folder / data.builtin, for choices that must not look at
+    # the held-out photos).
+    c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024, photos="heldout",
                   homography=dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3,
                                   translation=0.0))
     return c

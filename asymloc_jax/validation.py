@@ -14,7 +14,13 @@ from asymloc_jax import data, evaluation
 
 
 def validation_pairs(cfg):
-    src = data.ImageSource(None, "heldout")
+    """cfg.eval.num_pairs fixed pairs from the photos cfg.eval.photos names."""
+    if cfg.eval.photos == "heldout":
+        src = data.ImageSource(None, "heldout")
+    elif cfg.eval.photos == "train":
+        src = data.training_source(cfg.data)
+    else:
+        raise ValueError(f"unknown eval.photos {cfg.eval.photos!r} (heldout or train)")
     vcfg = cfg.data.copy_and_resolve_references()
     with vcfg.unlocked():
         vcfg.crop = tuple(cfg.eval.size)

@@ -222,3 +222,28 @@ def test_summary_table_reads_the_last_validation_of_each_stage(tmp_path):
     assert lines[3] == ("| student | student-teacher (asym) | 0.000 | 0.750 | 0.500 | "
                         "0.500 | 100 |")
     assert json.load(open(tmp_path / "results.json"))["student"]["step"] == 30
+
+
+def test_validation_pairs_come_from_the_photos_eval_photos_names(tmp_path):
+    import cv2
+
+    from asymloc_jax import validation
+
+    # one training image whose grey levels all lie in 100..110; the held-out photos'
+    # pixels mostly do not
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(tmp_path / "only.png"), rng.integers(100, 111, (200, 260), np.uint8))
+    c = silk_cfg.get_config("smoke")
+    with c.unlocked():
+        c.data.folder = str(tmp_path)
+        c.eval.num_pairs = 2
+
+    def inside_fraction(photos):
+        c.eval.photos = photos
+        img = np.asarray(validation.validation_pairs(c)[0]["image_a"])[..., 0]
+        return np.mean((img >= 99.5 / 255) & (img <= 110.5 / 255))
+
+    assert inside_fraction("train") > 0.9
+    assert inside_fraction("heldout") < 0.5
+    with pytest.raises(ValueError, match="eval.photos"):
+        inside_fraction("bogus")
