@@ -1,4 +1,5 @@
-"""Periodic validation on held-out built-in photos: homography accuracy at 1/3/5 px,
+"""Periodic validation on held-out built-in photos (or on the training images,
+`eval.photos`): homography accuracy at 1/3/5 px,
 MMA@3 and the mean numbers of MNN matches and correct ones for teacher-teacher,
 student-teacher (asymmetric: teacher on the map image A, student on the query B) and
 student-student, plus the end-of-run summary table (results.json)."""
