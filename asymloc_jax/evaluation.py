@@ -104,14 +104,15 @@ def pair_error(feats0, feats1, H_gt, size, ransac_threshold=3.0):
 def matching_summary(records):
     """Per-pair {"matches", "correct"} -> mma@3 (mean over pairs of correct / matches,
     0 for a pair without matches), its standard error over pairs (mma@3_se: sample
-    standard deviation / sqrt(pairs), 0 below two pairs) and the mean number of
-    correct matches."""
+    standard deviation / sqrt(pairs), 0 below two pairs) and the mean numbers of
+    correct matches (correct@3) and of MNN matches (matches)."""
     if not records:
-        return {"mma@3": 0.0, "mma@3_se": 0.0, "correct@3": 0.0}
+        return {"mma@3": 0.0, "mma@3_se": 0.0, "correct@3": 0.0, "matches": 0.0}
     per = per_pair_values(records, "mma@3")
     se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
     return {"mma@3": float(np.mean(per)), "mma@3_se": se,
-            "correct@3": float(np.mean([r["correct"] for r in records]))}
+            "correct@3": float(np.mean([r["correct"] for r in records])),
+            "matches": float(np.mean([r["matches"] for r in records]))}
 
 
 def per_pair_values(records, metric):

@@ -76,9 +76,7 @@ class Validator:
             # another against the teacher yet form fewer mutual matches (RESULTS.md,
             # session 9), which costs RANSAC accuracy
             m = evaluation.matching_summary(recs)
-            out[f"val_{name}_mma@3"] = m["mma@3"]
-            out[f"val_{name}_correct@3"] = m["correct@3"]
-            out[f"val_{name}_matches"] = float(sum(r["matches"] for r in recs) / len(recs))
+            out.update({f"val_{name}_{k}": m[k] for k in ("mma@3", "correct@3", "matches")})
         return out
 
 

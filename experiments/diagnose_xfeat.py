@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import evaluation, xfeat  # noqa: E402
 from paired_xfeat import compare  # noqa: E402
-from results_xfeat import heldout_set  # noqa: E402
+from results_xfeat import acc3_se, heldout_set  # noqa: E402
 
 # pairing -> (image-1 features, image-j features); "SS" = student keypoints and
 # descriptors, "TS" = teacher keypoints with student descriptors, and so on
@@ -75,26 +75,21 @@ def parse_students(specs):
     return out
 
 
-def _fmt_rate(v):
-    return f"{v.mean():.2f} +- {v.std(ddof=1) / np.sqrt(len(v)):.2f}" if len(v) > 1 else \
-        f"{v.mean():.2f}"
-
-
 def summary_table(records):
     """{student: {pairing: per-pair records}} -> markdown: one row per student and
-    pairing with acc@1 / acc@3 (+- s.e.) / acc@5, MMA@3 (+- s.e.) and the mean numbers
+    pairing with acc@1 / acc@3 (+- binomial s.e., as results_xfeat's tables) / acc@5,
+    MMA@3 (+- s.e.) and the mean numbers
     of MNN matches and of correct ones (RANSAC needs many correct matches, not only a
     high fraction)."""
     lines = ["| student | pairing | acc@1 | acc@3 (+- s.e.) | acc@5 | MMA@3 (+- s.e.) | "
              "matches | correct@3 |", "|---|---|---|---|---|---|---|---|"]
     for label, by in records.items():
         for name, recs in by.items():
-            acc = {t: evaluation.per_pair_values(recs, f"acc@{t}") for t in (1, 3, 5)}
+            h = evaluation.homography_summary([r["error"] for r in recs])
             m = evaluation.matching_summary(recs)
-            lines.append(f"| {label} | {name} | {acc[1].mean():.2f} | {_fmt_rate(acc[3])} | "
-                         f"{acc[5].mean():.2f} | {m['mma@3']:.3f} +- {m['mma@3_se']:.3f} | "
-                         f"{np.mean([r['matches'] for r in recs]):.0f} | "
-                         f"{m['correct@3']:.0f} |")
+            lines.append(f"| {label} | {name} | {h['acc@1']:.2f} | {h['acc@3']:.2f} +- "
+                         f"{acc3_se(h):.2f} | {h['acc@5']:.2f} | {m['mma@3']:.3f} +- "
+                         f"{m['mma@3_se']:.3f} | {m['matches']:.0f} | {m['correct@3']:.0f} |")
     return "\n".join(lines)
 
 

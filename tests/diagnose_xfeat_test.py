@@ -24,14 +24,15 @@ def test_bare_workdirs_are_labelled_by_folder_and_repeats_are_refused(tmp_path, 
 
 def test_summary_rows_give_accuracy_and_mma_with_standard_errors():
     d = load_experiment("diagnose_xfeat")
-    # errors 0.5, 2, 4, inf -> acc@1 .25, acc@3 .5 (s.e. sqrt(1/3)/2 = 0.289), acc@5 .75
+    # errors 0.5, 2, 4, inf -> acc@1 .25, acc@3 .5 (binomial s.e. sqrt(.5 * .5 / 4)
+    # = 0.25), acc@5 .75
     # MMA per pair 1, .5, .25, 0 (no matches) -> .4375, s.e. std(ddof=1)/2 = 0.2135;
     # matches 4 4 8 0 -> 4, correct 4 2 2 0 -> 2
     recs = [_rec("v_a-0", 2, 0.5, 4, 4), _rec("v_a-0", 3, 2.0, 4, 2),
             _rec("v_a-0", 4, 4.0, 8, 2), _rec("v_a-0", 5, float("inf"), 0, 0)]
     md = d.summary_table({"s": {"st_kpT": recs}})
     assert md.splitlines()[2] == (
-        "| s | st_kpT | 0.25 | 0.50 +- 0.29 | 0.75 | 0.438 +- 0.213 | 4 | 2 |")
+        "| s | st_kpT | 0.25 | 0.50 +- 0.25 | 0.75 | 0.438 +- 0.213 | 4 | 2 |")
 
 
 def test_baseline_rows_are_paired_differences_per_swap_without_tt():

@@ -47,6 +47,7 @@ def test_correct_matches_and_mma_hand_cases():
                                      {"matches": 10, "correct": 10}])
     assert s["mma@3"] == pytest.approx((0.5 + 0 + 1) / 3)
     assert s["correct@3"] == pytest.approx(4.0)
+    assert s["matches"] == pytest.approx(14 / 3)
     # per-pair MMA 0.5, 0, 1: sample sd 0.5, so s.e. 0.5 / sqrt(3)
     assert s["mma@3_se"] == pytest.approx(0.5 / 3 ** 0.5)
     assert evaluation.matching_summary([{"matches": 2, "correct": 1}])["mma@3_se"] == 0.0
