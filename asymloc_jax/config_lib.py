@@ -52,8 +52,11 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
                      p_motion_blur=0.2, motion_blur=(3, 9), p_brightness_contrast=0.5,
                      brightness=(-0.3, 0.0), contrast=(-0.5, 0.3), p_noise=0.5,
                      noise_var=(10.0, 50.0)))
-    c.loss = dict(method=method, temperature=0.05, tau_d=0.65, tau_s=0.5, tau_t=0.5,
-                  lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
+    # loss.tau_desc: L_match's descriptor part (log dual-softmax) thresholded at its own
+    # teacher-confidence level, its detector part (log w) at tau_d; negative = tau_d for
+    # both (the paper's single threshold). See losses.asymloc_loss.
+    c.loss = dict(method=method, temperature=0.05, tau_d=0.65, tau_desc=-1.0, tau_s=0.5,
+                  tau_t=0.5, lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
                   kd_conf_power=1.0, num_positions=512, per_cell_positions=False,
                   block_size=1024, cell_detector_weight=0.0, csd_weight=0.0)
     c.opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)

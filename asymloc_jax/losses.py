@@ -25,8 +25,9 @@ def _masks(n, m, mask0, mask1):
     return mask0, mask1
 
 
-def log_mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, mask1=None):
-    """log P [N, M] (see `mutual_matching_matrix`); masked entries are NEG."""
+def _log_mutual_parts(desc0, desc1, w0, w1, temperature, mask0, mask1):
+    """(log w0_i + log w1_j, log softmax_row(S)_ij + log softmax_col(S)_ij, valid),
+    each [N, M]: the detector and descriptor factors of log P."""
     n, m = desc0.shape[0], desc1.shape[0]
     mask0, mask1 = _masks(n, m, mask0, mask1)
     valid = mask0[:, None] & mask1[None, :]
@@ -35,7 +36,13 @@ def log_mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, ma
     log_c = S - jax.nn.logsumexp(S, axis=0, keepdims=True)
     eps = 1e-12
     lw = jnp.log(jnp.maximum(w0, eps))[:, None] + jnp.log(jnp.maximum(w1, eps))[None, :]
-    return jnp.where(valid, lw + log_r + log_c, NEG)
+    return lw, log_r + log_c, valid
+
+
+def log_mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, mask1=None):
+    """log P [N, M] (see `mutual_matching_matrix`); masked entries are NEG."""
+    lw, ld, valid = _log_mutual_parts(desc0, desc1, w0, w1, temperature, mask0, mask1)
+    return jnp.where(valid, lw + ld, NEG)
 
 
 def mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, mask1=None):
@@ -104,7 +111,7 @@ def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
 
 def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperature=0.05,
                  tau_d=0.65, tau_s=0.5, tau_t=0.5, lambda_kd=2.0, use_match=True,
-                 use_kd=True, one_sided=False, kd_conf_power=1.0):
+                 use_kd=True, one_sided=False, kd_conf_power=1.0, tau_desc=None):
     """L_AsymLoc for one pair at N corresponding positions.
 
     Args:
@@ -117,22 +124,32 @@ def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperatur
       kd_conf_power: L_KD weights positions by w ** kd_conf_power (1: the paper's
         eq. 5; 0: plain similarities, no detector weighting; in between flattens the
         spread of w). L_match always uses w itself.
+      tau_desc: None (the paper) thresholds all of -log P at tau_d. A number splits
+        -log P = -(log w0 + log w1) - (log softmax_row + log softmax_col): the
+        detector part is averaged over GT pairs with teacher conf > tau_d, the
+        descriptor part over those with teacher conf > tau_desc, so the descriptors can
+        be supervised at positions where the student's detector is not pushed up
+        (tau_desc = tau_d gives the paper's value).
     Returns:
       dict with "total", "match_ts", "match_st", "kd_st", "kd_ts".
     """
     n = mask.shape[0]
     gt = jnp.eye(n, dtype=bool) & mask[:, None] & mask[None, :]
 
-    def mm(a, b):  # log P with rows from a, columns from b
-        return log_mutual_matching_matrix(a["desc"], b["desc"], a["w"], b["w"], temperature,
-                                          mask, mask)
+    def nll(a, b, conf, transpose):  # L_match with rows from a, columns from b
+        lw, ld, valid = _log_mutual_parts(a["desc"], b["desc"], a["w"], b["w"],
+                                          temperature, mask, mask)
+        t = (lambda x: x.T) if transpose else (lambda x: x)
+        if tau_desc is None:
+            return match_nll_from_log(t(jnp.where(valid, lw + ld, NEG)), gt, conf, tau_d)
+        return (match_nll_from_log(t(jnp.where(valid, lw, NEG)), gt, conf, tau_d)
+                + match_nll_from_log(t(jnp.where(valid, ld, NEG)), gt, conf, tau_desc))
 
     zero = jnp.zeros((), jnp.float32)
     # TS: teacher on A (rows), student on B; threshold on the teacher's w(a).
-    match_ts = match_nll_from_log(mm(teacher_a, student_b), gt, teacher_a["w"], tau_d)
+    match_ts = nll(teacher_a, student_b, teacher_a["w"], False)
     # ST: student on A, teacher on B; threshold on the teacher's w(b) -> transpose.
-    match_st = zero if one_sided else match_nll_from_log(
-        mm(student_a, teacher_b).T, gt, teacher_b["w"], tau_d)
+    match_st = zero if one_sided else nll(student_a, teacher_b, teacher_b["w"], True)
 
     def kd(s_rows, t_rows, t_cols):
         sim_st = s_rows["desc"] @ t_cols["desc"].T / temperature

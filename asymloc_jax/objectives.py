@@ -142,8 +142,8 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
     """Loss dict of `cfg.method` for one pair (dense views without batch axis).
 
     cfg: the config's `loss` section (method, temperature, tau_d, tau_s, tau_t,
-    lambda_kd, use_match, use_kd, one_sided, kd_conf_power, csd_weight, num_positions,
-    per_cell_positions, block_size).
+    lambda_kd, use_match, use_kd, one_sided, kd_conf_power, tau_desc, csd_weight,
+    num_positions, per_cell_positions, block_size).
     """
     method = cfg.method
     if method not in METHODS:
@@ -166,7 +166,8 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
                                   tau_d=cfg.tau_d, tau_s=cfg.tau_s, tau_t=cfg.tau_t,
                                   lambda_kd=cfg.lambda_kd, use_match=cfg.use_match,
                                   use_kd=cfg.use_kd, one_sided=cfg.one_sided,
-                                  kd_conf_power=cfg.kd_conf_power)
+                                  kd_conf_power=cfg.kd_conf_power,
+                                  tau_desc=None if cfg.tau_desc < 0 else cfg.tau_desc)
         if cfg.cell_detector_weight and student_a["logits"].ndim == 3:
             # Cell families: w is a per-cell confidence, so the equations say nothing
             # about WHERE in its 8x8 cell a keypoint lies; distil the 65-way cell

@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import evaluation, xfeat  # noqa: E402
 from paired_xfeat import compare  # noqa: E402
-from results_xfeat import acc3_se, heldout_set  # noqa: E402
+from results_xfeat import acc3_se, emit, heldout_set  # noqa: E402
 
 # pairing -> (image-1 features, image-j features); "SS" = student keypoints and
 # descriptors, "TS" = teacher keypoints with student descriptors, and so on
@@ -156,10 +156,7 @@ def main(argv=None):
           + summary_table(records))
     if a.baseline:
         md += "\n\n" + baseline_table(records, a.baseline)
-    print(md)
-    if a.out:
-        with open(a.out, "w") as f:
-            f.write(md + "\n")
+    emit(md, a.out)
     return 0
 
 

@@ -16,7 +16,9 @@ other pairing (st against ss: asymmetric against symmetric use). `--baseline
 standard:ss` compares every student's `--pairing` with the baseline used the other way
 (the paper's asymmetric student against the symmetric Standard one). Per-photo MMA@3
 differences show whether a gap holds on each held-out photo or comes from one.
-Writes the table to stdout (and `--out`).
+`--photos train` compares on pairs of the 23 training photos instead (other crops and
+homographies than training drew), for choices that must not look at the held-out
+photos. Writes the table to stdout (and `--out`).
 """
 
 import argparse
@@ -107,6 +109,8 @@ def main(argv=None):
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
+    ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
+                    help="synthetic pairs from the held-out photos or the training ones")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     students = dict(s.split("=", 1) for s in a.students)
@@ -116,8 +120,8 @@ def main(argv=None):
                  f"{sorted(students)}")
     if bpairing not in ("", "st", "ss"):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
-    sets = rx.eval_sets(a.seqs_per_image, a.shared)
-    name = rx.heldout_name(a.seqs_per_image)
+    sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
+    name = rx.heldout_name(a.seqs_per_image, a.photos)
     key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
     tt = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)["pairs"]
@@ -127,10 +131,7 @@ def main(argv=None):
     own = {label: e[OTHER[a.pairing]]["pairs"] for label, e in evals.items()}
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
-    print(md)
-    if a.out:
-        with open(a.out, "w") as f:
-            f.write(md + "\n")
+    rx.emit(md, a.out)
     return 0
 
 

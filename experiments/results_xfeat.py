@@ -30,8 +30,17 @@ DEFAULT_SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 BOAT = "boat (real, 1 pair)"
 
 
-def heldout_set(root, seqs_per_image, seed=0):
-    imgs, names = data.builtin_images("heldout")
+# synthetic sets: "heldout" = the three held-out photos (every reported table);
+# "train" = the 23 training photos of data.builtin=wheels, for decisions that must not
+# look at the held-out photos (other crops and homographies than training saw)
+PHOTOS = {"heldout": ("held-out synthetic", None), "train": ("training-photo synthetic",
+                                                              "wheels")}
+
+
+def heldout_set(root, seqs_per_image, seed=0, photos="heldout"):
+    label, builtin = PHOTOS[photos]
+    imgs, names = (data.builtin_images("heldout") if builtin is None
+                   else data.builtin_images("train", builtin))
     return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=5, seed=seed,
                                     size=(384, 512), seqs_per_image=seqs_per_image)
 
@@ -48,16 +57,18 @@ def boat_set(root, shared):
     return root
 
 
-def heldout_name(seqs_per_image):
-    return f"held-out synthetic ({15 * seqs_per_image} pairs, 384x512)"
+def heldout_name(seqs_per_image, photos="heldout"):
+    label, builtin = PHOTOS[photos]
+    n = len(data.BUILTIN_HELDOUT if builtin is None else data.BUILTIN_SETS[builtin])
+    return f"{label} ({5 * n * seqs_per_image} pairs, 384x512)"
 
 
-def eval_sets(seqs_per_image, shared):
+def eval_sets(seqs_per_image, shared, photos="heldout"):
     """{set name: HPatches-format root} in a fresh temporary folder (boat only when
     `shared` holds it)."""
     tmp = tempfile.mkdtemp()
-    sets = {heldout_name(seqs_per_image): heldout_set(os.path.join(tmp, "h"),
-                                                      seqs_per_image)}
+    sets = {heldout_name(seqs_per_image, photos): heldout_set(
+        os.path.join(tmp, "h"), seqs_per_image, photos=photos)}
     b = boat_set(os.path.join(tmp, "b"), shared)
     if b:
         sets[BOAT] = b
@@ -96,6 +107,14 @@ def release_compiled():
     import jax
 
     jax.clear_caches()
+
+
+def emit(md, out=None):
+    """Print a markdown table and, when `out` names a file, write it there too."""
+    print(md)
+    if out:
+        with open(out, "w") as f:
+            f.write(md + "\n")
 
 
 def acc3_se(r):
@@ -146,11 +165,7 @@ def main():
                              f"{r['acc@1']:.2f} | {r['acc@3']:.2f} +- {acc3_se(r):.2f} | "
                              f"{r['acc@5']:.2f} | {r['auc@3']:.2f} | "
                              f"{fmt_mma(r)} |")
-    table = "\n".join(lines)
-    print(table)
-    if a.out:
-        with open(a.out, "w") as f:
-            f.write(table + "\n")
+    emit("\n".join(lines), a.out)
     if a.json_out:
         import json
 

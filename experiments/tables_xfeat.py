@@ -122,7 +122,13 @@ def protocol_key(seqs_per_image, max_keypoints, sets):
 def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
     this protocol's `key` (entries written before MMA had a standard error, or before
-    per-pair records were kept when `need_pairs`, are redone)."""
+    per-pair records were kept when `need_pairs`, are redone). A shipped student's
+    name (no folder) is evaluated without a cache."""
+    if not os.path.isdir(wd):
+        out = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
+                                  max_keypoints)
+        rx.release_compiled()
+        return out
     path = os.path.join(wd, "heldout_eval.json")
     cache = json.load(open(path)) if os.path.exists(path) else {}
     needed = ("mma@3_se", "pairs") if need_pairs else ("mma@3_se",)

@@ -172,6 +172,41 @@ def test_kd_conf_power_reweights_only_the_kd_terms():
     assert np.all(np.asarray(g) == 0.0)
 
 
+def test_tau_desc_splits_the_match_threshold_between_detector_and_descriptor():
+    rng = np.random.default_rng(11)
+    ta, tb, sa, sb = _features(rng, 12)
+    mask = jnp.asarray(np.arange(12) != 3)
+    kw = dict(temperature=0.1, tau_d=0.6, lambda_kd=2.0)
+    npf = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in
+           zip("ta tb sa sb".split(), (ta, tb, sa, sb))}
+    m = np.asarray(mask)
+    # NumPy reference on the 11 valid positions only (a masked position is not there)
+    ta_, sb_ = ({k: v[m] for k, v in npf[n].items()} for n in ("ta", "sb"))
+    S = ta_["desc"] @ sb_["desc"].T / 0.1
+    desc_part = -np.log(np.diag(_np_softmax(S, 1)) * np.diag(_np_softmax(S, 0)))
+    det_part = -np.log(ta_["w"] * sb_["w"])
+    conf = ta_["w"]
+    for tau_desc in (0.0, 0.4):
+        out = losses.asymloc_loss(ta, tb, sa, sb, mask, tau_desc=tau_desc, **kw)
+        ref = det_part[conf > 0.6].mean() + desc_part[conf > tau_desc].mean()
+        assert float(out["match_ts"]) == pytest.approx(ref, rel=1e-4)
+    # tau_desc = tau_d is the paper's single-threshold L_match (and None is the default)
+    paper = losses.asymloc_loss(ta, tb, sa, sb, mask, **kw)
+    same = losses.asymloc_loss(ta, tb, sa, sb, mask, tau_desc=0.6, **kw)
+    ref = (det_part + desc_part)[conf > 0.6].mean()
+    assert float(paper["match_ts"]) == pytest.approx(ref, rel=1e-4)
+    for k in ("match_ts", "match_st", "total"):
+        assert float(same[k]) == pytest.approx(float(paper[k]), rel=1e-5)
+    # the descriptor part at low-confidence positions never reaches the student's w
+    low = np.asarray(conf <= 0.6)
+    g = jax.grad(lambda w: losses.asymloc_loss(
+        ta, tb, sa, dict(sb, w=w), mask, tau_desc=0.0, use_kd=False, one_sided=True,
+        **kw)["total"])(sb["w"])
+    g = np.asarray(g)[m]
+    assert 0 < low.sum() < low.size
+    assert np.all(g[low] == 0.0) and np.all(g[~low] < 0.0)
+
+
 def test_kd_zero_when_student_equals_teacher():
     rng = np.random.default_rng(5)
     ta, tb, _, _ = _features(rng, 8)
