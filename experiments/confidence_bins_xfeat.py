@@ -1,7 +1,7 @@
 r"""Where against the teacher do a student's descriptors fall short? Per confidence bin.
 
     python experiments/confidence_bins_xfeat.py asymloc-xfeat-s170k csd=runs/w/method=csd \
-        [--pairs 40] [--photos train] [--edges 0.1,0.25] [--out F.md]
+        [--pairs 40] [--photos train] [--edges 0.1,0.25] [--out F.md] [--plot F.png]
 
 On pairs from the TRAINING photos by default (the pairs of `eval.photos=train` at
 384x512, 23 photos: a diagnostic that shapes the method must not look at the held-out
@@ -72,6 +72,40 @@ def bins_table(counts, edges, num_pairs):
     return "\n".join(lines)
 
 
+def bins_figure(counts, edges, path, title=""):
+    """Grouped bars: correct matches per keypoint in each teacher-confidence bin, one bar
+    per model (the teacher's is the ceiling); the share of keypoints under each group.
+    Returns the figure's bar heights {label: [bins]} (what is drawn)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(counts)
+    nb = len(edges) + 1
+    first = counts[labels[0]]
+    share = first[:, 0] / max(first[:, 0].sum(), 1)
+    names = [f"w < {edges[0]:g}"] + [f"{a:g} <= w < {b:g}" for a, b in zip(edges, edges[1:])] \
+        + [f"w >= {edges[-1]:g}"]
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * nb * len(labels) / 3, 3.2))
+    width = 0.8 / len(labels)
+    heights = {}
+    for i, lb in enumerate(labels):
+        c = counts[lb]
+        h = c[:, 2] / np.maximum(c[:, 0], 1)
+        heights[lb] = h.tolist()
+        ax.bar(np.arange(nb) + (i - (len(labels) - 1) / 2) * width, h, width, label=lb)
+    ax.set_xticks(np.arange(nb), [f"{n}\n({s:.0%} of keypoints)" for n, s in zip(names, share)])
+    ax.set_xlabel("teacher confidence w at the keypoint (L_match's tau_d thresholds it)")
+    ax.set_ylabel("correct mutual matches\nper teacher keypoint")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return heights
+
+
 def pair_set(photos, n):
     """n pairs [384, 512] from `photos` ("train": the 23 training photos; "heldout")."""
     here = os.path.dirname(os.path.abspath(__file__))
@@ -111,6 +145,7 @@ def main(argv=None):
     ap.add_argument("--photos", default="train", choices=("train", "heldout"))
     ap.add_argument("--edges", default="0.1,0.25", help="inner bin edges of teacher w")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--plot", default=None, help="PNG of the correct-match rates per bin")
     a = ap.parse_args(argv)
     try:
         students = parse_students(a.students)
@@ -128,6 +163,9 @@ def main(argv=None):
           "student descriptors at the teacher's keypoints on B, 2048 keypoints, MNN, "
           "correct within 3 px\n\n" + bins_table(counts, edges, len(pairs)))
     emit(md, a.out)
+    if a.plot:
+        bins_figure(counts, edges, a.plot, f"{a.photos} photos, {len(pairs)} pairs: student "
+                    "descriptors at the teacher's keypoints vs the teacher")
     return 0
 
 

@@ -26,3 +26,16 @@ def test_bins_table_rates_and_per_pair_means():
     assert md[2] == "| [0, 0.25) | 0.25 | 0.500 / 0.400 | 0.100 / 0.000 |"
     assert md[3] == "| [0.25, 1] | 0.75 | 0.500 / 0.300 | 1.000 / 0.400 |"
     assert md[-1] == "per pair (keypoints mutual correct): teacher: 20 10 6; s: 20 16 6"
+
+
+def test_bins_figure_draws_the_correct_match_rate_of_each_model(tmp_path):
+    import matplotlib.image as mpimg
+
+    d = load_experiment("confidence_bins_xfeat")
+    counts = {"teacher": np.array([[10, 5, 4], [30, 15, 9]]),
+              "s": np.array([[10, 1, 0], [30, 30, 12]])}
+    path = tmp_path / "bins.png"
+    h = d.bins_figure(counts, [0.25], str(path))
+    assert h == {"teacher": [0.4, 0.3], "s": [0.0, 0.4]}
+    img = mpimg.imread(str(path))
+    assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0.05  # drawn, not blank
