@@ -116,20 +116,31 @@ def pair_set(photos, n):
     return validation.validation_pairs(cfg)
 
 
-def count(teacher, student, pairs, edges, threshold=3.0):
-    """[bins, 3] counts over `pairs` for student descriptors at the teacher's keypoints."""
-    tt, ts = hybrid(teacher, teacher), hybrid(teacher, student)
+def teacher_side(teacher, pairs):
+    """Per pair, the teacher's features on A and its confidence w [N] at A's keypoints
+    (computed once and shared by every student)."""
+    tt = hybrid(teacher, teacher)
     fam = teacher.family
     conf = jax.jit(lambda x: fam.dense(teacher.net, teacher.net.apply(
         teacher.variables, x[None]))["conf"][0])
-    total = np.zeros((len(edges) + 1, 3), np.int64)
+    out = []
     for p in pairs:
-        a, b = p["image_a"][..., 0], p["image_b"][..., 0]
-        fa, fb = tt(a), ts(b)
+        a = p["image_a"][..., 0]
+        fa = tt(a)
         x, _ = xfeat.preprocess(jnp.asarray(a, jnp.float32)[..., None])
         c = np.asarray(conf(x))
         kp = fa["keypoints"].astype(np.int64)
-        w = c[kp[:, 1], kp[:, 0]]
+        out.append((fa, c[kp[:, 1], kp[:, 0]]))
+    return out
+
+
+def count(teacher, student, pairs, sides, edges, threshold=3.0):
+    """[bins, 3] counts over `pairs` for student descriptors at the teacher's keypoints
+    on B; `sides` = teacher_side(teacher, pairs)."""
+    ts = hybrid(teacher, student)
+    total = np.zeros((len(edges) + 1, 3), np.int64)
+    for p, (fa, w) in zip(pairs, sides):
+        fb = ts(p["image_b"][..., 0])
         m = matching.match_mnn_numpy(fa["descriptors"], fb["descriptors"])
         with np.errstate(all="ignore"):
             d = np.linalg.norm(evaluation.warp_points(p["H_ab"], fa["keypoints"][m[:, 0]])
@@ -156,9 +167,10 @@ def main(argv=None):
         ap.error(f"--edges must increase inside (0, 1), got {a.edges}")
     teacher = asymloc_jax.load_extractor("xfeat")
     pairs = pair_set(a.photos, a.pairs)
-    counts = {"teacher": count(teacher, teacher, pairs, edges)}
+    sides = teacher_side(teacher, pairs)
+    counts = {"teacher": count(teacher, teacher, pairs, sides, edges)}
     for label, wd in students.items():
-        counts[label] = count(teacher, asymloc_jax.load_extractor(wd), pairs, edges)
+        counts[label] = count(teacher, asymloc_jax.load_extractor(wd), pairs, sides, edges)
     md = (f"{a.photos} photos, {len(pairs)} pairs at 384x512, teacher keypoints on A vs "
           "student descriptors at the teacher's keypoints on B, 2048 keypoints, MNN, "
           "correct within 3 px\n\n" + bins_table(counts, edges, len(pairs)))
