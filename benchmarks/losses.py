@@ -1,8 +1,10 @@
-"""asymloc_loss value-and-grad time at N = 1024 / 4096 positions, D = 64 / 128, and the
-blocked SiLK loss on a 146x146 map (21,316 positions); peak memory of each run measured
-in a fresh process.
+"""asymloc_loss value-and-grad time at N = 1024 / 4096 positions, D = 64 / 128 (and at
+N = 4096, D = 64 with the split descriptor threshold tau_desc = 0, as a ratio to the
+paper's single threshold in the same run), and the blocked SiLK loss on a 146x146 map
+(21,316 positions); peak memory of each run measured in a fresh process.
 
-    python benchmarks/losses.py
+    python benchmarks/losses.py            # every case
+    python benchmarks/losses.py asymloc    # only the cases whose kind starts so
 """
 
 import os
@@ -24,13 +26,13 @@ def feats(rng, n, d):
     return {"desc": jnp.asarray(x), "w": jnp.asarray(rng.uniform(0.1, 0.9, n), jnp.float32)}
 
 
-def asymloc_case(n, d):
+def asymloc_case(n, d, tau_desc=None):
     rng = np.random.default_rng(0)
     ta, tb, sa, sb = (feats(rng, n, d) for _ in range(4))
     mask = jnp.ones(n, bool)
 
     def f(sa, sb):
-        return losses.asymloc_loss(ta, tb, sa, sb, mask)["total"]
+        return losses.asymloc_loss(ta, tb, sa, sb, mask, tau_desc=tau_desc)["total"]
 
     g = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
     return timeit(g, sa, sb, repeat=3)
@@ -54,18 +56,27 @@ def silk_case(side, block):
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, a, b = sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-        t = asymloc_case(a, b) if kind == "asymloc" else silk_case(a, b)
+        t = (asymloc_case(a, b) if kind == "asymloc" else
+             asymloc_case(a, b, tau_desc=0.0) if kind == "asymloc_td0" else silk_case(a, b))
         print(f"{t} {peak_rss_mb()}")
         sys.exit(0)
     print(header())
     print("| case | time ms | peak RSS MB |")
     print("|---|---|---|")
     cases = [("asymloc", 1024, 64), ("asymloc", 1024, 128), ("asymloc", 4096, 64),
-             ("asymloc", 4096, 128), ("silk", 146, 1024), ("silk", 146, 4096),
-             ("silk", 73, 1024)]
+             ("asymloc", 4096, 128), ("asymloc_td0", 4096, 64), ("silk", 146, 1024),
+             ("silk", 146, 4096), ("silk", 73, 1024)]
+    if len(sys.argv) > 1:
+        cases = [c for c in cases if c[0].startswith(sys.argv[1])]
+    times = {}
     for kind, a, b in cases:
         out = subprocess.run([sys.executable, __file__, "--child", kind, str(a), str(b)],
                              capture_output=True, text=True, check=True).stdout.split()
-        label = (f"asymloc_loss N={a} D={b}" if kind == "asymloc"
-                 else f"silk_loss {a}x{a} block={b}")
+        times[kind, a, b] = float(out[0])
+        label = (f"asymloc_loss N={a} D={b}" if kind == "asymloc" else
+                 f"asymloc_loss N={a} D={b} tau_desc=0" if kind == "asymloc_td0" else
+                 f"silk_loss {a}x{a} block={b}")
         print(f"| {label} | {float(out[0]) * 1e3:.0f} | {float(out[1]):.0f} |")
+    if ("asymloc_td0", 4096, 64) in times:
+        ratio = times["asymloc_td0", 4096, 64] / times["asymloc", 4096, 64]
+        print(f"\ntau_desc = 0 / paper's threshold (N=4096, D=64): {ratio:.2f}")
