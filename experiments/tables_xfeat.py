@@ -23,9 +23,11 @@ Writes `<workdir>/table_<name>.md`.
 """
 
 import argparse
+import fcntl
 import json
 import os
 import sys
+import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -138,11 +140,23 @@ def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):
         cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
                                          max_keypoints)
         rx.release_compiled()
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
+        write_cache_entry(path, key, cache[key])
+    return cache[key]
+
+
+def write_cache_entry(path, key, value):
+    """Sets cache[key] = value in the JSON file at `path`, re-read under an exclusive
+    lock so that another process evaluating a different protocol of the same student
+    meanwhile (two paired_xfeat runs side by side) keeps its entry; written through a
+    private temporary file and os.replace, so a reader never sees half a file."""
+    with open(path + ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cache = json.load(open(path)) if os.path.exists(path) else {}
+        cache[key] = value
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
             json.dump(cache, f, indent=1)
         os.replace(tmp, path)
-    return cache[key]
 
 
 def fmt_metrics(r):

@@ -69,6 +69,31 @@ def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, m
     assert len(calls) == 2 and not (tmp_path / "asymloc-xfeat-s170k").exists()
 
 
+def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
+    # two paired_xfeat runs side by side (held-out and training-photo protocols) on the
+    # same student folder: each read the cache before the other wrote, and the later
+    # write used to drop the earlier one's entry
+    p = load_experiment("paired_xfeat")
+    tx = p.tx
+    wd = tmp_path / "run"
+    wd.mkdir()
+    path = wd / "heldout_eval.json"
+    mine = {"H": {"st": {"acc@3": 0.25, "mma@3": 0.4, "mma@3_se": 0.1}}}
+    theirs = {"T": {"st": {"acc@3": 0.5, "mma@3": 0.5, "mma@3_se": 0.1}}}
+
+    def evaluate(*a):
+        # the other run finishes while this one is evaluating
+        path.write_text(json.dumps({"TRAIN": theirs}))
+        return mine
+
+    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w: "student")
+    monkeypatch.setattr(tx.rx, "evaluate_student", evaluate)
+    monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
+    assert tx.cached_eval(str(wd), "t", {}, "HELDOUT", 2048) == mine
+    assert json.loads(path.read_text()) == {"TRAIN": theirs, "HELDOUT": mine}
+    assert sorted(f.name for f in wd.iterdir() if f.suffix == ".tmp") == []
+
+
 def test_an_unknown_baseline_label_is_refused():
     p = load_experiment("paired_xfeat")
     with pytest.raises(SystemExit):
