@@ -91,7 +91,7 @@ def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkey
     monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
     assert tx.cached_eval(str(wd), "t", {}, "HELDOUT", 2048) == mine
     assert json.loads(path.read_text()) == {"TRAIN": theirs, "HELDOUT": mine}
-    assert sorted(f.name for f in wd.iterdir() if f.suffix == ".tmp") == []
+    assert not [f.name for f in wd.iterdir() if f.suffix == ".tmp"]
 
 
 def test_an_unknown_baseline_label_is_refused():
