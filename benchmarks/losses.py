@@ -53,12 +53,19 @@ def silk_case(side, block):
     return timeit(g, d0, d1, repeat=2, warmup=1)
 
 
+# kind -> (timed call (a, b) -> seconds, row label)
+CASES = {
+    "asymloc": (asymloc_case, "asymloc_loss N={a} D={b}"),
+    "asymloc_td0": (lambda a, b: asymloc_case(a, b, tau_desc=0.0),
+                    "asymloc_loss N={a} D={b} tau_desc=0"),
+    "silk": (silk_case, "silk_loss {a}x{a} block={b}"),
+}
+
+
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         kind, a, b = sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-        t = (asymloc_case(a, b) if kind == "asymloc" else
-             asymloc_case(a, b, tau_desc=0.0) if kind == "asymloc_td0" else silk_case(a, b))
-        print(f"{t} {peak_rss_mb()}")
+        print(f"{CASES[kind][0](a, b)} {peak_rss_mb()}")
         sys.exit(0)
     print(header())
     print("| case | time ms | peak RSS MB |")
@@ -73,10 +80,9 @@ if __name__ == "__main__":
         out = subprocess.run([sys.executable, __file__, "--child", kind, str(a), str(b)],
                              capture_output=True, text=True, check=True).stdout.split()
         times[kind, a, b] = float(out[0])
-        label = (f"asymloc_loss N={a} D={b}" if kind == "asymloc" else
-                 f"asymloc_loss N={a} D={b} tau_desc=0" if kind == "asymloc_td0" else
-                 f"silk_loss {a}x{a} block={b}")
+        label = CASES[kind][1].format(a=a, b=b)
         print(f"| {label} | {float(out[0]) * 1e3:.0f} | {float(out[1]):.0f} |")
-    if ("asymloc_td0", 4096, 64) in times:
-        ratio = times["asymloc_td0", 4096, 64] / times["asymloc", 4096, 64]
+    pair = [("asymloc_td0", 4096, 64), ("asymloc", 4096, 64)]
+    if all(c in times for c in pair):
+        ratio = times[pair[0]] / times[pair[1]]
         print(f"\ntau_desc = 0 / paper's threshold (N=4096, D=64): {ratio:.2f}")
