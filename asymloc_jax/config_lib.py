@@ -59,8 +59,13 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
                   tau_t=0.5, lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
                   kd_conf_power=1.0, num_positions=512, per_cell_positions=False,
                   block_size=1024, cell_detector_weight=0.0, csd_weight=0.0)
-    c.opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
-    c.teacher_opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0)
+    # opt.schedule: "constant" (lr throughout), "cosine" or "linear" (decay to
+    # lr * end_lr_frac by decay_steps, 0 = the stage's steps), after warmup_steps of
+    # linear warm-up. See train_step.make_schedule.
+    opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0, schedule="constant",
+               warmup_steps=0, decay_steps=0, end_lr_frac=0.0)
+    c.opt = dict(opt)
+    c.teacher_opt = dict(opt)
     c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
     c.teacher_train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
     # Validation pairs under milder, HPatches-like viewpoint changes, from the held-out

@@ -127,7 +127,9 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
             raise ValueError("student and teacher descriptor dimensions differ")
         teacher_vars = load_teacher(cfg, workdir)
     mesh = mesh or sharding.make_mesh()
-    tx = ts.make_optimizer(cfg.opt if not is_teacher else cfg.teacher_opt)
+    opt_cfg = cfg.opt if not is_teacher else cfg.teacher_opt
+    tx = ts.make_optimizer(opt_cfg, scfg.steps)
+    lr_at = ts.make_schedule(opt_cfg, scfg.steps)
     variables = models.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
     if not is_teacher and cfg.student.init:
         variables = init_from(cfg.student.init, preset, variables)
@@ -171,6 +173,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
                         f"is step {ckpt.latest_step()} in {ckpt.directory}")
                 rate = seen / (time.perf_counter() - t0)
                 m["pairs_per_s"] = rate
+                m["lr"] = float(lr_at(step))  # the rate this step's update used
                 writer.write(done, m)
                 bar.set_postfix(loss=f"{float(m['loss']):.3f}", pairs_s=f"{rate:.1f}")
             if done % scfg.ckpt_every == 0 or done == stop:

@@ -31,11 +31,49 @@ def create_train_state(variables, tx, seed):
                           jax.random.key(seed)))
 
 
-def make_optimizer(opt_cfg):
+SCHEDULES = ("constant", "cosine", "linear")
+
+
+def make_schedule(opt_cfg, steps=None):
+    """The learning rate as a function of the optimiser step: opt.lr held (`constant`),
+    or, after opt.warmup_steps of linear warm-up from 0, decayed to
+    opt.lr * opt.end_lr_frac along a half cosine (`cosine`) or a line (`linear`) by step
+    opt.decay_steps (0 = `steps`, the stage's train.steps), then held there.
+
+    The count is the optimiser's own (kept in its state and checkpoint), so a resumed
+    run continues the schedule, and a run started from `student.init` starts it afresh.
+    """
+    kind, lr = opt_cfg.get("schedule", "constant"), opt_cfg.lr
+    if kind not in SCHEDULES:
+        raise ValueError(f"unknown opt.schedule {kind!r} ({', '.join(SCHEDULES)})")
+    warm = int(opt_cfg.get("warmup_steps", 0))
+    if kind == "constant":
+        if warm <= 0:
+            return optax.constant_schedule(lr)
+        return optax.linear_schedule(0.0, lr, warm)
+    total = int(opt_cfg.get("decay_steps", 0)) or int(steps or 0)
+    if total <= warm:
+        raise ValueError(f"opt.schedule={kind!r} needs decay_steps (or the stage's steps, "
+                         f"{steps}) greater than warmup_steps ({warm})")
+    end = lr * float(opt_cfg.get("end_lr_frac", 0.0))
+    if kind == "cosine":
+        return optax.warmup_cosine_decay_schedule(0.0, lr, warm, total, end)
+    decay = optax.linear_schedule(lr, end, total - warm)
+    if warm <= 0:
+        return decay
+    return optax.join_schedules([optax.linear_schedule(0.0, lr, warm), decay], [warm])
+
+
+def make_optimizer(opt_cfg, steps=None):
+    """The Optax transformation of opt_cfg (adam / sgd, optional global-norm clipping),
+    with make_schedule(opt_cfg, steps) as its learning rate."""
+    lr = opt_cfg.lr
+    if opt_cfg.get("schedule", "constant") != "constant" or opt_cfg.get("warmup_steps", 0):
+        lr = make_schedule(opt_cfg, steps)
     if opt_cfg.name == "adam":
-        tx = optax.adam(opt_cfg.lr, b1=opt_cfg.b1, b2=opt_cfg.b2)
+        tx = optax.adam(lr, b1=opt_cfg.b1, b2=opt_cfg.b2)
     elif opt_cfg.name == "sgd":
-        tx = optax.sgd(opt_cfg.lr, momentum=opt_cfg.b1 or None)
+        tx = optax.sgd(lr, momentum=opt_cfg.b1 or None)
     else:
         raise ValueError(f"unknown opt.name {opt_cfg.name!r} (adam, sgd)")
     if opt_cfg.clip_norm and opt_cfg.clip_norm > 0:
