@@ -30,7 +30,15 @@ class Checkpointer:
     def restore(self, target, step=None):
         step = self.latest_step() if step is None else step
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
-        return self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        try:
+            return self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except ValueError as e:
+            raise ValueError(
+                f"checkpoint step {step} in {self.directory} does not fit this run's "
+                "training state: the student preset or the optimiser (opt.name, "
+                "opt.schedule, opt.warmup_steps, opt.clip_norm) differs from the run that "
+                "wrote it. Resume with that run's config, or start a new workdir with "
+                "student.init pointing at this one to keep only its weights") from e
 
     def restore_or(self, target):
         """(state, step): the latest checkpoint if there is one, else `target`."""

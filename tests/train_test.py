@@ -100,17 +100,79 @@ def _std_cfg():
     return c
 
 
-def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path):
-    full, _ = _run(_std_cfg(), tmp_path / "a")
-    assert _run(_std_cfg(), tmp_path / "b", stop_after=2) is None
+def _half_cosine(lr, i, total, warm=0, end=0.0):
+    """NumPy re-derivation of the documented schedule, step i (0-based)."""
+    if i < warm:
+        return lr * i / warm
+    t = min(i - warm, total - warm) / (total - warm)
+    return end + (lr - end) * 0.5 * (1.0 + np.cos(np.pi * t))
+
+
+def _opt_cfg(**kw):
+    c = _cfg()
+    with c.unlocked():
+        c.opt.update(kw)
+    return c.opt
+
+
+def test_schedules_follow_their_definition():
+    cos = ts.make_schedule(_opt_cfg(schedule="cosine", warmup_steps=10, end_lr_frac=0.1),
+                           110)
+    for i in (0, 3, 10, 35, 60, 109, 110, 500):
+        assert float(cos(i)) == pytest.approx(_half_cosine(1e-3, i, 110, 10, 1e-4), abs=1e-9)
+    lin = ts.make_schedule(_opt_cfg(schedule="linear", decay_steps=40), 1000)
+    for i, want in ((0, 1e-3), (10, 7.5e-4), (20, 5e-4), (40, 0.0), (41, 0.0)):
+        assert float(lin(i)) == pytest.approx(want, abs=1e-9)
+    assert float(ts.make_schedule(_opt_cfg(), None)(12345)) == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="unknown opt.schedule 'step'"):
+        ts.make_schedule(_opt_cfg(schedule="step"), 100)
+    with pytest.raises(ValueError, match="greater than warmup_steps"):
+        ts.make_optimizer(_opt_cfg(schedule="cosine", warmup_steps=5), 5)
+
+
+def test_sgd_steps_by_the_scheduled_rate():
+    # Constant gradient g: after k plain-SGD updates, p = p0 - g * sum of the rates.
+    tx = ts.make_optimizer(_opt_cfg(name="sgd", b1=0.0, schedule="cosine"), 8)
+    p = {"w": np.ones(3, np.float32)}
+    g = {"w": np.array([1.0, -2.0, 0.5], np.float32)}
+    state = tx.init(p)
+    for _ in range(8):
+        upd, state = tx.update(g, state, p)
+        p = jax.tree.map(lambda a, u: a + u, p, upd)
+    rates = sum(_half_cosine(1e-3, i, 8) for i in range(8))
+    np.testing.assert_allclose(p["w"], 1.0 - g["w"] * rates, rtol=1e-6)
+
+
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule):
+    def cfg():
+        c = _std_cfg()
+        with c.unlocked():
+            c.opt.schedule = schedule
+        return c
+
+    full, _ = _run(cfg(), tmp_path / "a")
+    assert _run(cfg(), tmp_path / "b", stop_after=2) is None
     assert sorted(os.listdir(tmp_path / "b" / "ckpt"))[-1] == "2"
-    resumed, _ = _run(_std_cfg(), tmp_path / "b")
+    resumed, _ = _run(cfg(), tmp_path / "b")
     chex.assert_trees_all_close(jax.device_get(full), jax.device_get(resumed), atol=1e-6)
     recs = [json.loads(l) for l in open(tmp_path / "b" / "metrics.jsonl")]
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3]
+    want = [1e-3] * 3 if schedule == "constant" else [_half_cosine(1e-3, i, 3)
+                                                      for i in range(3)]
+    np.testing.assert_allclose([r["lr"] for r in recs if "loss" in r], want, atol=1e-9)
     e = api.load_extractor(str(tmp_path / "b"))
     f = e.extract(np.zeros((64, 64), np.uint8) + 100, max_num_keypoints=8)
     assert f["descriptors"].shape == (8, 128)
+
+
+def test_resuming_with_another_schedule_names_the_cause(tmp_path):
+    assert _run(_std_cfg(), tmp_path, stop_after=2) is None
+    c = _std_cfg()
+    with c.unlocked():
+        c.opt.schedule = "cosine"
+    with pytest.raises(ValueError, match="checkpoint step 2 .* opt.schedule"):
+        _run(c, tmp_path)
 
 
 def test_nan_loss_stops_naming_the_step(tmp_path):
