@@ -63,6 +63,23 @@ def compare(a, b, thresholds=(3, 5)):
     return out
 
 
+def only_photos(records, names):
+    """The per-pair records whose photo is one of `names` (in their order). The name
+    "skimage" stands for the 16 photos of data.BUILTIN_TRAIN (the photos a student
+    trained with data.builtin=skimage saw). An unknown name is refused."""
+    from asymloc_jax import data
+
+    have = {photo_of(r["seq"]) for r in records}
+    keep = set()
+    for n in names:
+        want = set(data.BUILTIN_TRAIN) if n == "skimage" else {n}
+        if not want & have:
+            raise ValueError(f"--only-photos: this set has no pairs of {n!r}; its photos "
+                             f"are {sorted(have)}")
+        keep |= want
+    return [r for r in records if photo_of(r["seq"]) in keep]
+
+
 def row(label, ref, c):
     a3, m = c["acc@3"], c["mma@3"]
     photos = ", ".join(f"{p} {d:+.3f}" for p, d in c["photos"].items())
@@ -111,6 +128,10 @@ def main(argv=None):
     ap.add_argument("--seqs-per-image", type=int, default=4)
     ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
                     help="synthetic pairs from the held-out photos or the training ones")
+    ap.add_argument("--only-photos", nargs="+", default=None, metavar="PHOTO",
+                    help="compare on the pairs of these photos only (\"skimage\": the 16 "
+                         "default training photos, those a data.builtin=skimage student "
+                         "saw)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     students = dict(s.split("=", 1) for s in a.students)
@@ -129,6 +150,11 @@ def main(argv=None):
                                    need_pairs=True)[name] for label, wd in students.items()}
     records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
     own = {label: e[OTHER[a.pairing]]["pairs"] for label, e in evals.items()}
+    if a.only_photos:
+        tt = only_photos(tt, a.only_photos)
+        records = {k: only_photos(v, a.only_photos) for k, v in records.items()}
+        own = {k: only_photos(v, a.only_photos) for k, v in own.items()}
+        name += f", only the {len(tt)} pairs of {' '.join(a.only_photos)}"
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
     rx.emit(md, a.out)

@@ -161,3 +161,17 @@ def test_training_photo_set_holds_every_training_photo_and_no_held_out_one(tmp_p
     assert photos == set(data.BUILTIN_TRAIN) | set(data.WHEEL_PHOTOS)
     assert not photos & set(data.BUILTIN_HELDOUT)
     assert len(os.listdir(os.path.join(root, "v_astronaut"))) == 11  # 6 images + 5 H
+
+
+def test_only_photos_keeps_the_named_photos_and_refuses_absent_ones():
+    p = load_experiment("paired_xfeat")
+    recs = [_rec("v_coffee-0", 2, 1.0, 10, 8), _rec("v_aero", 2, 2.0, 4, 4),
+            _rec("v_zidane", 3, 5.0, 4, 1), _rec("v_astronaut", 4, 1.0, 9, 9)]
+    # aero and zidane are wheel photos (data.WHEEL_PHOTOS), astronaut a scikit-image one
+    assert [r["seq"] for r in p.only_photos(recs, ["skimage"])] == ["v_astronaut"]
+    assert [r["seq"] for r in p.only_photos(recs, ["zidane", "coffee"])] == [
+        "v_coffee-0", "v_zidane"]
+    with pytest.raises(ValueError, match="no pairs of 'rocket'.*'aero'"):
+        p.only_photos(recs, ["rocket"])
+    with pytest.raises(ValueError, match="no pairs of 'skimage'"):
+        p.only_photos(recs[:3], ["skimage"])
