@@ -67,7 +67,7 @@ def make_schedule(opt_cfg, steps=None):
 def make_optimizer(opt_cfg, steps=None):
     """The Optax transformation of opt_cfg (adam / sgd, optional global-norm clipping),
     with make_schedule(opt_cfg, steps) as its learning rate."""
-    lr = opt_cfg.lr
+    lr = opt_cfg.lr  # a plain float keeps the optimiser state of constant-rate checkpoints
     if opt_cfg.get("schedule", "constant") != "constant" or opt_cfg.get("warmup_steps", 0):
         lr = make_schedule(opt_cfg, steps)
     if opt_cfg.name == "adam":

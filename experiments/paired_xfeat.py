@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
-from asymloc_jax import evaluation  # noqa: E402
+from asymloc_jax import data, evaluation  # noqa: E402
 from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
 
 OTHER = {"st": "ss", "ss": "st"}  # a pairing's counterpart for the own-use comparison
@@ -64,11 +64,10 @@ def compare(a, b, thresholds=(3, 5)):
 
 
 def only_photos(records, names):
-    """The per-pair records whose photo is one of `names` (in their order). The name
-    "skimage" stands for the 16 photos of data.BUILTIN_TRAIN (the photos a student
-    trained with data.builtin=skimage saw). An unknown name is refused."""
-    from asymloc_jax import data
-
+    """The per-pair records whose photo is one of `names`, in the records' order. The
+    name "skimage" stands for the 16 photos of data.BUILTIN_TRAIN (the photos a student
+    trained with data.builtin=skimage saw). A name with no pairs in `records` is
+    refused."""
     have = {photo_of(r["seq"]) for r in records}
     keep = set()
     for n in names:
