@@ -83,11 +83,13 @@ PANELS = (("A", "hpatches_acc@3", "gmacs", "HPatches HE acc@3 vs online GMACs"),
           ("D", "imc_mAA", "per_gmac", "IMC2022 mAA per GMAC vs params"))
 
 
-def panel_points(rows, metric, kind):
+def panel_points(rows, metric, kind, with_se=False):
     """{asym (bool): [(x, y, query label)]} for one panel of Fig. 5, sorted by x.
 
     kind "gmacs": x = online GMACs at 480x640, y = metric (panels A, C);
     kind "per_gmac": x = online parameters, y = metric / online GMACs (panels B, D).
+    with_se: 4-tuples (x, y, label, s.e. of y) from the rows' f"{metric}_se" (0 where a
+    row has none), scaled like y.
     """
     out = {}
     for asym in (True, False):
@@ -95,18 +97,20 @@ def panel_points(rows, metric, kind):
         for r in rows:
             if r["asym"] != asym or metric not in r:
                 continue
-            if kind == "gmacs":
-                pts.append((r["gmacs_480x640"], r[metric], r["query"]))
-            else:
-                pts.append((r["params_online"], r[metric] / r["gmacs_480x640"], r["query"]))
+            scale = 1.0 if kind == "gmacs" else 1.0 / r["gmacs_480x640"]
+            x = r["gmacs_480x640"] if kind == "gmacs" else r["params_online"]
+            p = (x, r[metric] * scale, r["query"])
+            pts.append(p + (r.get(f"{metric}_se", 0.0) * scale,) if with_se else p)
         out[asym] = sorted(pts)
     return out
 
 
-def pareto_figure(rows, path):
+def pareto_figure(rows, path, panels=PANELS):
     """The paper's Fig. 5 A-D as one 2x2 PNG: accuracy vs GMACs and accuracy per GMAC vs
     parameters for HPatches (A, B) and IMC2022 (C, D); asymmetric (student query,
-    teacher map) and symmetric models as two curves. Panels without results say so."""
+    teacher map) and symmetric models as two curves. Panels without results say so.
+    `panels`: four (letter, metric, kind, title) in PANELS' form, for other metrics;
+    rows with f"{metric}_se" get error bars of one s.e."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -116,16 +120,19 @@ def pareto_figure(rows, path):
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
     methods = sorted({r["method"] for r in rows})
     colors = {m: f"C{i}" for i, m in enumerate(methods)}
-    for ax, (letter, metric, kind, title) in zip(axes.ravel(), PANELS):
+    for ax, (letter, metric, kind, title) in zip(axes.ravel(), panels):
         pts = panel_points(rows, metric, kind)
         for m in methods:  # one curve per (method, asymmetric or not), as in the paper
-            sub = panel_points([r for r in rows if r["method"] == m], metric, kind)
+            sub = panel_points([r for r in rows if r["method"] == m], metric, kind,
+                               with_se=True)
             for asym, style, how in ((True, "o-", "asymmetric (teacher map)"),
                                      (False, "s--", "symmetric")):
                 if sub[asym]:
-                    x, y, _ = zip(*sub[asym])
-                    ax.plot(x, y, style, color=colors[m], label=f"{m}, {how}")
-                    for xi, yi, n in sub[asym]:
+                    x, y, _, se = zip(*sub[asym])
+                    ax.errorbar(x, y, yerr=se if any(se) else None, fmt=style,
+                                color=colors[m], label=f"{m}, {how}", capsize=2, lw=1,
+                                ms=4)
+                    for xi, yi, n, _ in sub[asym]:
                         ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2),
                                     textcoords="offset points")
         ax.set_title(f"({letter}) {title}", fontsize=8)

@@ -1,0 +1,178 @@
+r"""Figure 5 of RESULTS.md (the Pareto curves) from the shipped XFeat students.
+
+    python experiments/pareto_xfeat.py [--cache runs/pareto] [--out docs/figures] \
+        [--curve "LABEL=student,student,..." ...] [--seqs-per-image 12]
+
+Every student is evaluated with results_xfeat.py's protocol (held-out synthetic pairs
+from the three held-out photos, the paper's random teacher/student assignment, MNN,
+OpenCV RANSAC 3 px, 2048 keypoints; default 12 sequences per photo = 180 pairs, the set
+of sessions 7-13), student-teacher (st: the asymmetric curve) and student-student (ss:
+the symmetric one), and the teacher teacher-teacher. A student is a shipped name or a
+training workdir. A shipped student's evaluation is cached in `--cache/<name>/` (a
+folder holding a copy of its weights, so tables_xfeat.cached_eval keeps its
+`heldout_eval.json` there); the copy is refreshed, and the cache dropped, when the
+shipped weights change. Writes `pareto.png` (panels A, B: acc@3 against online GMACs
+and acc@3 per GMAC against online parameters, as the paper's Fig. 5 A-B; panels C, D:
+the same for MMA@3, in place of the paper's IMC2022 panels, whose data is not here;
+error bars = one s.e. over pairs) and `pareto.md` (the numbers, with each student's
+share of the teacher's acc@3 and its boat-pair result when ../shared is there).
+"""
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import asymloc_jax  # noqa: E402
+import results_xfeat as rx  # noqa: E402
+import tables_xfeat as tx  # noqa: E402
+from asymloc_jax import models, report, shipped  # noqa: E402
+from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
+
+# (curve label, students smallest first): one recipe per curve, so a curve shows the
+# effect of size alone (RESULTS.md, "Shipped", says how each student was trained)
+CURVES = (
+    ("AsymLoc tau_desc=0", ("asymloc-xfeat-s50k-td0", "asymloc-xfeat-s100k-td0",
+                            "asymloc-xfeat-s170k-td0")),
+    ("AsymLoc", ("asymloc-xfeat-s50k", "asymloc-xfeat-s100k", "asymloc-xfeat-s170k",
+                 "asymloc-xfeat-s500k")),
+    ("CSD", ("csd-xfeat-s170k-14k",)),
+    ("Standard", ("standard-xfeat-s170k",)),
+)
+TEACHER = "xfeat"
+PANELS = (("A", "hpatches_acc@3", "gmacs", "held-out acc@3 vs online GMACs"),
+          ("B", "hpatches_acc@3", "per_gmac", "held-out acc@3 per GMAC vs params"),
+          ("C", "hpatches_mma@3", "gmacs", "held-out MMA@3 vs online GMACs"),
+          ("D", "hpatches_mma@3", "per_gmac", "held-out MMA@3 per GMAC vs params"))
+
+
+def parse_curve(text):
+    """'LABEL=a,b' -> ('LABEL', ('a', 'b')); the label is everything before the last '='
+    (labels may hold '=', as "AsymLoc tau_desc=0" does)."""
+    label, sep, students = text.rpartition("=")
+    names = tuple(s for s in students.split(",") if s)
+    if not sep or not label or not names:
+        raise ValueError(f"--curve {text!r}: expected LABEL=student[,student...]")
+    return label, names
+
+
+def cache_folder(name, cache):
+    """A folder that `load_extractor` reads as a workdir holding shipped student `name`
+    (a copy of its weights and card under export/), so its evaluation can be cached
+    beside it. A workdir is returned as it is. When the shipped weights differ from the
+    copy (a student re-shipped under the same name), the folder and its cached
+    evaluations are replaced."""
+    if not shipped.has_weights(name):
+        if os.path.exists(os.path.join(name, "export", "student.json")):
+            return name
+        raise ValueError(f"{name!r} is neither a shipped student ({', '.join(shipped.names())}) "
+                         "nor a finished training workdir (no export/student.json)")
+    src = os.path.join(shipped.WEIGHTS_DIR, name)
+    with open(src + ".msgpack", "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+    wd = os.path.join(cache, name)
+    stamp = os.path.join(wd, "weights.sha256")
+    if os.path.exists(stamp) and open(stamp).read().strip() == digest:
+        return wd
+    shutil.rmtree(wd, ignore_errors=True)
+    os.makedirs(os.path.join(wd, "export"))
+    shutil.copy(src + ".msgpack", os.path.join(wd, "export", "student.msgpack"))
+    shutil.copy(src + ".json", os.path.join(wd, "export", "student.json"))
+    with open(stamp, "w") as f:
+        f.write(digest + "\n")
+    return wd
+
+
+def short_label(name):
+    """'asymloc-xfeat-s170k-td0' -> 's170k-td0' (the point labels of the figure)."""
+    return name.split("xfeat-", 1)[-1] if "xfeat-" in name else os.path.basename(
+        os.path.normpath(name))
+
+
+def rows_for(curve, name, preset, evals, set_name):
+    """The figure's two rows (asymmetric = st, symmetric = ss) of one student from its
+    {set: {pairing: metrics}} evaluation."""
+    s = models.stats(preset)
+    out = []
+    for asym, pairing in ((True, "st"), (False, "ss")):
+        r = evals[set_name][pairing]
+        out.append({"method": curve, "query": short_label(name), "asym": asym,
+                    "params_online": s["params"], "gmacs_480x640": s["gmacs_480x640"],
+                    "hpatches_acc@3": r["acc@3"], "hpatches_acc@3_se": rx.acc3_se(r),
+                    "hpatches_mma@3": r["mma@3"], "hpatches_mma@3_se": r["mma@3_se"]})
+    return out
+
+
+def teacher_row(tt):
+    s = models.stats(TEACHER)
+    return {"method": "XFeat teacher", "query": TEACHER, "asym": False,
+            "params_online": s["params"], "gmacs_480x640": s["gmacs_480x640"],
+            "hpatches_acc@3": tt["acc@3"], "hpatches_acc@3_se": rx.acc3_se(tt),
+            "hpatches_mma@3": tt["mma@3"], "hpatches_mma@3_se": tt["mma@3_se"]}
+
+
+def markdown(entries, tt, set_name):
+    """entries [(curve, name, preset, evals)] -> the table of pareto.md."""
+    lines = [f"{set_name}; teacher-teacher acc@3 {tt['acc@3']:.2f} +- {rx.acc3_se(tt):.2f}, "
+             f"MMA@3 {tt['mma@3']:.3f}", "",
+             "| curve | student | params | GMACs 480x640 | st acc@3 (+- s.e.) | st / tt acc@3 "
+             "| st MMA@3 (+- s.e.) | ss acc@3 | ss MMA@3 | boat st / ss acc@3 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for curve, name, preset, evals in entries:
+        s = models.stats(preset)
+        st, ss = evals[set_name]["st"], evals[set_name]["ss"]
+        boat = evals.get(rx.BOAT)
+        b = f"{boat['st']['acc@3']:.2f} / {boat['ss']['acc@3']:.2f}" if boat else "n/a"
+        lines.append(
+            f"| {curve} | `{name}` | {s['params']:,} | {s['gmacs_480x640']:.3f} | "
+            f"{st['acc@3']:.2f} +- {rx.acc3_se(st):.2f} | {st['acc@3'] / tt['acc@3']:.0%} | "
+            f"{rx.fmt_mma(st)} | {ss['acc@3']:.2f} | {ss['mma@3']:.3f} | {b} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python experiments/pareto_xfeat.py")
+    ap.add_argument("--curve", action="append", default=None, metavar="LABEL=S1,S2",
+                    help="a curve of shipped students or workdirs, smallest first "
+                         "(repeatable; default: every shipped XFeat student by recipe)")
+    ap.add_argument("--cache", default="runs/pareto")
+    ap.add_argument("--out", default="docs/figures")
+    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--seqs-per-image", type=int, default=12)
+    a = ap.parse_args(argv)
+    try:
+        curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
+        folders = {n: cache_folder(n, a.cache) for _, names in curves for n in names}
+    except ValueError as e:
+        ap.error(str(e))
+    sets = rx.eval_sets(a.seqs_per_image, a.shared)
+    set_name = rx.heldout_name(a.seqs_per_image)
+    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
+    teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER))
+    tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints)
+    entries, rows = [], [teacher_row(tt)]
+    from tqdm import tqdm
+
+    for curve, name in tqdm([(c, n) for c, ns in curves for n in ns], desc="students",
+                            unit="student"):
+        wd = folders[name]
+        with open(os.path.join(wd, "export", "student.json")) as f:
+            preset = json.load(f)["preset"]
+        evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints)
+        entries.append((curve, name, preset, evals))
+        rows += rows_for(curve, name, preset, evals, set_name)
+    os.makedirs(a.out, exist_ok=True)
+    md = markdown(entries, tt, set_name)
+    rx.emit(md, os.path.join(a.out, "pareto.md"))
+    print("wrote", report.pareto_figure(rows, os.path.join(a.out, "pareto.png"),
+                                        panels=PANELS))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
