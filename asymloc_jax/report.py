@@ -105,12 +105,14 @@ def panel_points(rows, metric, kind, with_se=False):
     return out
 
 
-def pareto_figure(rows, path, panels=PANELS):
+def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
     """The paper's Fig. 5 A-D as one 2x2 PNG: accuracy vs GMACs and accuracy per GMAC vs
     parameters for HPatches (A, B) and IMC2022 (C, D); asymmetric (student query,
     teacher map) and symmetric models as two curves. Panels without results say so.
     `panels`: four (letter, metric, kind, title) in PANELS' form, for other metrics;
-    rows with f"{metric}_se" get error bars of one s.e."""
+    rows with f"{metric}_se" get error bars of one s.e. `annotate`: each point labelled
+    with its query name; `legend`: "panel" (one per panel) or "figure" (one below the
+    panels, for many curves)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -132,7 +134,7 @@ def pareto_figure(rows, path, panels=PANELS):
                     ax.errorbar(x, y, yerr=se if any(se) else None, fmt=style,
                                 color=colors[m], label=f"{m}, {how}", capsize=2, lw=1,
                                 ms=4)
-                    for xi, yi, n, _ in sub[asym]:
+                    for xi, yi, n, _ in sub[asym] if annotate else ():
                         ax.annotate(n, (xi, yi), fontsize=6, xytext=(2, 2),
                                     textcoords="offset points")
         ax.set_title(f"({letter}) {title}", fontsize=8)
@@ -152,8 +154,18 @@ def pareto_figure(rows, path, panels=PANELS):
                       "online parameters")
         ax.set_ylabel(metric if kind == "gmacs" else f"{metric} / GMAC")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    fig.tight_layout()
+        if legend == "panel":
+            ax.legend(fontsize=6)
+    if legend == "figure":
+        handles = {}
+        for ax in axes.ravel():
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(lab, h)
+        fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=3,
+                   fontsize=7, frameon=False)
+        fig.tight_layout(rect=(0, 0.03 + 0.025 * ((len(handles) + 2) // 3), 1, 1))
+    else:
+        fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return path

@@ -170,7 +170,8 @@ def main(argv=None):
     md = markdown(entries, tt, set_name)
     rx.emit(md, os.path.join(a.out, "pareto.md"))
     print("wrote", report.pareto_figure(rows, os.path.join(a.out, "pareto.png"),
-                                        panels=PANELS))
+                                        panels=PANELS, annotate=False,
+                                        legend="figure"))
     return 0
 
 

@@ -88,8 +88,10 @@ def test_error_bars_scale_with_the_per_gmac_panels(tmp_path):
     assert report.panel_points(rows, "acc", "gmacs")[True] == [(0.5, 0.4, "a"), (2.0, 0.6, "b")]
     panels = [("A", "acc", "gmacs", "t"), ("B", "acc", "per_gmac", "t"),
               ("C", "missing", "gmacs", "t"), ("D", "missing", "per_gmac", "t")]
-    png = report.pareto_figure(rows, str(tmp_path / "f.png"), panels=panels)
-    assert matplotlib.image.imread(png).shape[:2] == (975, 1350)
+    for legend in ("panel", "figure"):
+        png = report.pareto_figure(rows, str(tmp_path / f"{legend}.png"), panels=panels,
+                                   annotate=legend == "panel", legend=legend)
+        assert matplotlib.image.imread(png).shape[:2] == (975, 1350)
 
 
 def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypatch):
