@@ -75,7 +75,9 @@ def training_chain(run_card):
     chain, seen, c = [], set(), run_card
     while c is not None:
         cfg = c.get("config", {})
-        chain.append({"steps": c.get("steps"), "method": c.get("method"), "config": cfg})
+        chain.append({"steps": c.get("steps"), "method": c.get("method"), "config": cfg,
+                      **({"config_changes": c["config_changes"]}
+                         if c.get("config_changes") else {})})
         src = cfg.get("student", {}).get("init", "")
         c = None
         if src and src not in seen:

@@ -198,6 +198,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
     export(stage_dir, preset, final, {"teacher": cfg.teacher.preset, "stage": stage,
                                       "method": loss_cfg.method, "steps": total,
                                       "metrics": results, "config": _to_dict(cfg),
+                                      "config_changes": read_config_changes(workdir),
                                       "bad_images_skipped": source.bad})
     return final
 
@@ -217,8 +218,71 @@ def init_from(source, preset, like):
     return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), v, like)
 
 
+CHANGES_FILE = "config_changes.jsonl"
+# settings that change how a run is shown or fed, not what it computes
+_NOT_RECIPE = ("progress", "data.workers")
+
+
+def config_changes(old, new, prefix=""):
+    """{dotted key: [old, new]} of the settings that differ between two config dicts
+    (a key on one side only has None on the other), leaving out _NOT_RECIPE."""
+    out = {}
+    for k in sorted(set(old) | set(new)):
+        key = f"{prefix}{k}"
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.update(config_changes(a, b, key + "."))
+        elif a != b and key not in _NOT_RECIPE:
+            out[key] = [a, b]
+    return out
+
+
+def _latest_steps(workdir):
+    """{stage: last checkpointed step} of the stages with checkpoints in `workdir`."""
+    out = {}
+    for stage, d in (("teacher", os.path.join(workdir, "teacher", "ckpt")),
+                     ("student", os.path.join(workdir, "ckpt"))):
+        steps = [int(n) for n in os.listdir(d) if n.isdigit()] if os.path.isdir(d) else []
+        if steps:
+            out[stage] = max(steps)
+    return out
+
+
+def record_config_changes(cfg, workdir):
+    """When `workdir` already holds checkpoints of a run whose config.json differs from
+    `cfg` (a resume or extension with other settings), logs the differences as a
+    warning and appends them, with the steps they take effect at, to
+    config_changes.jsonl: the exported card's `config` is the last config, so this
+    file is what tells that a student was trained under more than one. Returns the
+    changes ({} when none)."""
+    path = os.path.join(workdir, "config.json")
+    steps = _latest_steps(workdir)
+    if not (os.path.exists(path) and steps):
+        return {}
+    with open(path) as f:
+        old = json.load(f)
+    changes = config_changes(old, json.loads(cfg.to_json_best_effort()))
+    if changes:
+        log.warning("resuming %s (checkpoints at %s) with changed settings: %s", workdir,
+                    steps, "; ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()))
+        with open(os.path.join(workdir, CHANGES_FILE), "a") as f:
+            f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                "from_steps": steps, "changes": changes}) + "\n")
+    return changes
+
+
+def read_config_changes(workdir):
+    """The records of config_changes.jsonl, oldest first ([] when none)."""
+    path = os.path.join(workdir, CHANGES_FILE)
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
 def train_and_evaluate(cfg, workdir, *, stop_after=None):
     os.makedirs(workdir, exist_ok=True)
+    record_config_changes(cfg, workdir)
     with open(os.path.join(workdir, "config.json"), "w") as f:
         f.write(cfg.to_json_best_effort(indent=1))
     stages = [s.strip() for s in cfg.stages.split(",") if s.strip()]

@@ -56,7 +56,9 @@ def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):
     shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
                                 "steps": 2, "method": "asymloc", "metrics": {},
                                 "config": {"student": {"init": str(first)},
-                                           "data": {"crop": [128, 128]}}},
+                                           "data": {"crop": [128, 128]}},
+                                "config_changes": [{"from_steps": {"student": 1},
+                                                    "changes": {"opt.lr": [1e-3, 5e-4]}}]},
                  directory=str(second / "export"))
     (tmp_path / "eval.json").write_text(json.dumps({"acc@3": 0.5}))
     shipped.main(["--from", str(second), "--name", "sp-ft", "--evaluation",
@@ -64,4 +66,8 @@ def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):
     c = shipped.card("sp-ft")
     assert [r["steps"] for r in c["training_chain"]] == [10, 2]
     assert c["training_chain"][0]["config"]["data"]["crop"] == [64, 64]
+    # a run resumed under other settings says so in its link of the chain
+    assert "config_changes" not in c["training_chain"][0]
+    assert c["training_chain"][1]["config_changes"][0]["changes"] == {
+        "opt.lr": [1e-3, 5e-4]}
     assert c["evaluation"] == {"acc@3": 0.5}

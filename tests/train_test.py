@@ -175,6 +175,35 @@ def test_resuming_with_another_schedule_names_the_cause(tmp_path):
         _run(c, tmp_path)
 
 
+def test_config_changes_are_flattened_and_leave_out_display_settings():
+    old = {"opt": {"lr": 1e-3, "name": "adam"}, "progress": True, "data": {"workers": 2}}
+    new = {"opt": {"lr": 5e-4, "name": "adam", "schedule": "cosine"}, "progress": False,
+           "data": {"workers": 0}}
+    assert train.config_changes(old, new) == {"opt.lr": [1e-3, 5e-4],
+                                              "opt.schedule": [None, "cosine"]}
+    assert train.config_changes(old, old) == {}
+
+
+def test_resuming_with_changed_settings_is_recorded(tmp_path, caplog):
+    assert _run(_std_cfg(), tmp_path, stop_after=2) is None
+    _run(_std_cfg(), tmp_path, stop_after=2)  # the same settings again: nothing recorded
+    assert not os.path.exists(tmp_path / train.CHANGES_FILE)
+    c = _std_cfg()
+    with c.unlocked():
+        c.opt.lr = 5e-4
+        c.progress = not c.progress
+    with caplog.at_level("WARNING", logger="asymloc_jax.train"):
+        _run(c, tmp_path)
+    assert "opt.lr 0.001 -> 0.0005" in caplog.text and "progress" not in caplog.text
+    recs = [json.loads(l) for l in open(tmp_path / train.CHANGES_FILE)]
+    assert len(recs) == 1 and recs[0]["from_steps"] == {"student": 2}
+    assert recs[0]["changes"] == {"opt.lr": [1e-3, 5e-4]}
+    card = json.load(open(tmp_path / "export" / "student.json"))
+    assert card["config_changes"] == recs and card["config"]["opt"]["lr"] == 5e-4
+    lrs = [r["lr"] for r in map(json.loads, open(tmp_path / "metrics.jsonl")) if "loss" in r]
+    np.testing.assert_allclose(lrs[-3:], [1e-3, 1e-3, 5e-4])  # step 3 ran at the new rate
+
+
 def test_nan_loss_stops_naming_the_step(tmp_path):
     c = _std_cfg()
     with c.unlocked():
