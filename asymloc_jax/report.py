@@ -113,6 +113,8 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
     rows with f"{metric}_se" get error bars of one s.e. `annotate`: each point labelled
     with its query name; `legend`: "panel" (one per panel) or "figure" (one below the
     panels, for many curves)."""
+    if legend not in ("panel", "figure"):
+        raise ValueError(f"legend={legend!r}: expected 'panel' or 'figure'")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -92,6 +92,8 @@ def test_error_bars_scale_with_the_per_gmac_panels(tmp_path):
         png = report.pareto_figure(rows, str(tmp_path / f"{legend}.png"), panels=panels,
                                    annotate=legend == "panel", legend=legend)
         assert matplotlib.image.imread(png).shape[:2] == (975, 1350)
+    with pytest.raises(ValueError, match="legend='side'"):
+        report.pareto_figure(rows, str(tmp_path / "x.png"), panels=panels, legend="side")
 
 
 def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypatch):
