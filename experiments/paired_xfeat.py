@@ -16,7 +16,9 @@ other pairing (st against ss: asymmetric against symmetric use). `--baseline
 standard:ss` compares every student's `--pairing` with the baseline used the other way
 (the paper's asymmetric student against the symmetric Standard one). Per-photo MMA@3
 differences show whether a gap holds on each held-out photo or comes from one.
-`--photos train` compares on pairs of the 23 training photos instead (other crops and
+A student may be a shipped name: its evaluations are cached under `--cache` (default
+runs/shipped_eval/<name>/, shared with pareto_xfeat.py). `--photos train` compares on
+pairs of the 23 training photos instead (other crops and
 homographies than training drew), for choices that must not look at the held-out
 photos. Writes the table to stdout (and `--out`).
 """
@@ -32,7 +34,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
-from asymloc_jax import data, evaluation  # noqa: E402
+from asymloc_jax import data, evaluation, shipped  # noqa: E402
 from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
 
 OTHER = {"st": "ss", "ss": "st"}  # a pairing's counterpart for the own-use comparison
@@ -131,9 +133,12 @@ def main(argv=None):
                     help="compare on the pairs of these photos only (\"skimage\": the 16 "
                          "default training photos, those a data.builtin=skimage student "
                          "saw)")
+    ap.add_argument("--cache", default=tx.SHIPPED_CACHE,
+                    help="where shipped students' evaluations are cached")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    students = dict(s.split("=", 1) for s in a.students)
+    students = {label: tx.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
+                for label, src in (s.split("=", 1) for s in a.students)}
     baseline, _, bpairing = (a.baseline or "").partition(":")
     if a.baseline is not None and baseline not in students:
         ap.error(f"--baseline {baseline!r} is not one of the --students labels "

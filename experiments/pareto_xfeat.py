@@ -8,10 +8,9 @@ from the three held-out photos, the paper's random teacher/student assignment, M
 OpenCV RANSAC 3 px, 2048 keypoints; default 12 sequences per photo = 180 pairs, the set
 of sessions 7-13), student-teacher (st: the asymmetric curve) and student-student (ss:
 the symmetric one), and the teacher teacher-teacher. A student is a shipped name or a
-training workdir. A shipped student's evaluation is cached in `--cache/<name>/` (a
-folder holding a copy of its weights, so tables_xfeat.cached_eval keeps its
-`heldout_eval.json` there); the copy is refreshed, and the cache dropped, when the
-shipped weights change. Writes `pareto.png` (panels A, B: acc@3 against online GMACs
+training workdir. A shipped student's evaluation is cached in `--cache/<name>/`
+(tables_xfeat.shipped_folder: a copy of its weights, refreshed with its cache when the
+shipped weights change; paired_xfeat.py shares it). Writes `pareto.png` (panels A, B: acc@3 against online GMACs
 and acc@3 per GMAC against online parameters, as the paper's Fig. 5 A-B; panels C, D:
 the same for MMA@3, in place of the paper's IMC2022 panels, whose data is not here;
 error bars = one s.e. over pairs) and `pareto.md` (the numbers, with each student's
@@ -19,10 +18,8 @@ share of the teacher's acc@3 and its boat-pair result when ../shared is there).
 """
 
 import argparse
-import hashlib
 import json
 import os
-import shutil
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -30,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
-from asymloc_jax import models, report, shipped  # noqa: E402
+from asymloc_jax import models, report  # noqa: E402
 from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
 
 # (curve label, students smallest first): one recipe per curve, so a curve shows the
@@ -58,33 +55,6 @@ def parse_curve(text):
     if not sep or not label or not names:
         raise ValueError(f"--curve {text!r}: expected LABEL=student[,student...]")
     return label, names
-
-
-def cache_folder(name, cache):
-    """A folder that `load_extractor` reads as a workdir holding shipped student `name`
-    (a copy of its weights and card under export/), so its evaluation can be cached
-    beside it. A workdir is returned as it is. When the shipped weights differ from the
-    copy (a student re-shipped under the same name), the folder and its cached
-    evaluations are replaced."""
-    if not shipped.has_weights(name):
-        if os.path.exists(os.path.join(name, "export", "student.json")):
-            return name
-        raise ValueError(f"{name!r} is neither a shipped student ({', '.join(shipped.names())}) "
-                         "nor a finished training workdir (no export/student.json)")
-    src = os.path.join(shipped.WEIGHTS_DIR, name)
-    with open(src + ".msgpack", "rb") as f:
-        digest = hashlib.sha256(f.read()).hexdigest()
-    wd = os.path.join(cache, name)
-    stamp = os.path.join(wd, "weights.sha256")
-    if os.path.exists(stamp) and open(stamp).read().strip() == digest:
-        return wd
-    shutil.rmtree(wd, ignore_errors=True)
-    os.makedirs(os.path.join(wd, "export"))
-    shutil.copy(src + ".msgpack", os.path.join(wd, "export", "student.msgpack"))
-    shutil.copy(src + ".json", os.path.join(wd, "export", "student.json"))
-    with open(stamp, "w") as f:
-        f.write(digest + "\n")
-    return wd
 
 
 def short_label(name):
@@ -139,7 +109,7 @@ def main(argv=None):
     ap.add_argument("--curve", action="append", default=None, metavar="LABEL=S1,S2",
                     help="a curve of shipped students or workdirs, smallest first "
                          "(repeatable; default: every shipped XFeat student by recipe)")
-    ap.add_argument("--cache", default="runs/pareto")
+    ap.add_argument("--cache", default=tx.SHIPPED_CACHE)
     ap.add_argument("--out", default="docs/figures")
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
@@ -147,7 +117,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     try:
         curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
-        folders = {n: cache_folder(n, a.cache) for _, names in curves for n in names}
+        folders = {n: tx.shipped_folder(n, a.cache) for _, names in curves for n in names}
     except ValueError as e:
         ap.error(str(e))
     sets = rx.eval_sets(a.seqs_per_image, a.shared)

@@ -24,8 +24,10 @@ Writes `<workdir>/table_<name>.md`.
 
 import argparse
 import fcntl
+import hashlib
 import json
 import os
+import shutil
 import sys
 import tempfile
 
@@ -33,6 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
+from asymloc_jax import shipped  # noqa: E402
 from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
 
 ASYMLOC = {"loss.method": "asymloc"}  # the default setting, shared by every ablation
@@ -119,6 +122,39 @@ def protocol_key(seqs_per_image, max_keypoints, sets):
     """The `heldout_eval.json` key of one evaluation protocol."""
     return f"seqs_per_image={seqs_per_image},max_keypoints={max_keypoints}," \
            f"sets={'+'.join(sets)}"
+
+
+# where shipped students' evaluations are cached (experiments/pareto_xfeat.py and
+# paired_xfeat.py), one folder per shipped name
+SHIPPED_CACHE = os.path.join("runs", "shipped_eval")
+
+
+def shipped_folder(name, cache=SHIPPED_CACHE):
+    """A folder that `load_extractor` reads as a workdir holding shipped student `name`
+    (a copy of its weights and card under export/), so its evaluation can be cached
+    beside it. A workdir is returned as it is. When the shipped weights differ from the
+    copy (a student re-shipped under the same name), the folder and its cached
+    evaluations are replaced."""
+    if not shipped.has_weights(name):
+        if os.path.exists(os.path.join(name, "export", "student.json")):
+            return name
+        raise ValueError(f"{name!r} is neither a shipped student ({', '.join(shipped.names())}) "
+                         "nor a finished training workdir (no export/student.json)")
+    src = os.path.join(shipped.WEIGHTS_DIR, name)
+    with open(src + ".msgpack", "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+    wd = os.path.join(cache, name)
+    stamp = os.path.join(wd, "weights.sha256")
+    if os.path.exists(stamp) and open(stamp).read().strip() == digest:
+        return wd
+    shutil.rmtree(wd, ignore_errors=True)
+    os.makedirs(os.path.join(wd, "export"))
+    shutil.copy(src + ".msgpack", os.path.join(wd, "export", "student.msgpack"))
+    shutil.copy(src + ".json", os.path.join(wd, "export", "student.json"))
+    with open(stamp, "w") as f:
+        f.write(digest + "\n")
+    return wd
+
 
 
 def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):

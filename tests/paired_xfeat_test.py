@@ -175,3 +175,28 @@ def test_only_photos_keeps_the_named_photos_and_refuses_absent_ones():
         p.only_photos(recs, ["rocket"])
     with pytest.raises(ValueError, match="no pairs of 'skimage'"):
         p.only_photos(recs[:3], ["skimage"])
+
+
+def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, monkeypatch):
+    from asymloc_jax import shipped
+
+    p = load_experiment("paired_xfeat")
+    wdir = tmp_path / "weights"
+    wdir.mkdir()
+    (wdir / "tiny-xfeat-s50k.msgpack").write_bytes(b"w")
+    (wdir / "tiny-xfeat-s50k.json").write_text(json.dumps({"preset": "xfeat-s50k"}))
+    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(wdir))
+    name = p.rx.heldout_name(1)
+    pairs = [_rec("v_coffee-0", 2, 1.0, 4, 3)]
+    seen = []
+    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos: {name: "root"})
+    monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, r, k: {"pairs": pairs})
+    monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n: "teacher")
+    monkeypatch.setattr(p.tx, "cached_eval", lambda wd, *a, **k: seen.append(wd) or {
+        name: {"st": {"pairs": pairs}, "ss": {"pairs": pairs}}})
+    run = tmp_path / "run"
+    assert p.main(["--students", "a=tiny-xfeat-s50k", f"b={run}", "--seqs-per-image", "1",
+                   "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "t.md")]) == 0
+    # the shipped name goes through a folder holding its weights; a path is kept as it is
+    assert seen == [str(tmp_path / "c" / "tiny-xfeat-s50k"), str(run)]
+    assert (tmp_path / "c" / "tiny-xfeat-s50k" / "export" / "student.msgpack").read_bytes() == b"w"

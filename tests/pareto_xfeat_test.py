@@ -35,26 +35,26 @@ def test_curve_labels_may_hold_equals_signs():
             p.parse_curve(bad)
 
 
-def test_cache_folder_copies_weights_and_drops_stale_evaluations(tmp_path, monkeypatch):
-    p = load_experiment("pareto_xfeat")
+def test_shipped_folder_copies_weights_and_drops_stale_evaluations(tmp_path, monkeypatch):
+    p = load_experiment("pareto_xfeat").tx
     name = _fake_shipped(tmp_path, monkeypatch)
     cache = tmp_path / "cache"
-    wd = p.cache_folder(name, str(cache))
+    wd = p.shipped_folder(name, str(cache))
     assert open(f"{wd}/export/student.msgpack", "rb").read() == b"weights-v1"
     assert json.load(open(f"{wd}/export/student.json"))["preset"] == "xfeat-s50k"
     (cache / name / "heldout_eval.json").write_text("{}")
-    assert p.cache_folder(name, str(cache)) == wd  # same weights: the cache is kept
+    assert p.shipped_folder(name, str(cache)) == wd  # same weights: the cache is kept
     assert (cache / name / "heldout_eval.json").exists()
     _fake_shipped(tmp_path, monkeypatch, blob=b"weights-v2")  # re-shipped under the name
-    wd = p.cache_folder(name, str(cache))
+    wd = p.shipped_folder(name, str(cache))
     assert not (cache / name / "heldout_eval.json").exists()
     assert open(f"{wd}/export/student.msgpack", "rb").read() == b"weights-v2"
     run = tmp_path / "run"
     (run / "export").mkdir(parents=True)
     (run / "export" / "student.json").write_text("{}")
-    assert p.cache_folder(str(run), str(cache)) == str(run)  # a finished workdir as it is
+    assert p.shipped_folder(str(run), str(cache)) == str(run)  # a finished workdir as it is
     with pytest.raises(ValueError, match="neither a shipped student"):
-        p.cache_folder(str(tmp_path / "nothing"), str(cache))
+        p.shipped_folder(str(tmp_path / "nothing"), str(cache))
 
 
 def test_rows_and_table_from_hand_made_evaluations():
