@@ -36,9 +36,10 @@ class Checkpointer:
             raise ValueError(
                 f"checkpoint step {step} in {self.directory} does not fit this run's "
                 "training state: the student preset or the optimiser (opt.name, "
-                "opt.schedule, opt.warmup_steps, opt.clip_norm) differs from the run that "
-                "wrote it. Resume with that run's config, or start a new workdir with "
-                "student.init pointing at this one to keep only its weights") from e
+                "opt.schedule, opt.warmup_steps, opt.clip_norm, opt.ema_decay) differs "
+                "from the run that wrote it. Resume with that run's config, or start a "
+                "new workdir with student.init pointing at this one to keep only its "
+                "weights") from e
 
     def restore_or(self, target):
         """(state, step): the latest checkpoint if there is one, else `target`."""

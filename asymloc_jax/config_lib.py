@@ -61,9 +61,11 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
                   block_size=1024, cell_detector_weight=0.0, csd_weight=0.0)
     # opt.schedule: "constant" (lr throughout), "cosine" or "linear" (decay to
     # lr * end_lr_frac by decay_steps, 0 = the stage's steps), after warmup_steps of
-    # linear warm-up. See train_step.make_schedule.
+    # linear warm-up. See train_step.make_schedule. opt.ema_decay > 0 keeps an
+    # exponential moving average of the weights (train_step.track_ema), which is what
+    # the stage validates and exports; 0 exports the last weights.
     opt = dict(name="adam", lr=1e-3, b1=0.9, b2=0.999, clip_norm=0.0, schedule="constant",
-               warmup_steps=0, decay_steps=0, end_lr_frac=0.0)
+               warmup_steps=0, decay_steps=0, end_lr_frac=0.0, ema_decay=0.0)
     c.opt = dict(opt)
     c.teacher_opt = dict(opt)
     c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)

@@ -180,7 +180,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
                 ckpt.save(done, state)
                 last_good = done
             if scfg.eval_every and done % scfg.eval_every == 0 and done != total:
-                res = val.run(state)
+                res = val.run(state.replace(params=ts.averaged_params(state)))
                 writer.write(done, res)
             bar.update(1)
     finally:
@@ -192,8 +192,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
         ckpt.close()
         return None
     ckpt.close()
-    final = {"params": state.params, "batch_stats": state.batch_stats}
-    results = val.run(state)
+    final = {"params": ts.averaged_params(state), "batch_stats": state.batch_stats}
+    results = val.run(state.replace(params=final["params"]))
     writer.write(total, results)
     export(stage_dir, preset, final, {"teacher": cfg.teacher.preset, "stage": stage,
                                       "method": loss_cfg.method, "steps": total,

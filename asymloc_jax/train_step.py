@@ -6,6 +6,8 @@ The teacher is data: its variables are an argument, run in inference mode under
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -64,9 +66,57 @@ def make_schedule(opt_cfg, steps=None):
     return optax.join_schedules([optax.linear_schedule(0.0, lr, warm), decay], [warm])
 
 
+class EmaState(NamedTuple):
+    count: jax.Array  # updates seen
+    ema: dict  # the moving average of the parameters after each update
+
+
+def ema_decay_at(decay, count):
+    """The decay used for update number `count` (0-based): min(decay, (1 + count) /
+    (10 + count)), so that early updates, when the average would still be mostly the
+    initial weights, are weighted more (the warm-up of TensorFlow's
+    ExponentialMovingAverage with num_updates)."""
+    return jnp.minimum(decay, (1.0 + count) / (10.0 + count))
+
+
+def track_ema(decay):
+    """An Optax transformation, last in a chain, that leaves the updates as they are and
+    keeps in its state the moving average of the parameters they produce:
+    ema <- d * ema + (1 - d) * (params + updates), d = ema_decay_at(decay, count),
+    starting from the initial parameters. Living in the optimiser state, the average is
+    checkpointed and resumed with it."""
+    if not 0.0 < decay < 1.0:
+        raise ValueError(f"opt.ema_decay must be in (0, 1) (0 switches it off), got {decay}")
+
+    def init(params):
+        # a copy: the same buffers in params and the EMA would be donated twice by a
+        # jitted step that donates its state
+        return EmaState(jnp.zeros((), jnp.int32),
+                        jax.tree.map(lambda p: jnp.array(p, copy=True), params))
+
+    def update(updates, state, params=None):
+        if params is None:
+            raise ValueError("track_ema needs the parameters (tx.update(g, s, params))")
+        d = ema_decay_at(decay, state.count)
+        ema = jax.tree.map(lambda e, p, u: d * e + (1.0 - d) * (p + u), state.ema, params,
+                           updates)
+        return updates, EmaState(state.count + 1, ema)
+
+    return optax.GradientTransformation(init, update)
+
+
+def averaged_params(state):
+    """The parameters to validate and export: the moving average of track_ema when the
+    optimiser keeps one, else the current parameters."""
+    found = [s for s in jax.tree.leaves(state.opt_state, is_leaf=lambda x: isinstance(
+        x, EmaState)) if isinstance(s, EmaState)]
+    return found[0].ema if found else state.params
+
+
 def make_optimizer(opt_cfg, steps=None):
     """The Optax transformation of opt_cfg (adam / sgd, optional global-norm clipping),
-    with make_schedule(opt_cfg, steps) as its learning rate."""
+    with make_schedule(opt_cfg, steps) as its learning rate, and track_ema last when
+    opt.ema_decay > 0."""
     lr = opt_cfg.lr  # a plain float keeps the optimiser state of constant-rate checkpoints
     if opt_cfg.get("schedule", "constant") != "constant" or opt_cfg.get("warmup_steps", 0):
         lr = make_schedule(opt_cfg, steps)
@@ -78,6 +128,9 @@ def make_optimizer(opt_cfg, steps=None):
         raise ValueError(f"unknown opt.name {opt_cfg.name!r} (adam, sgd)")
     if opt_cfg.clip_norm and opt_cfg.clip_norm > 0:
         tx = optax.chain(optax.clip_by_global_norm(opt_cfg.clip_norm), tx)
+    decay = float(opt_cfg.get("ema_decay", 0.0))
+    if decay:
+        tx = optax.chain(tx, track_ema(decay))
     return tx
 
 

@@ -143,12 +143,13 @@ def test_sgd_steps_by_the_scheduled_rate():
     np.testing.assert_allclose(p["w"], 1.0 - g["w"] * rates, rtol=1e-6)
 
 
-@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+@pytest.mark.parametrize("schedule", ["constant", "cosine", "constant+ema"])
 def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule):
     def cfg():
         c = _std_cfg()
         with c.unlocked():
-            c.opt.schedule = schedule
+            c.opt.schedule = schedule.split("+")[0]
+            c.opt.ema_decay = 0.9 if schedule.endswith("+ema") else 0.0
         return c
 
     full, _ = _run(cfg(), tmp_path / "a")
@@ -158,8 +159,8 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule):
     chex.assert_trees_all_close(jax.device_get(full), jax.device_get(resumed), atol=1e-6)
     recs = [json.loads(l) for l in open(tmp_path / "b" / "metrics.jsonl")]
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3]
-    want = [1e-3] * 3 if schedule == "constant" else [_half_cosine(1e-3, i, 3)
-                                                      for i in range(3)]
+    want = [_half_cosine(1e-3, i, 3) for i in range(3)] if schedule == "cosine" else [
+        1e-3] * 3
     np.testing.assert_allclose([r["lr"] for r in recs if "loss" in r], want, atol=1e-9)
     e = api.load_extractor(str(tmp_path / "b"))
     f = e.extract(np.zeros((64, 64), np.uint8) + 100, max_num_keypoints=8)
@@ -173,6 +174,63 @@ def test_resuming_with_another_schedule_names_the_cause(tmp_path):
         c.opt.schedule = "cosine"
     with pytest.raises(ValueError, match="checkpoint step 2 .* opt.schedule"):
         _run(c, tmp_path)
+
+
+def test_track_ema_follows_its_definition():
+    import optax
+
+    tx = optax.chain(optax.sgd(0.1), ts.track_ema(0.9))
+    p = {"w": np.array([1.0, -2.0], np.float32)}
+    grads = [np.array([1.0, 0.0]), np.array([0.5, 2.0]), np.array([-1.0, 1.0]),
+             np.array([0.0, 3.0])]
+    state, ema, cur = tx.init(p), p["w"].astype(np.float64), p["w"].astype(np.float64)
+    for t, g in enumerate(grads):
+        u, state = tx.update({"w": g.astype(np.float32)}, state, p)
+        p = optax.apply_updates(p, u)
+        cur = cur - 0.1 * g  # plain SGD: the EMA leaves the updates alone
+        d = min(0.9, (1 + t) / (10 + t))  # 0.1, 0.18, 0.25, 0.31: the warm-up
+        ema = d * ema + (1 - d) * cur
+    np.testing.assert_allclose(p["w"], cur, atol=1e-6)
+    got = ts.averaged_params(ts.TrainState(step=0, params=p, batch_stats={},
+                                           opt_state=state, rng=0))
+    np.testing.assert_allclose(got["w"], ema, atol=1e-6)
+    # without an EMA in the optimiser the current parameters are exported
+    plain = optax.sgd(0.1)
+    st = ts.TrainState(step=0, params=p, batch_stats={}, opt_state=plain.init(p), rng=0)
+    assert ts.averaged_params(st) is p
+    for bad in (1.0, -0.5):
+        with pytest.raises(ValueError, match="ema_decay must be in"):
+            ts.track_ema(bad)
+
+
+def test_ema_run_exports_the_average_of_its_checkpointed_weights(tmp_path):
+    from asymloc_jax import checkpointing
+
+    c = _std_cfg()
+    with c.unlocked():
+        c.opt.ema_decay = 0.5  # below the warm-up for these 3 steps: d = .1, .18, .25
+    _run(c, tmp_path)
+    tx = ts.make_optimizer(c.opt, c.train.steps)
+    init = models.init_variables(c.student.preset, seed=c.seed, size=tuple(c.data.crop))
+    like = ts.create_train_state(init, tx, c.seed)
+    ck = checkpointing.Checkpointer(str(tmp_path / "ckpt"), keep=3)
+    raw = [jax.device_get(ck.restore(like, step).params) for step in (1, 2, 3)]
+    ck.close()
+    ema = jax.tree.map(np.asarray, jax.device_get(init["params"]))
+    for t, p in enumerate(raw):
+        d = min(0.5, (1 + t) / (10 + t))
+        ema = jax.tree.map(lambda e, q: d * e + (1 - d) * np.asarray(q), ema, p)
+    card, exported = api._load_workdir(str(tmp_path))
+    chex.assert_trees_all_close(exported["params"], ema, atol=1e-6)
+    assert card["config"]["opt"]["ema_decay"] == 0.5
+    # resuming an EMA-less checkpoint with the EMA switched on names the setting
+    with c.unlocked():
+        c.opt.ema_decay = 0.0
+    _run(c, tmp_path / "plain", stop_after=2)
+    with c.unlocked():
+        c.opt.ema_decay = 0.5
+    with pytest.raises(ValueError, match="opt.ema_decay"):
+        _run(c, tmp_path / "plain")
 
 
 def test_config_changes_are_flattened_and_leave_out_display_settings():
