@@ -156,12 +156,12 @@ def shipped_folder(name, cache=SHIPPED_CACHE):
     return wd
 
 
-
 def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
     this protocol's `key` (entries written before MMA had a standard error, or before
     per-pair records were kept when `need_pairs`, are redone). A shipped student's
-    name (no folder) is evaluated without a cache."""
+    name (no folder) is evaluated without a cache; pass it through shipped_folder
+    first to cache it (paired_xfeat.py and pareto_xfeat.py do)."""
     if not os.path.isdir(wd):
         out = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
                                   max_keypoints)
