@@ -63,26 +63,25 @@ def short_label(name):
         os.path.normpath(name))
 
 
+def figure_row(curve, label, asym, preset, r):
+    """One point of the figure: a model's metrics `r` of one pairing, as the row
+    report.pareto_figure plots (acc@3 and MMA@3 with their standard errors)."""
+    s = models.stats(preset)
+    return {"method": curve, "query": label, "asym": asym, "params_online": s["params"],
+            "gmacs_480x640": s["gmacs_480x640"], "hpatches_acc@3": r["acc@3"],
+            "hpatches_acc@3_se": rx.acc3_se(r), "hpatches_mma@3": r["mma@3"],
+            "hpatches_mma@3_se": r["mma@3_se"]}
+
+
 def rows_for(curve, name, preset, evals, set_name):
     """The figure's two rows (asymmetric = st, symmetric = ss) of one student from its
     {set: {pairing: metrics}} evaluation."""
-    s = models.stats(preset)
-    out = []
-    for asym, pairing in ((True, "st"), (False, "ss")):
-        r = evals[set_name][pairing]
-        out.append({"method": curve, "query": short_label(name), "asym": asym,
-                    "params_online": s["params"], "gmacs_480x640": s["gmacs_480x640"],
-                    "hpatches_acc@3": r["acc@3"], "hpatches_acc@3_se": rx.acc3_se(r),
-                    "hpatches_mma@3": r["mma@3"], "hpatches_mma@3_se": r["mma@3_se"]})
-    return out
+    return [figure_row(curve, short_label(name), asym, preset, evals[set_name][pairing])
+            for asym, pairing in ((True, "st"), (False, "ss"))]
 
 
 def teacher_row(tt):
-    s = models.stats(TEACHER)
-    return {"method": "XFeat teacher", "query": TEACHER, "asym": False,
-            "params_online": s["params"], "gmacs_480x640": s["gmacs_480x640"],
-            "hpatches_acc@3": tt["acc@3"], "hpatches_acc@3_se": rx.acc3_se(tt),
-            "hpatches_mma@3": tt["mma@3"], "hpatches_mma@3_se": tt["mma@3_se"]}
+    return figure_row("XFeat teacher", TEACHER, False, TEACHER, tt)
 
 
 def markdown(entries, tt, set_name):
