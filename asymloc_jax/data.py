@@ -102,7 +102,8 @@ def wheel_photo(name):
             return np.asarray(z[z.files[0]])
     img = _video_frame(path, int(frame)) if frame else cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None:
-        raise ValueError(f"built-in photo {name!r} at {path!r} is unreadable or corrupt")
+        what = f"has no frame {frame}" if frame else "is unreadable or corrupt"
+        raise ValueError(f"built-in photo {name!r}: {path!r} {what}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
