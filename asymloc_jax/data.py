@@ -50,7 +50,7 @@ WHEEL_PHOTOS = {
     "cheetah": ("gradio", "gradio/media_assets/images/cheetah.jpg"),
     "tower": ("gradio", "gradio/media_assets/images/tower.jpg"),
 }
-WHEELS_23 = BUILTIN_TRAIN + tuple(WHEEL_PHOTOS)[:7]
+WHEELS_23 = BUILTIN_TRAIN + ("grace_hopper", "aero", "ascent", "quokka", "bus", "zidane", "t1")
 # data.builtin: which built-in training set (used when data.folder is empty).
 BUILTIN_SETS = {"skimage": BUILTIN_TRAIN, "wheels": WHEELS_23,
                 "wheels2": BUILTIN_TRAIN + tuple(WHEEL_PHOTOS)}
