@@ -13,7 +13,9 @@ would have seen (the iterator's whole state is the step number).
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
+import hashlib
 import logging
 import os
 import threading
@@ -166,6 +168,100 @@ def list_images(root):
     return sorted(out)
 
 
+def _read_list(list_path, split, what):
+    """Relative paths named by a file list: one path a line, or a TSV whose header has a
+    `file` column (and optionally `split`, filtered by `split`)."""
+    if not os.path.isfile(list_path):
+        raise FileNotFoundError(f"{what}.list {list_path!r} does not exist")
+    with open(list_path, encoding="utf-8") as f:
+        lines = [ln.rstrip("\r\n") for ln in f]
+    lines = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    if lines and "\t" in lines[0] and "file" in lines[0].split("\t"):
+        header = lines[0].split("\t")
+        fi = header.index("file")
+        si = header.index("split") if "split" in header else None
+        rows = [ln.split("\t") for ln in lines[1:]]
+        for n, r in enumerate(rows, start=2):
+            if len(r) != len(header):
+                raise ValueError(f"{what}.list {list_path!r} line {n} has {len(r)} "
+                                 f"columns, its header {len(header)}")
+        if split:
+            if si is None:
+                raise ValueError(f"{what}.split={split!r} needs a `split` column, and "
+                                 f"{list_path!r} has none (columns: {header})")
+            splits = sorted({r[si] for r in rows})
+            if split not in splits:
+                raise ValueError(f"unknown {what}.split={split!r}: {list_path!r} has the "
+                                 f"splits {splits}")
+            rows = [r for r in rows if r[si] == split]
+        return [r[fi] for r in rows]
+    if split:
+        raise ValueError(f"{what}.split={split!r} needs a TSV list with a `split` column; "
+                         f"{list_path!r} is a plain list of paths")
+    return [ln.strip() for ln in lines]
+
+
+def select_files(folder, list_path="", split="", what="data"):
+    """The images a config selects, as sorted paths relative to `folder` ('/'-separated).
+
+    `list_path` empty: every image file below `folder`. Otherwise the files it names
+    (see `_read_list`), each of which must exist. Raises naming the problem (missing
+    folder or list, unknown split, missing files, nothing selected) before any
+    training starts.
+    """
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"{what}.folder {folder!r} does not exist")
+    if list_path:
+        rel = sorted(set(p.replace(os.sep, "/") for p in _read_list(list_path, split, what)))
+        missing = [p for p in rel if not os.path.isfile(os.path.join(folder, p))]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} file(s) of {what}.list {list_path!r} are not in {folder!r}: "
+                + ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
+    else:
+        if split:
+            raise ValueError(f"{what}.split={split!r} needs {what}.list (a TSV with a "
+                             "`split` column)")
+        rel = [os.path.relpath(p, folder).replace(os.sep, "/") for p in list_images(folder)]
+    if not rel:
+        where = f"{what}.list {list_path!r}" + (f" (split {split!r})" if split else "") \
+            if list_path else f"{folder!r} ({', '.join(IMAGE_EXTS)})"
+        raise ValueError(f"no image files selected: {where} selects nothing")
+    return rel
+
+
+def file_set_record(names):
+    """{"count", "sha256"} of a file set: the hash of its sorted names joined by newlines,
+    which is what config.json and exported cards record of the training data."""
+    names = sorted(names)
+    digest = hashlib.sha256("\n".join(names).encode("utf-8")).hexdigest()
+    return {"count": len(names), "sha256": digest}
+
+
+def to_uint8(img):
+    """Any image -> HxW uint8 grey (to_gray, rounded)."""
+    img = np.asarray(img)
+    if img.dtype == np.uint8 and img.ndim == 2:
+        return img
+    return np.round(to_gray(img) * 255.0).astype(np.uint8)
+
+
+def read_image_u8(path):
+    """Reads a file as HxW uint8 grey; raises ValueError naming it if unreadable."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"image {path!r} not found")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"image {path!r} is empty (0 bytes)")
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"image {path!r} is unreadable or corrupt")
+    if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] >= 3:
+        return cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
+    if img.ndim == 3 and img.shape[2] >= 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return to_uint8(img)
+
+
 def read_image(path):
     """Reads a file as grey float [0, 1]; raises ValueError naming it if unreadable."""
     if not os.path.exists(path):
@@ -180,21 +276,69 @@ def read_image(path):
     return to_gray(img)
 
 
-class ImageSource:
-    """Indexable grey images from a folder (lazy, bad files skipped) or the built-ins."""
+class ByteLRU:
+    """A least-recently-used cache of arrays bounded by their total bytes (not count).
 
-    def __init__(self, folder=None, split="train", cache=True, builtin="skimage"):
+    capacity_bytes 0 disables it. Thread-safe.
+    """
+
+    def __init__(self, capacity_bytes):
+        self.capacity = int(capacity_bytes)
+        self.bytes = 0
+        self._d = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self):
+        return len(self._d)
+
+    def get(self, key):
+        with self._lock:
+            v = self._d.get(key)
+            if v is not None:
+                self._d.move_to_end(key)
+            return v
+
+    def put(self, key, value):
+        n = value.nbytes
+        if n > self.capacity:
+            return
+        with self._lock:
+            if key in self._d:
+                return
+            self._d[key] = value
+            self.bytes += n
+            while self.bytes > self.capacity:
+                _, old = self._d.popitem(last=False)
+                self.bytes -= old.nbytes
+
+
+class ImageSource:
+    """Indexable grey uint8 images: files below a folder (read lazily, bad files skipped,
+    decoded images kept in a ByteLRU of `cache_mb` megabytes) or the built-ins.
+
+    Args:
+      folder: image folder (None / "" for the built-ins).
+      split: "train" / "heldout" for the built-ins.
+      files: paths relative to `folder` (default: every image below it).
+      cache_mb: bound of the decoded-image cache in MiB (0: no cache).
+    """
+
+    def __init__(self, folder=None, split="train", cache=True, builtin="skimage",
+                 files=None, cache_mb=512):
         self._bad = set()
         self._lock = threading.Lock()
+        self.builtin = not folder
         if folder:
-            self.paths = list_images(folder)
+            rel = files if files is not None else select_files(folder)
+            self.names = list(rel)
+            self.paths = [os.path.join(folder, r) for r in rel]
             if not self.paths:
                 raise ValueError(f"no image files ({', '.join(IMAGE_EXTS)}) below {folder!r}")
-            self._cache = {} if cache else None
+            self._cache = ByteLRU(cache_mb * 2 ** 20 if cache else 0)
             # Fail at once when nothing is readable.
             for p in self.paths[:50]:
                 try:
-                    read_image(p)
+                    read_image_u8(p)
                     break
                 except (ValueError, FileNotFoundError):
                     continue
@@ -202,8 +346,8 @@ class ImageSource:
                 raise ValueError(f"none of the first images below {folder!r} is readable")
         else:
             imgs, names = builtin_images(split, builtin)
-            self.paths = names
-            self._cache = dict(enumerate(imgs))
+            self.paths = self.names = list(names)
+            self._fixed = [to_uint8(im) for im in imgs]
 
     def __len__(self):
         return len(self.paths)
@@ -213,30 +357,56 @@ class ImageSource:
         """Number of distinct unreadable files met so far."""
         return len(self._bad)
 
-    def get(self, i):
-        """Image i, or the next readable one (a bad file is counted and skipped)."""
+    def record(self):
+        """file_set_record of the files (or built-in names) this source reads."""
+        return file_set_record(self.names)
+
+    def get_u8(self, i):
+        """Image i as HxW uint8, or the next readable one (a bad file is counted and
+        skipped)."""
+        if self.builtin:
+            return self._fixed[i % len(self._fixed)]
         for t in range(len(self.paths)):
             j = (i + t) % len(self.paths)
             if j in self._bad:
                 continue
-            if self._cache is not None and j in self._cache:
-                return self._cache[j]
+            img = self._cache.get(j)
+            if img is not None:
+                return img
             try:
-                img = read_image(self.paths[j])
+                img = read_image_u8(self.paths[j])
             except (ValueError, FileNotFoundError) as e:
                 with self._lock:
                     self._bad.add(j)
                     log.warning("skipping bad image (%d so far): %s", len(self._bad), e)
                 continue
-            if self._cache is not None and len(self._cache) < 2000:
-                self._cache[j] = img
+            self._cache.put(j, img)
             return img
         raise ValueError("no readable image left in the data source")
 
+    def get(self, i):
+        """Image i as HxW float32 in [0, 1] (see get_u8)."""
+        return self.get_u8(i).astype(np.float32) / 255.0
+
+
+def source_from(folder, list_path, split, *, what, builtin="skimage", builtin_split="train",
+                cache_mb=512):
+    """The ImageSource of a config's folder / list / split keys (`what` = "data" or
+    "eval", for the messages), or the built-in photos when the folder is empty."""
+    if not folder:
+        if list_path or split:
+            raise ValueError(f"{what}.list / {what}.split need {what}.folder")
+        return ImageSource(None, builtin_split, builtin=builtin)
+    files = select_files(folder, list_path, split, what=what)
+    return ImageSource(folder, files=files, cache_mb=cache_mb)
+
 
 def training_source(data_cfg):
-    """The training images a config names: data.folder, else built-in set data.builtin."""
-    return ImageSource(data_cfg.folder or None, "train", builtin=data_cfg.builtin)
+    """The training images a config names: data.folder (+ data.list / data.split), else
+    built-in set data.builtin."""
+    return source_from(data_cfg.folder, data_cfg.get("list", ""), data_cfg.get("split", ""),
+                       what="data", builtin=data_cfg.builtin,
+                       cache_mb=data_cfg.get("cache_mb", 512))
 
 
 # ----------------------------------------------------------------------------- augmentation
@@ -286,12 +456,14 @@ _sample_H = jax.jit(geometry.sample_homography, static_argnames=("image_size", "
                                                                   "translation"))
 
 
-def make_pair(source, seed, step, i, cfg):
-    """One training pair (see module docstring) from (seed, step, i)."""
+def make_pair(source, seed, step, i, cfg, image_index=None):
+    """One training pair (see module docstring) from (seed, step, i); `image_index`
+    overrides the photo the pair's generator draws (the rest of the draws unchanged)."""
     rng = np.random.default_rng([seed, step, i])
     crop = tuple(cfg.crop)
-    img = source.get(int(rng.integers(len(source))))
-    a = random_crop(rng, img, crop)
+    j = int(rng.integers(len(source)))
+    img = source.get_u8(j if image_index is None else image_index)
+    a = random_crop(rng, img, crop).astype(np.float32) / 255.0
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), step), i)
     H = np.asarray(_sample_H(key, crop, scale=tuple(cfg.homography.scale),
                              tilt=cfg.homography.tilt, rotation=cfg.homography.rotation,

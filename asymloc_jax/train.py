@@ -94,8 +94,21 @@ def export(directory, preset, variables, card):
                  {"preset": preset, **card}, directory=shipped_dir)
 
 
-def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
-    """Trains one stage; returns the final variables. `stop_after` simulates a crash."""
+def data_sources(cfg):
+    """(training source, validation source or None, {"train": .., "eval": ..} file-set
+    records) of a config; raises naming a missing folder or list, an unknown split or
+    missing files, before anything else is done."""
+    train_src = data.training_source(cfg.data)
+    val_src = validation.validation_source(cfg) if cfg.eval.num_pairs else None
+    files = {"train": train_src.record()}
+    if val_src is not None:
+        files["eval"] = val_src.record()
+    return train_src, val_src, files
+
+
+def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
+    """Trains one stage; returns the final variables. `stop_after` simulates a crash.
+    `sources`: data_sources(cfg), when the caller has it already."""
     is_teacher = stage == "teacher"
     stage_dir = os.path.join(workdir, "teacher") if is_teacher else workdir
     os.makedirs(stage_dir, exist_ok=True)
@@ -146,11 +159,12 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
                                         teacher_net=teacher_net, family=family, tx=tx,
                                         loss_cfg=loss_cfg),
                       donate_argnames=("state",), out_shardings=(rep, rep))
-    source = data.training_source(cfg.data)
+    source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
     stop = total if stop_after is None else min(total, stop_after)
     writer = MetricWriter(workdir, stage)
-    val = validation.Validator(cfg, preset, teacher_vars if not is_teacher else None)
+    val = validation.Validator(cfg, preset, teacher_vars if not is_teacher else None,
+                               source=val_src)
     prefetch = data.Prefetcher(source, cfg.seed, cfg.data.batch_size, cfg.data, start, stop,
                                workers=cfg.data.workers)
     from tqdm import tqdm
@@ -198,6 +212,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None):
     export(stage_dir, preset, final, {"teacher": cfg.teacher.preset, "stage": stage,
                                       "method": loss_cfg.method, "steps": total,
                                       "metrics": results, "config": _to_dict(cfg),
+                                      "data_files": files,
                                       "config_changes": read_config_changes(workdir),
                                       "bad_images_skipped": source.bad})
     return final
@@ -220,7 +235,7 @@ def init_from(source, preset, like):
 
 CHANGES_FILE = "config_changes.jsonl"
 # settings that change how a run is shown or fed, not what it computes
-_NOT_RECIPE = ("progress", "data.workers")
+_NOT_RECIPE = ("progress", "data.workers", "data.cache_mb")
 
 
 def config_changes(old, new, prefix=""):
@@ -250,7 +265,7 @@ def _latest_steps(workdir):
 
 def record_config_changes(cfg, workdir):
     """When `workdir` already holds checkpoints of a run whose config.json differs from
-    `cfg` (a resume or extension with other settings), logs the differences as a
+    `cfg` (a ConfigDict or the config_record dict; a resume or extension with other settings), logs the differences as a
     warning and appends them, with the steps they take effect at, to
     config_changes.jsonl: the exported card's `config` is the last config, so this
     file is what tells that a student was trained under more than one. Returns the
@@ -261,7 +276,8 @@ def record_config_changes(cfg, workdir):
         return {}
     with open(path) as f:
         old = json.load(f)
-    changes = config_changes(old, json.loads(cfg.to_json_best_effort()))
+    new = cfg if isinstance(cfg, dict) else _to_dict(cfg)
+    changes = config_changes(old, new)
     if changes:
         log.warning("resuming %s (checkpoints at %s) with changed settings: %s", workdir,
                     steps, "; ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()))
@@ -280,18 +296,25 @@ def read_config_changes(workdir):
         return [json.loads(line) for line in f if line.strip()]
 
 
+def config_record(cfg, files):
+    """What config.json holds: the config and the file-set records of its data."""
+    return {**_to_dict(cfg), "data_files": files}
+
+
 def train_and_evaluate(cfg, workdir, *, stop_after=None):
+    sources = data_sources(cfg)  # bad data keys fail here, before the workdir exists
     os.makedirs(workdir, exist_ok=True)
-    record_config_changes(cfg, workdir)
+    record = config_record(cfg, sources[2])
+    record_config_changes(record, workdir)
     with open(os.path.join(workdir, "config.json"), "w") as f:
-        f.write(cfg.to_json_best_effort(indent=1))
+        json.dump(record, f, indent=1)
     stages = [s.strip() for s in cfg.stages.split(",") if s.strip()]
     for s in stages:
         if s not in ("teacher", "student"):
             raise ValueError(f"unknown stage {s!r} in config.stages (teacher, student)")
     out = None
     for s in stages:
-        out = run_stage(cfg, s, workdir, stop_after=stop_after)
+        out = run_stage(cfg, s, workdir, stop_after=stop_after, sources=sources)
         if out is None:
             return None
     summary = validation.summary_table(workdir)

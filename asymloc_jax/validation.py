@@ -14,28 +14,42 @@ import jax
 from asymloc_jax import data, evaluation
 
 
-def validation_pairs(cfg):
-    """cfg.eval.num_pairs fixed pairs from the photos cfg.eval.photos names."""
+def validation_source(cfg):
+    """The ImageSource validation pairs come from: eval.folder (+ eval.list / eval.split)
+    when set, else the held-out built-in photos or the training images (eval.photos)."""
+    if cfg.eval.get("folder", ""):
+        return data.source_from(cfg.eval.folder, cfg.eval.list, cfg.eval.split, what="eval",
+                                cache_mb=0)
+    if cfg.eval.get("list", "") or cfg.eval.get("split", ""):
+        raise ValueError("eval.list / eval.split need eval.folder")
     if cfg.eval.photos == "heldout":
-        src = data.ImageSource(None, "heldout")
-    elif cfg.eval.photos == "train":
-        src = data.training_source(cfg.data)
-    else:
-        raise ValueError(f"unknown eval.photos {cfg.eval.photos!r} (heldout or train)")
+        return data.ImageSource(None, "heldout")
+    if cfg.eval.photos == "train":
+        return data.training_source(cfg.data)
+    raise ValueError(f"unknown eval.photos {cfg.eval.photos!r} (heldout or train)")
+
+
+def validation_pairs(cfg, src=None):
+    """cfg.eval.num_pairs fixed pairs from the photos validation_source(cfg) names; with
+    eval.folder set, pair i comes from photo i % n (the photos in turn, not at random)."""
+    src = src or validation_source(cfg)
     vcfg = cfg.data.copy_and_resolve_references()
     with vcfg.unlocked():
         vcfg.crop = tuple(cfg.eval.size)
         vcfg.augment.enabled = False
         vcfg.homography = cfg.eval.homography
-    return [data.make_pair(src, cfg.seed + 12345, 0, i, vcfg) for i in range(cfg.eval.num_pairs)]
+    in_turn = bool(cfg.eval.get("folder", ""))
+    return [data.make_pair(src, cfg.seed + 12345, 0, i, vcfg,
+                           image_index=i % len(src) if in_turn else None)
+            for i in range(cfg.eval.num_pairs)]
 
 
 class Validator:
-    def __init__(self, cfg, student_preset, teacher_vars):
+    def __init__(self, cfg, student_preset, teacher_vars, source=None):
         self.cfg = cfg
         self.preset = student_preset
         self.teacher_vars = teacher_vars
-        self.pairs = validation_pairs(cfg) if cfg.eval.num_pairs else []
+        self.pairs = validation_pairs(cfg, source) if cfg.eval.num_pairs else []
         self._teacher_feats = None
 
     def _extractor(self, preset, variables):
