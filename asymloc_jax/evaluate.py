@@ -21,32 +21,42 @@ IMC2022 train-folder layout (asymloc_jax/imc.py), mAA over 10 threshold pairs,
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import sys
 
 import numpy as np
 
-from asymloc_jax import evaluation, hpatches
+from asymloc_jax import cli, evaluation, hpatches, outputs
+from asymloc_jax.cli import BadInput
 
 
 def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480",
                   max_keypoints=4096, ransac_threshold=3.0, progress=True):
-    """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...]}."""
+    """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...], "failures": [...]}.
+
+    Every ground-truth file is read and checked before the first pair is matched (a bad
+    one is refused naming it). A pair that fails later (e.g. an image that cannot be
+    decoded) is recorded in "failures" with its error and the other pairs go on."""
     from tqdm import tqdm
 
     pairs = hpatches.list_pairs(root)
+    hpatches.check_pairs(pairs)
     rng = np.random.default_rng(seed)
-    recs = []
+    recs, failures = [], []
     for seq, k, p1, pk, hp in tqdm(pairs, desc="hpatches pairs", disable=not progress):
-        i1, ik, H, size = hpatches.load_pair(p1, pk, hp, resize)
         db_first = True if assign == "fixed" else bool(rng.integers(2))
-        if db_first:  # image 1 -> db model, image k -> query model
-            f1, fk = db.extract(i1, max_keypoints), query.extract(ik, max_keypoints)
-        else:
-            f1, fk = query.extract(i1, max_keypoints), db.extract(ik, max_keypoints)
-        r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold)
+        try:
+            i1, ik, H, size = hpatches.load_pair(p1, pk, hp, resize)
+            if db_first:  # image 1 -> db model, image k -> query model
+                f1, fk = db.extract(i1, max_keypoints), query.extract(ik, max_keypoints)
+            else:
+                f1, fk = query.extract(i1, max_keypoints), db.extract(ik, max_keypoints)
+            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold)
+        except (ValueError, OSError) as e:
+            failures.append({"seq": seq, "k": k, "error": f"{type(e).__name__}: {e}"})
+            continue
         recs.append({"seq": seq, "k": k, **r, "db_image": 1 if db_first else k})
-    out = {"pairs": recs}
+    out = {"pairs": recs, "failures": failures}
     for split in ("overall", "i", "v"):
         sel = [r for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
         if sel:
@@ -69,8 +79,11 @@ def main(argv=None):
     ap.add_argument("--map-dir", default=None, help="localize: where the COLMAP database "
                     "and triangulated model are written (default: a temporary folder)")
     ap.add_argument("--max-pairs", type=int, default=None, help="imc: random subset size")
-    ap.add_argument("--query", required=True)
-    ap.add_argument("--db", required=True)
+    ap.add_argument("--query", default="asymloc-xfeat-s170k",
+                    help="query-side model: shipped name, preset or workdir "
+                         "(default: the shipped asymloc-xfeat-s170k student)")
+    ap.add_argument("--db", default="xfeat",
+                    help="map-side model (default: the pretrained XFeat teacher)")
     ap.add_argument("--data", required=True,
                     help="HPatches-format folder, or the image root for pose")
     ap.add_argument("--pairs", default=None, help="pose: SuperGlue 38-field .txt (ScanNet, "
@@ -92,13 +105,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     import asymloc_jax
 
+    if args.out and os.path.isdir(args.out):
+        raise BadInput(f"--out {args.out} is a folder; give a .json file path")
+    if args.benchmark == "hpatches":  # every ground-truth file, before any model loads
+        hpatches.check_pairs(hpatches.list_pairs(args.data))
+
     q = asymloc_jax.load_extractor(args.query)
     d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
     if args.benchmark == "pose":
         return _pose_main(args, q, d)
     if args.benchmark == "localize":
-        import os
-
         from asymloc_jax import data, localize
 
         db_cams, db_poses, pairs, q_cams, retrieval, q_poses = localize.load_manifest(
@@ -116,8 +132,7 @@ def main(argv=None):
                         for k, v in res["poses"].items()}
         res.update(query=args.query, db=args.db, benchmark="localize")
         if args.out:
-            with open(args.out, "w") as f:
-                json.dump(res, f, indent=1)
+            outputs.write_json(args.out, res)
         return 0
     if args.benchmark == "imc":
         from asymloc_jax import imc
@@ -128,8 +143,7 @@ def main(argv=None):
         res.update(query=args.query, db=args.db, benchmark="imc",
                    overall={"mAA": res["mAA"]})
         if args.out:
-            with open(args.out, "w") as f:
-                json.dump(res, f, indent=1)
+            outputs.write_json(args.out, res)
         return 0
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
                         resize=args.resize, max_keypoints=args.max_keypoints,
@@ -141,17 +155,18 @@ def main(argv=None):
             print(f"{split:8s} pairs={s['num_pairs']:4d} " + " ".join(
                 f"acc@{t}={s[f'acc@{t}']:.3f}" for t in (1, 3, 5)) + " " + " ".join(
                 f"auc@{t}={s[f'auc@{t}']:.3f}" for t in (1, 3, 5)))
+    for f in res["failures"]:
+        print(f"failed {f['seq']} 1-{f['k']}: {f['error']}", file=sys.stderr)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=1)
-    return 0
+        outputs.write_json(args.out, res)
+    return 1 if res["failures"] else 0
 
 
 def _pose_main(args, q, d):
     from asymloc_jax import pose
 
     if not args.pairs:
-        raise SystemExit("pose needs --pairs")
+        raise BadInput("pose needs --pairs")
     if args.pairs.endswith(".json"):
         pairs = pose.read_xfeat_megadepth(args.pairs)
     elif args.pairs.endswith(".npz") and "pair_infos" in __import__("numpy").load(
@@ -159,7 +174,7 @@ def _pose_main(args, q, d):
         pairs = pose.read_loftr_megadepth(args.pairs.split(","))
     elif args.pairs.endswith(".npz"):
         if not args.intrinsics:
-            raise SystemExit("a LoFTR test.npz needs --intrinsics intrinsics.npz")
+            raise BadInput("a LoFTR test.npz needs --intrinsics intrinsics.npz")
         pairs = pose.read_loftr_scannet(args.pairs, args.intrinsics)
     else:
         pairs = pose.read_superglue_pairs(args.pairs)
@@ -173,10 +188,9 @@ def _pose_main(args, q, d):
         f"auc@{t}={100 * s[f'auc@{t}']:.1f}" for t in (5, 10, 20)))
     res.update(query=args.query, db=args.db, benchmark="pose")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=1)
+        outputs.write_json(args.out, res)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main, prog="python -m asymloc_jax.evaluate"))

@@ -58,30 +58,58 @@ def normalize(H):
     return H / s
 
 
-def homography_valid(H, *, min_abs_det=1e-8, max_cond=1e8):
-    """Jittable validity mask for one H [3, 3]: finite, non-singular, well conditioned."""
+def _conditioned(H, size, xp):
+    """T H T^-1 with T = diag(2/s, 2/s, 1), s = max(width, height): H acting on
+    coordinates of order 1, scaled so that its largest singular value is 1. A
+    homography's degeneracy is judged on this form, so that a large translation (in
+    pixels) does not scale the determinant away."""
+    s = 2.0 / xp.maximum(xp.asarray(size[0], H.dtype), xp.asarray(size[1], H.dtype))
+    one = xp.ones((), H.dtype)
+    T = xp.diag(xp.stack([s, s, one]))
+    Ti = xp.diag(xp.stack([1.0 / s, 1.0 / s, one]))
+    return T @ H @ Ti
+
+
+def homography_valid(H, *, image_size=(1024, 1024), min_abs_det=1e-8, max_cond=1e8):
+    """Jittable validity mask for one H [3, 3]: finite, non-singular, well conditioned,
+    judged on H conditioned by `image_size` (width, height; see check_homography)."""
     finite = jnp.all(jnp.isfinite(H))
-    Hs = jnp.where(finite, H, jnp.eye(3))
-    Hs = Hs / jnp.maximum(jnp.max(jnp.abs(Hs)), 1e-30)
-    det = jnp.linalg.det(Hs)
-    sv = jnp.linalg.svd(Hs, compute_uv=False)
-    cond = sv[0] / jnp.maximum(sv[-1], 1e-30)
-    return finite & (jnp.abs(det) > min_abs_det) & (cond < max_cond)
+    Hs = jnp.where(finite, H, jnp.eye(3, dtype=H.dtype))
+    Hc = _conditioned(Hs, image_size, jnp)
+    sv = jnp.linalg.svd(Hc, compute_uv=False)
+    nonzero = sv[0] > 1e-30
+    svn = sv / jnp.maximum(sv[0], 1e-30)
+    det = svn[0] * svn[1] * svn[2]
+    cond = 1.0 / jnp.maximum(svn[-1], 1e-30)
+    return finite & nonzero & (det > min_abs_det) & (cond < max_cond)
 
 
-def check_homography(H, name="homography"):
-    """Host-side check: returns H as float64 [3, 3] or raises ValueError naming the problem."""
+def check_homography(H, name="homography", image_size=None):
+    """Host-side check: returns H as float64 [3, 3] or raises ValueError naming the problem.
+
+    Degeneracy is judged on the singular values of H conditioned by the image size
+    (`image_size` = (width, height) of the source image; 1024 px when unknown): H is
+    taken to coordinates of order 1 (T H T^-1, T = diag(2/s, 2/s, 1)) and scaled to unit
+    largest singular value, then refused when the product of its singular values (its
+    |determinant|) is below 1e-8 or their ratio above 1e8. Real ground truth such as the
+    Oxford boat 1-to-4 homography (a rotation-zoom of 0.53 with a 500-pixel translation)
+    passes; a rank-deficient or all-zero H does not.
+    """
     H = np.asarray(H, dtype=np.float64)
     if H.shape != (3, 3):
         raise ValueError(f"{name} must have shape (3, 3), got {H.shape}")
     if not np.all(np.isfinite(H)):
         raise ValueError(f"{name} has non-finite entries (NaN or Inf): {H.tolist()}")
-    Hn = H / np.max(np.abs(H))
-    if abs(np.linalg.det(Hn)) < 1e-8:
-        raise ValueError(f"{name} is degenerate (determinant ~ 0): {H.tolist()}")
-    sv = np.linalg.svd(Hn, compute_uv=False)
-    if sv[0] / sv[-1] > 1e8:
-        raise ValueError(f"{name} is ill-conditioned (condition number {sv[0] / sv[-1]:.3g})")
+    if not np.any(H):
+        raise ValueError(f"{name} is degenerate (all zeros)")
+    Hc = _conditioned(H, image_size or (1024, 1024), np)
+    sv = np.linalg.svd(Hc, compute_uv=False)
+    sv = sv / sv[0]
+    if np.prod(sv) < 1e-8:
+        raise ValueError(f"{name} is degenerate (determinant ~ 0 at image scale): "
+                         f"{H.tolist()}")
+    if sv[-1] < 1e-8:
+        raise ValueError(f"{name} is ill-conditioned (condition number {1 / sv[-1]:.3g})")
     return H
 
 
@@ -215,7 +243,8 @@ def mean_corner_error(H_est, H_gt, width, height, convention="superpoint"):
     """Mean over the 4 image corners of |H_est c - H_gt c| (pixels); inf if H_est invalid."""
     c = image_corners(width, height, convention)
     err = jnp.linalg.norm(apply_homography(H_est, c) - apply_homography(H_gt, c), axis=-1)
-    return jnp.where(homography_valid(H_est), jnp.mean(err), jnp.inf)
+    return jnp.where(homography_valid(H_est, image_size=(width, height)), jnp.mean(err),
+                     jnp.inf)
 
 
 # ----------------------------------------------------------------------------- correspondences

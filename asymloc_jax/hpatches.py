@@ -44,6 +44,14 @@ def list_pairs(root, alteration="all"):
                     f[4:].isdigit())
         if not ks:
             raise FileNotFoundError(f"sequence {d}: no H_1_k ground-truth files")
+        imgs = sorted(int(os.path.splitext(f)[0]) for f in os.listdir(d)
+                      if os.path.splitext(f)[1].lower() in EXTS
+                      and os.path.splitext(f)[0].isdigit())
+        orphans = [k for k in imgs if k > 1 and k not in ks]
+        if orphans:
+            raise FileNotFoundError(
+                f"sequence {d}: image(s) {orphans} have no H_1_k ground truth "
+                f"(H_1_{orphans[0]} is missing)")
         for k in ks:
             pk = _find_image(d, k)
             if pk is None:
@@ -53,6 +61,40 @@ def list_pairs(root, alteration="all"):
     if not out:
         raise ValueError(f"no HPatches-format sequences below {root!r}")
     return out
+
+
+def check_pairs(pairs):
+    """Reads and checks every pair's ground truth before any image is matched; raises
+    ValueError naming every bad H file (unreadable, not 3x3, non-finite, degenerate)."""
+    sizes, bad = {}, []
+    for seq, k, p1, pk, hp in pairs:
+        if p1 not in sizes:
+            img = cv2.imread(p1, cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                bad.append(f"{p1}: unreadable image")
+                sizes[p1] = None
+                continue
+            sizes[p1] = (img.shape[1], img.shape[0])
+        if sizes[p1] is None:
+            continue
+        try:
+            read_homography(hp, image_size=sizes[p1])
+        except ValueError as e:
+            bad.append(str(e))
+    if bad:
+        raise ValueError(f"{len(bad)} bad ground-truth file(s): " + "; ".join(bad))
+
+
+def read_homography(h_path, image_size=None):
+    """The 3x3 homography of a text file (HPatches / Oxford layout), checked by
+    geometry.check_homography for an image of `image_size` (width, height)."""
+    try:
+        H = np.loadtxt(h_path)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read homography {h_path}: {e}") from e
+    if H.size != 9:
+        raise ValueError(f"homography {h_path} holds {H.size} numbers, not 3x3")
+    return geometry.check_homography(H.reshape(3, 3), name=h_path, image_size=image_size)
 
 
 def _resize_factor(h, w, resize):
@@ -69,11 +111,7 @@ def _resize_factor(h, w, resize):
 def load_pair(p1, pk, h_path, resize="short480"):
     """(img1 [H, W] float, imgk, H_1_k adapted to the resized images, (W, H) of img1)."""
     i1, ik = data.read_image(p1), data.read_image(pk)
-    try:
-        H = np.loadtxt(h_path).reshape(3, 3)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot read homography {h_path}: {e}") from e
-    geometry.check_homography(H, name=h_path)
+    H = read_homography(h_path, image_size=(i1.shape[1], i1.shape[0]))
 
     def rs(img):
         h, w = img.shape

@@ -1,3 +1,4 @@
+import os
 import cv2
 import jax
 import jax.numpy as jnp
@@ -139,3 +140,49 @@ def test_resize_homography_pixel_centre():
     # pixel 0 of the original covers [-0.5, 0.5] -> [-0.5, 1.5] -> centre 0.5
     np.testing.assert_allclose(geometry.apply_homography(S, jnp.array([[0.0, 0.0]])),
                                [[0.5, 0.5]], atol=1e-6)
+
+
+SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
+
+
+def test_real_ground_truth_homographies_are_accepted():
+    # Oxford boat 1-to-4 (rotation-zoom 0.53, 500 px translation; det of the pixel H ~0.28):
+    # dividing by the largest entry used to scale its determinant to ~1e-6 and refuse it.
+    H = np.array([[0.100, 0.523, 205.9], [-0.523, 0.087, 534.5], [9.49e-06, -9.83e-06, 1]])
+    np.testing.assert_array_equal(geometry.check_homography(H, image_size=(850, 680)), H)
+    assert bool(geometry.homography_valid(jnp.asarray(H, jnp.float32), image_size=(850, 680)))
+    # a pure 2000 px translation of a 1000x1000 image is a valid (if useless) homography
+    T = np.array([[1.0, 0, 2000.0], [0, 1.0, -2000.0], [0, 0, 1]])
+    geometry.check_homography(T, image_size=(1000, 1000))
+    # rank-deficient: every point maps onto one line -> refused whatever the translation
+    R = np.array([[1.0, 2.0, 300.0], [2.0, 4.0, 600.0], [0, 0, 1]])
+    with pytest.raises(ValueError, match="degenerate"):
+        geometry.check_homography(R, image_size=(640, 480))
+    assert not bool(geometry.homography_valid(jnp.asarray(R), image_size=(640, 480)))
+    with pytest.raises(ValueError, match="all zeros"):
+        geometry.check_homography(np.zeros((3, 3)))
+    assert not bool(geometry.homography_valid(jnp.zeros((3, 3))))
+
+
+@pytest.mark.skipif(not os.path.isdir(os.path.join(SHARED, "hpatches-sample")),
+                    reason="../shared/data/hpatches-sample not present (CI has it beside the clone)")
+def test_every_hpatches_sample_homography_is_accepted():
+    from asymloc_jax import hpatches
+    root = os.path.join(SHARED, "hpatches-sample")
+    n = 0
+    for seq in sorted(os.listdir(root)):
+        d = os.path.join(root, seq)
+        if not os.path.isdir(d):
+            continue
+        h, w = cv2.imread(os.path.join(d, "1.ppm"), cv2.IMREAD_GRAYSCALE).shape
+        for k in range(2, 7):
+            H = hpatches.read_homography(os.path.join(d, f"H_1_{k}"), image_size=(w, h))
+            # independent check: cv2 maps the image corners to finite points with the
+            # same orientation (no fold), as a valid homography of a real pair must
+            c = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64).reshape(-1, 1, 2)
+            m = cv2.perspectiveTransform(c, H).reshape(-1, 2)
+            assert np.all(np.isfinite(m))
+            area = 0.5 * np.sum(m[:, 0] * np.roll(m[:, 1], -1) - np.roll(m[:, 0], -1) * m[:, 1])
+            assert area > 0.05 * w * h
+            n += 1
+    assert n == 10
