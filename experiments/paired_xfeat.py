@@ -20,7 +20,9 @@ A student may be a shipped name: its evaluations are cached under `--cache` (def
 runs/shipped_eval/<name>/, shared with pareto_xfeat.py). `--photos train` compares on
 pairs of the 23 training photos instead (other crops and
 homographies than training drew), for choices that must not look at the held-out
-photos. Writes the table to stdout (and `--out`).
+photos; `--photos val` on one pair per `val` photo of ../shared/data/photos (328 pairs,
+240x320; plus the two real HPatches sequences and the boat pair): the corpus students'
+protocol. Writes the table, then every set's overall metrics, to stdout (and `--out`).
 """
 
 import argparse
@@ -117,6 +119,25 @@ def table(records, tt, baseline, pairing, own=None, baseline_pairing=None):
     return "\n".join(lines)
 
 
+def summary(evals, tt):
+    """Markdown: every set's overall acc@1/3/5, AUC@5 and MMA@3 (+- s.e.) for the
+    teacher (tt) and each student's st and ss. evals {label: {set: {pairing: metrics}}},
+    tt {set: metrics}."""
+    lines = ["| set | model | pairing | pairs | acc@1 | acc@3 | acc@5 | AUC@5 | MMA@3 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def line(set_name, label, pairing, m):
+        lines.append(f"| {set_name} | {label} | {pairing} | {m['num_pairs']} | "
+                     f"{m['acc@1']:.3f} | {m['acc@3']:.3f} | {m['acc@5']:.3f} | "
+                     f"{m['auc@5']:.3f} | {m['mma@3']:.3f} +- {m['mma@3_se']:.3f} |")
+    for set_name, t in tt.items():
+        line(set_name, "teacher", "tt", t)
+        for label, e in evals.items():
+            for pairing in ("st", "ss"):
+                line(set_name, label, pairing, e[set_name][pairing])
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
@@ -161,6 +182,9 @@ def main(argv=None):
         name += f", only the {len(tt)} pairs of {' '.join(a.only_photos)}"
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
+    md += "\n\n" + summary(evals, {s: rx.evaluate_pairing(teacher, teacher, root,
+                                                        a.max_keypoints)
+                                   for s, root in sets.items()})
     rx.emit(md, a.out)
     return 0
 

@@ -28,17 +28,36 @@ from asymloc_jax.evaluate import hpatches_eval  # noqa: E402
 DEFAULT_SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                               "..", "shared")
 BOAT = "boat (real, 1 pair)"
+HPATCHES_SAMPLE = "HPatches sample (real, 10 pairs)"
 
 
 # synthetic sets: "heldout" = the three held-out photos (every reported table);
 # "train" = the 23 training photos of data.builtin=wheels, for decisions that must not
-# look at the held-out photos (other crops and homographies than training saw)
+# look at the held-out photos (other crops and homographies than training saw);
+# "val" = one pair from each of the 328 `val` photos of ../shared/data/photos (never
+# trained on), at 240x320: the corpus students' validation set
 PHOTOS = {"heldout": ("held-out synthetic", None), "train": ("training-photo synthetic",
-                                                              "wheels")}
+                                                              "wheels"),
+          "val": ("validation-photo synthetic", "val")}
+VAL_SIZE = (240, 320)
 
 
-def heldout_set(root, seqs_per_image, seed=0, photos="heldout"):
+def val_photos(shared):
+    """(grey float images, unique names) of the `val` split of shared/data/photos."""
+    folder = os.path.join(shared, "data", "photos")
+    files = data.select_files(folder, os.path.join(folder, "MANIFEST.tsv"), "val",
+                              what="eval")
+    names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
+             for i, f in enumerate(files)]
+    return [data.read_image(os.path.join(folder, f)) for f in files], names
+
+
+def heldout_set(root, seqs_per_image, seed=0, photos="heldout", shared=DEFAULT_SHARED):
     label, builtin = PHOTOS[photos]
+    if photos == "val":  # one pair per photo, whatever seqs_per_image says
+        imgs, names = val_photos(shared)
+        return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=1, seed=seed,
+                                        size=VAL_SIZE, seqs_per_image=1)
     imgs, names = (data.builtin_images("heldout") if builtin is None
                    else data.builtin_images("train", builtin))
     return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=5, seed=seed,
@@ -59,19 +78,25 @@ def boat_set(root, shared):
 
 def heldout_name(seqs_per_image, photos="heldout"):
     label, builtin = PHOTOS[photos]
+    if photos == "val":
+        return f"{label} (328 pairs, {VAL_SIZE[0]}x{VAL_SIZE[1]})"
     n = len(data.BUILTIN_HELDOUT if builtin is None else data.BUILTIN_SETS[builtin])
     return f"{label} ({5 * n * seqs_per_image} pairs, 384x512)"
 
 
 def eval_sets(seqs_per_image, shared, photos="heldout"):
     """{set name: HPatches-format root} in a fresh temporary folder (boat only when
-    `shared` holds it)."""
+    `shared` holds it; with photos="val" also the two real HPatches sequences of
+    shared/data/hpatches-sample)."""
     tmp = tempfile.mkdtemp()
     sets = {heldout_name(seqs_per_image, photos): heldout_set(
-        os.path.join(tmp, "h"), seqs_per_image, photos=photos)}
+        os.path.join(tmp, "h"), seqs_per_image, photos=photos, shared=shared)}
     b = boat_set(os.path.join(tmp, "b"), shared)
     if b:
         sets[BOAT] = b
+    hp = os.path.join(shared, "data", "hpatches-sample")
+    if photos == "val" and os.path.isdir(hp):  # the corpus protocol adds the real pairs
+        sets[HPATCHES_SAMPLE] = hp
     return sets
 
 
