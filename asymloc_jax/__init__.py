@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 
 
 def load_extractor(name_or_workdir, **options):
-    from asymloc_jax.api import load_extractor as _load
+    from asymloc_jax.deploy.extractor import load_extractor as _load
 
     return _load(name_or_workdir, **options)
 
@@ -24,6 +24,6 @@ def match_mnn(desc0, desc1, min_similarity=None):
 
 
 def to_cv2(features):
-    from asymloc_jax.opencv import to_cv2 as _to_cv2
+    from asymloc_jax.deploy.opencv import to_cv2 as _to_cv2
 
     return _to_cv2(features)

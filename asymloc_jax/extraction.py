@@ -61,3 +61,12 @@ def sparse_from_dense(dense, *, k, nms_radius, border, threshold, desc_sampling,
 
 def squeeze(tree):
     return jax.tree.map(lambda a: a[0] if hasattr(a, "ndim") and a.ndim else a, tree)
+
+
+GEOMETRY_KEYS = ("score_offset", "desc_offset", "desc_stride")
+
+
+def split_dense(dense):
+    """(array entries, static geometry floats) of a families.Family.dense view."""
+    arrays = {k: v for k, v in dense.items() if k not in GEOMETRY_KEYS}
+    return arrays, {k: dense[k] for k in GEOMETRY_KEYS}

@@ -14,7 +14,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
-from asymloc_jax import data, models  # noqa: E402
+from asymloc_jax import data  # noqa: E402
+from asymloc_jax.models import presets as models  # noqa: E402
 from benchmarks.common import header  # noqa: E402
 
 
@@ -35,7 +36,7 @@ def main():
     print(header())
     print("| model | params | batch | images/s |")
     print("|---|---|---|---|")
-    from asymloc_jax import shipped
+    from asymloc_jax.models import shipped
 
     names = a.models.split(",") if a.models else (
         ["xfeat"] + shipped.names() + ["xfeat-s100k", "xfeat-s50k"])

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import models  # noqa: E402
+from asymloc_jax.models import presets as models  # noqa: E402
 from benchmarks.common import header, timeit  # noqa: E402
 
 

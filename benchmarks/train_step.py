@@ -14,8 +14,11 @@ import time
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import config_lib, data, models, sharding  # noqa: E402
-from asymloc_jax import train_step as ts  # noqa: E402
+from asymloc_jax import data  # noqa: E402
+from asymloc_jax.train import config_lib  # noqa: E402
+from asymloc_jax.models import presets as models  # noqa: E402
+from asymloc_jax.train import sharding  # noqa: E402
+from asymloc_jax.train import train_step as ts  # noqa: E402
 from benchmarks.common import header, peak_rss_mb  # noqa: E402
 
 CASES = {"xfeat": ("experiments/xfeat.py", "xfeat", "xfeat-s170k", (256, 256), 8),
@@ -30,7 +33,7 @@ def run_case(name, steps=6):
     net, fam = models.build(student)
     tnet, _ = models.build(teacher)
     if teacher == "xfeat":
-        from asymloc_jax import xfeat
+        from asymloc_jax.models import xfeat
         tvars = xfeat.pretrained_variables()
     else:
         tvars = models.init_variables(teacher)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import xfeat  # noqa: E402
+from asymloc_jax.models import xfeat  # noqa: E402
 from asymloc_jax.nets.xfeat import XFeatNet  # noqa: E402
 from benchmarks.common import header  # noqa: E402
 

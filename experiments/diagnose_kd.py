@@ -33,8 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import config_lib, data, models, objectives, train  # noqa: E402
-from asymloc_jax import train_step as ts  # noqa: E402
+from asymloc_jax import data, objectives  # noqa: E402
+from asymloc_jax.train import config_lib  # noqa: E402
+from asymloc_jax.models import presets as models  # noqa: E402
+from asymloc_jax.train import trainer as train  # noqa: E402
+from asymloc_jax.train import train_step as ts  # noqa: E402
 
 
 def target_stats(logits):
@@ -99,7 +102,7 @@ def teacher_samples(cfg, teacher, batches, modes):
 def keypoint_confidence(cfg, teacher, photos, k):
     """w [sum of keypoints] of the teacher at its own top-k keypoints on `photos` full
     training photos (cropped to the family's input multiple)."""
-    from asymloc_jax import api
+    from asymloc_jax.deploy import extractor as api
 
     tnet, fam, tvars = teacher
     ex = api.Extractor(cfg.teacher.preset, tvars, info={"preset": cfg.teacher.preset})

@@ -30,7 +30,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
-from asymloc_jax import evaluation, xfeat  # noqa: E402
+from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
+from asymloc_jax.models import xfeat  # noqa: E402
 from paired_xfeat import compare  # noqa: E402
 from results_xfeat import acc3_se, emit, heldout_set  # noqa: E402
 

@@ -36,8 +36,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
-from asymloc_jax import data, evaluation, shipped  # noqa: E402
-from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
+from asymloc_jax import data  # noqa: E402
+from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
+from asymloc_jax.models import shipped  # noqa: E402
+from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 
 OTHER = {"st": "ss", "ss": "st"}  # a pairing's counterpart for the own-use comparison
 
@@ -167,12 +169,14 @@ def main(argv=None):
     if bpairing not in ("", "st", "ss"):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
-    name = rx.heldout_name(a.seqs_per_image, a.photos)
+    name = main_set = rx.heldout_name(a.seqs_per_image, a.photos)
     key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
-    tt = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)["pairs"]
-    evals = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints,
-                                   need_pairs=True)[name] for label, wd in students.items()}
+    tt_all = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)
+    tt = tt_all["pairs"]
+    full = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, need_pairs=True)
+            for label, wd in students.items()}
+    evals = {label: e[name] for label, e in full.items()}
     records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
     own = {label: e[OTHER[a.pairing]]["pairs"] for label, e in evals.items()}
     if a.only_photos:
@@ -182,9 +186,9 @@ def main(argv=None):
         name += f", only the {len(tt)} pairs of {' '.join(a.only_photos)}"
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
-    md += "\n\n" + summary(evals, {s: rx.evaluate_pairing(teacher, teacher, root,
-                                                        a.max_keypoints)
-                                   for s, root in sets.items()})
+    tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
+        teacher, teacher, root, a.max_keypoints)) for s, root in sets.items()}
+    md += "\n\n" + summary(full, tts)
     rx.emit(md, a.out)
     return 0
 

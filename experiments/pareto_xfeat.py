@@ -27,8 +27,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
-from asymloc_jax import models, report  # noqa: E402
-from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
+from asymloc_jax.models import presets as models  # noqa: E402
+from asymloc_jax.evaluation import report  # noqa: E402
+from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 
 # (curve label, students smallest first): one recipe per curve, so a curve shows the
 # effect of size alone (RESULTS.md, "Shipped", says how each student was trained)

@@ -21,9 +21,10 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
-from asymloc_jax import data, hpatches  # noqa: E402
-from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
-from asymloc_jax.evaluate import hpatches_eval  # noqa: E402
+from asymloc_jax import data  # noqa: E402
+from asymloc_jax.evaluation import hpatches  # noqa: E402
+from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
+from asymloc_jax.evaluation.cli import hpatches_eval  # noqa: E402
 
 DEFAULT_SHARED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                               "..", "shared")
@@ -166,7 +167,7 @@ def main():
     ap.add_argument("--json-out", default=None,
                     help="also write {label: {set: {pairing: metrics}}} as JSON")
     a = ap.parse_args()
-    from asymloc_jax import models
+    from asymloc_jax.models import presets as models
 
     sets = eval_sets(a.seqs_per_image, a.shared)
     teacher = CachedExtractor(asymloc_jax.load_extractor(a.teacher))

@@ -9,7 +9,7 @@ then distil the 0.13M student with AsymLoc, on the built-in photos.
         --config.teacher.checkpoint=path/to/pvgg-4.ckpt
 """
 
-from asymloc_jax import config_lib
+from asymloc_jax.train import config_lib
 
 
 def get_config(arg=None):

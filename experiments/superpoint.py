@@ -6,7 +6,7 @@ the 0.08M student distilled with AsymLoc.
     python -m asymloc_jax.train --config experiments/superpoint.py:smoke --workdir /tmp/sp
 """
 
-from asymloc_jax import config_lib
+from asymloc_jax.train import config_lib
 
 
 def get_config(arg=None):

@@ -35,8 +35,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
-from asymloc_jax import shipped  # noqa: E402
-from asymloc_jax.feature_cache import CachedExtractor  # noqa: E402
+from asymloc_jax.models import shipped  # noqa: E402
+from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 
 ASYMLOC = {"loss.method": "asymloc"}  # the default setting, shared by every ablation
 # (label, asymmetric, setting, pairing reported): Table 1 reports naive both ways.
@@ -89,7 +89,7 @@ def settings_of(names):
 
 def select(settings, only):
     """The settings whose folder names are in `only` (all when `only` is empty)."""
-    from asymloc_jax import sweep
+    from asymloc_jax.train import sweep
 
     if not only:
         return settings
@@ -102,7 +102,7 @@ def select(settings, only):
 
 
 def folder(workdir, setting):
-    from asymloc_jax import sweep
+    from asymloc_jax.train import sweep
 
     return os.path.join(workdir, sweep.setting_name(setting))
 
@@ -273,7 +273,7 @@ def main(argv=None):
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
     a = ap.parse_args(argv)
-    from asymloc_jax import sweep
+    from asymloc_jax.train import sweep
 
     names = list(TABLES) if a.table == "all" else [a.table]
     settings = select(settings_of(names), a.only)

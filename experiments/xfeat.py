@@ -7,7 +7,7 @@ student with AsymLoc (or any baseline) on the built-in photos.
         --grid loss.tau_s=1,0.5,0.1 loss.tau_t=1,0.5,0.1 loss.lambda_kd=0,1,2,4
 """
 
-from asymloc_jax import config_lib
+from asymloc_jax.train import config_lib
 
 
 def get_config(arg=None):

@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from asymloc_jax import cli, evaluate, outputs
+from asymloc_jax import cli, outputs
+from asymloc_jax.evaluation import cli as evaluate
 
 
 def _hpatches(root, seqs=("v_a", "v_b"), n=3, size=(48, 64)):

@@ -36,7 +36,7 @@ def require_shared(*parts):
 
 
 def require_xfeat_weights():
-    from asymloc_jax import xfeat
+    from asymloc_jax.models import xfeat
 
     try:
         return xfeat.weights_path()

@@ -7,7 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from asymloc_jax import data, evaluation, hpatches
+from asymloc_jax import data
+from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import hpatches
 from conftest import require_shared, require_xfeat_weights
 
 
@@ -103,7 +105,7 @@ def test_boat_pair_in_hpatches_layout(tmp_path):
     shutil.copy(f"{d}/img2.pgm", seq / "2.pgm")
     shutil.copy(f"{d}/H1to2p", seq / "H_1_2")
     import asymloc_jax
-    from asymloc_jax.evaluate import hpatches_eval
+    from asymloc_jax.evaluation.cli import hpatches_eval
 
     x = asymloc_jax.load_extractor("xfeat")
     r = hpatches_eval(x, x, str(tmp_path / "hp"), resize="none", progress=False)

@@ -6,7 +6,8 @@ import pytest
 import jax.numpy as jnp
 import numpy as np
 
-from asymloc_jax import api, export
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.deploy import export
 
 
 def test_stablehlo_export_matches_jax_forward_with_symbolic_batch(tmp_path):

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 import asymloc_jax
-from asymloc_jax import api, keypoints
-from asymloc_jax.opencv import CV2Feature2D
+from asymloc_jax import keypoints
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.deploy.opencv import CV2Feature2D
 
 
 def _blob(h, w, x0, y0, sigma):

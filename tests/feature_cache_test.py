@@ -1,6 +1,7 @@
 import numpy as np
 
-from asymloc_jax import api, feature_cache
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.deploy import feature_cache
 
 
 class Counting:

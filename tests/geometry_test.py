@@ -167,7 +167,7 @@ def test_real_ground_truth_homographies_are_accepted():
 @pytest.mark.skipif(not os.path.isdir(os.path.join(SHARED, "hpatches-sample")),
                     reason="../shared/data/hpatches-sample not present (CI has it beside the clone)")
 def test_every_hpatches_sample_homography_is_accepted():
-    from asymloc_jax import hpatches
+    from asymloc_jax.evaluation import hpatches
     root = os.path.join(SHARED, "hpatches-sample")
     n = 0
     for seq in sorted(os.listdir(root)):

@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from asymloc_jax import imc
+from asymloc_jax.evaluation import imc
 
 
 def _rot(*a):

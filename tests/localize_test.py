@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from asymloc_jax import data, localize
+from asymloc_jax import data
+from asymloc_jax.evaluation import localize
 from conftest import require_xfeat_weights
 
 K = np.array([[400.0, 0, 319.5], [0, 400.0, 239.5], [0, 0, 1]])

@@ -290,7 +290,8 @@ def _np_csd(s, t, mask, tau=0.05, k=64):
 
 
 def test_csd_weight_adds_same_image_csd_to_the_asymloc_loss():
-    from asymloc_jax import config_lib, objectives
+    from asymloc_jax import objectives
+    from asymloc_jax.train import config_lib
 
     rng = np.random.default_rng(7)
     h, w, d = 12, 14, 8

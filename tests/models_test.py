@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from asymloc_jax import models
+from asymloc_jax.models import presets as models
 from asymloc_jax.nets.layers import count_macs
 
 

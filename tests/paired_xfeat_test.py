@@ -179,7 +179,7 @@ def test_only_photos_keeps_the_named_photos_and_refuses_absent_ones():
 
 
 def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, monkeypatch):
-    from asymloc_jax import shipped
+    from asymloc_jax.models import shipped
 
     p = load_experiment("paired_xfeat")
     wdir = tmp_path / "weights"
@@ -191,13 +191,19 @@ def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, mon
     pairs = [_rec("v_coffee-0", 2, 1.0, 4, 3)]
     seen = []
     monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos: {name: "root"})
-    monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, r, k: {"pairs": pairs})
+    m = {"num_pairs": 1, "acc@1": 1.0, "acc@3": 1.0, "acc@5": 1.0, "auc@5": 0.8,
+         "mma@3": 0.75, "mma@3_se": 0.0}
+    monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, r, k: {"pairs": pairs, **m})
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n: "teacher")
     monkeypatch.setattr(p.tx, "cached_eval", lambda wd, *a, **k: seen.append(wd) or {
-        name: {"st": {"pairs": pairs}, "ss": {"pairs": pairs}}})
+        name: {"st": {"pairs": pairs, **m}, "ss": {"pairs": pairs, **m}}})
     run = tmp_path / "run"
     assert p.main(["--students", "a=tiny-xfeat-s50k", f"b={run}", "--seqs-per-image", "1",
                    "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "t.md")]) == 0
     # the shipped name goes through a folder holding its weights; a path is kept as it is
     assert seen == [str(tmp_path / "c" / "tiny-xfeat-s50k"), str(run)]
     assert (tmp_path / "c" / "tiny-xfeat-s50k" / "export" / "student.msgpack").read_bytes() == b"w"
+    # after the paired table, every set's overall metrics: tt, then st / ss per student
+    md = (tmp_path / "t.md").read_text()
+    assert f"| {name} | teacher | tt | 1 | 1.000 | 1.000 | 1.000 | 0.800 | 0.750 +- 0.000 |" in md
+    assert f"| {name} | a | ss | 1 |" in md

@@ -6,7 +6,8 @@ import math
 import matplotlib.image
 import pytest
 
-from asymloc_jax import report, shipped
+from asymloc_jax.evaluation import report
+from asymloc_jax.models import shipped
 from conftest import load_experiment
 
 SET = "held-out synthetic (180 pairs, 384x512)"

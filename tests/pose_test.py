@@ -2,7 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from asymloc_jax import data, pose
+from asymloc_jax import data
+from asymloc_jax.evaluation import pose
 from conftest import require_xfeat_weights
 
 

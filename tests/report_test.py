@@ -3,7 +3,7 @@ import os
 
 import numpy as np
 
-from asymloc_jax import report
+from asymloc_jax.evaluation import report
 from conftest import require_shared, require_xfeat_weights
 
 

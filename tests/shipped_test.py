@@ -4,7 +4,9 @@ import sys
 
 import numpy as np
 
-from asymloc_jax import api, models, shipped
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import presets as models
+from asymloc_jax.models import registry, shipped
 
 
 def test_shipped_student_loads_by_name_and_is_listed(tmp_path, monkeypatch):
@@ -16,7 +18,7 @@ def test_shipped_student_loads_by_name_and_is_listed(tmp_path, monkeypatch):
     e = api.load_extractor("asymloc-test-s60k")
     f = e.extract(np.zeros((64, 64), np.uint8) + 50, max_num_keypoints=5)
     assert f["descriptors"].shape[1] == 256
-    rows = [r for r in models.table() if r["name"] == "asymloc-test-s60k"]
+    rows = [r for r in registry.table() if r["name"] == "asymloc-test-s60k"]
     assert rows and rows[0]["pretrained"] is True and rows[0]["params"] == 61_441
 
 

@@ -2,7 +2,8 @@ import os
 
 import pytest
 
-from asymloc_jax import config_lib, sweep
+from asymloc_jax.train import config_lib
+from asymloc_jax.train import sweep
 from conftest import require_xfeat_weights
 
 

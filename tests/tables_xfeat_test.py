@@ -74,7 +74,7 @@ def test_only_selects_rows_by_folder_name_and_rejects_unknown_ones():
 
 def test_every_table_setting_is_a_real_config_key():
     # a misspelt key in a table would train the default under a misleading folder name
-    from asymloc_jax import config_lib
+    from asymloc_jax.train import config_lib
 
     t = _module()
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asymloc_jax import api, models, torch_weights
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import presets as models
+from asymloc_jax.models import torch_weights
 
 
 def test_round_trip_keeps_dtypes_shapes_and_scalars(tmp_path):

@@ -10,8 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from asymloc_jax import api, data, models, sharding, train
-from asymloc_jax import train_step as ts
+from asymloc_jax import data
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import presets as models
+from asymloc_jax.models import workdir as workdir_lib
+from asymloc_jax.train import sharding
+from asymloc_jax.train import trainer as train
+from asymloc_jax.train import train_step as ts
 import experiments.silk as silk_cfg
 import experiments.superpoint as sp_cfg
 import experiments.xfeat as xfeat_cfg
@@ -204,7 +209,7 @@ def test_track_ema_follows_its_definition():
 
 
 def test_ema_run_exports_the_average_of_its_checkpointed_weights(tmp_path):
-    from asymloc_jax import checkpointing
+    from asymloc_jax.train import checkpointing
 
     c = _std_cfg()
     with c.unlocked():
@@ -220,7 +225,7 @@ def test_ema_run_exports_the_average_of_its_checkpointed_weights(tmp_path):
     for t, p in enumerate(raw):
         d = min(0.5, (1 + t) / (10 + t))
         ema = jax.tree.map(lambda e, q: d * e + (1 - d) * np.asarray(q), ema, p)
-    card, exported = api._load_workdir(str(tmp_path))
+    card, exported = workdir_lib.load(str(tmp_path))
     chex.assert_trees_all_close(exported["params"], ema, atol=1e-6)
     assert card["config"]["opt"]["ema_decay"] == 0.5
     # resuming an EMA-less checkpoint with the EMA switched on names the setting
@@ -354,7 +359,7 @@ def test_per_cell_positions_train_a_cell_family_and_reject_others():
 
 
 def test_summary_table_reads_the_last_validation_of_each_stage(tmp_path):
-    from asymloc_jax import validation
+    from asymloc_jax.train import validation
 
     acc = {"val_st_acc@1": 0.0, "val_st_acc@3": 0.25, "val_st_acc@5": 0.5}
     recs = [{"stage": "student", "step": 10, "loss": 1.0},
@@ -376,7 +381,7 @@ def test_summary_table_reads_the_last_validation_of_each_stage(tmp_path):
 def test_validation_pairs_come_from_the_photos_eval_photos_names(tmp_path):
     import cv2
 
-    from asymloc_jax import validation
+    from asymloc_jax.train import validation
 
     # one training image whose grey levels all lie in 100..110; the held-out photos'
     # pixels mostly do not

@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asymloc_jax import api, evaluation, xfeat
+from asymloc_jax.deploy import extractor as api
+from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.models import xfeat
 from conftest import require_shared, require_xfeat_weights
 
 

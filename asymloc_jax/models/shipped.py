@@ -1,4 +1,4 @@
-"""Trained students shipped as package data (asymloc_jax/weights/<name>.{msgpack,json}).
+"""Trained students shipped as package data (asymloc_jax/models/weights/<name>.{msgpack,json}).
 
 Each shipped model is a Flax msgpack of its variables plus a JSON card with the preset it
 instantiates, the teacher it was trained against, its training config and the metrics it
@@ -54,7 +54,7 @@ def save(name, variables, card_dict, directory=None):
 
 
 def table_rows():
-    from asymloc_jax import models
+    from asymloc_jax.models import presets as models
 
     rows = []
     for n in names():
@@ -93,9 +93,9 @@ def training_chain(run_card):
 
 def ship_workdir(workdir, name, note="", extra=None, directory=None):
     """Copies a finished training workdir's student into the shipped models."""
-    from asymloc_jax.api import _load_workdir
+    from asymloc_jax.models import workdir as workdir_lib
 
-    card, variables = _load_workdir(workdir)
+    card, variables = workdir_lib.load(workdir)
     card = {**card, "name": name, "note": note, **(extra or {})}
     card["training_chain"] = training_chain(card)
     card["total_steps"] = sum(int(r["steps"] or 0) for r in card["training_chain"])
@@ -106,7 +106,7 @@ def ship_workdir(workdir, name, note="", extra=None, directory=None):
 def main(argv=None):
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.shipped",
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.models.shipped",
                                  description="List shipped models, or ship a workdir.")
     ap.add_argument("--from", dest="workdir", default=None)
     ap.add_argument("--name", default=None)

@@ -284,7 +284,7 @@ def load_manifest(path, colmap_model=None):
 
 def write_poses(path, poses):
     """hloc / visuallocalization.net results: `name qw qx qy qz tx ty tz` per line."""
-    from asymloc_jax.imc import quaternion
+    from asymloc_jax.evaluation.imc import quaternion
 
     with open(path, "w") as f:
         for n, est in poses.items():

@@ -14,6 +14,7 @@ import optax
 from flax import struct
 
 from asymloc_jax import objectives
+from asymloc_jax.extraction import split_dense  # noqa: F401 (re-used by experiments)
 
 
 @struct.dataclass
@@ -134,13 +135,6 @@ def make_optimizer(opt_cfg, steps=None):
     return tx
 
 
-GEOMETRY_KEYS = ("score_offset", "desc_offset", "desc_stride")
-
-
-def split_dense(dense):
-    """(array entries, static geometry floats) of a families.Family.dense view."""
-    arrays = {k: v for k, v in dense.items() if k not in GEOMETRY_KEYS}
-    return arrays, {k: dense[k] for k in GEOMETRY_KEYS}
 
 
 def _split_ab(tree, b):

@@ -11,7 +11,8 @@ import os
 
 import jax
 
-from asymloc_jax import data, evaluation
+from asymloc_jax import data
+from asymloc_jax.evaluation import metrics as evaluation
 
 
 def validation_source(cfg):
@@ -53,7 +54,7 @@ class Validator:
         self._teacher_feats = None
 
     def _extractor(self, preset, variables):
-        from asymloc_jax.api import Extractor
+        from asymloc_jax.deploy.extractor import Extractor
 
         return Extractor(preset, jax.device_get(variables),
                          max_num_keypoints=self.cfg.eval.max_keypoints)

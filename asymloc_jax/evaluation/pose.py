@@ -14,7 +14,7 @@ import os
 import cv2
 import numpy as np
 
-from asymloc_jax import evaluation
+from asymloc_jax.evaluation import metrics as evaluation
 
 
 # ----------------------------------------------------------------------------- pair files

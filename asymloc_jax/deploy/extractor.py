@@ -10,20 +10,18 @@ Output dict (NumPy; LightGlue-style keys):
 
 from __future__ import annotations
 
-import json
-import os
-
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asymloc_jax import extraction, models, shipped
-from asymloc_jax import xfeat as xfeat_lib
-from asymloc_jax.train_step import split_dense
+from asymloc_jax import extraction
+from asymloc_jax.extraction import split_dense
+from asymloc_jax.models import presets as models
+from asymloc_jax.models import registry
+from asymloc_jax.models import xfeat as xfeat_lib
 
-_RAISE = object()
-WORKDIR_EXPORT = "export"
+_RAISE = registry.RAISE
 
 
 def _to_gray_float(image, name="image"):
@@ -183,22 +181,6 @@ class Extractor:
     __call__ = extract
 
 
-def _load_workdir(path):
-    d = os.path.join(path, WORKDIR_EXPORT)
-    card_path = os.path.join(d, "student.json")
-    if not os.path.exists(card_path):
-        raise FileNotFoundError(
-            f"{path} is not a finished training workdir: {card_path} is missing "
-            "(training writes it at the end of the student stage)")
-    from flax import serialization
-
-    with open(card_path) as f:
-        card = json.load(f)
-    with open(os.path.join(d, "student.msgpack"), "rb") as f:
-        variables = serialization.msgpack_restore(f.read())
-    return card, variables
-
-
 def load_extractor(name_or_workdir, weights=_RAISE, **options):
     """Returns an `Extractor`.
 
@@ -211,27 +193,5 @@ def load_extractor(name_or_workdir, weights=_RAISE, **options):
       **options: max_num_keypoints, resize, resize_max, nms_radius, border, threshold,
         subpixel, max_compiled_shapes.
     """
-    n = name_or_workdir
-    if isinstance(n, (str, os.PathLike)) and os.path.isdir(n):
-        card, variables = _load_workdir(n)
-        return Extractor(card["preset"], variables, info=card, **options)
-    if n in shipped.names():
-        card = shipped.card(n)
-        return Extractor(card["preset"], shipped.load_variables(n), info=card, **options)
-    if n not in models.PRESETS:
-        raise KeyError(f"{n!r} is neither a preset, a shipped model nor a workdir; presets: "
-                       f"{', '.join(sorted(models.PRESETS))}; shipped: {shipped.names()}")
-    if weights is None:
-        return Extractor(n, models.init_variables(n), info={"preset": n, "random": True},
-                         **options)
-    if weights is _RAISE:
-        if n == "xfeat":
-            return Extractor(n, xfeat_lib.pretrained_variables(), info={"preset": n},
-                             **options)
-        raise ValueError(
-            f"no pretrained weights ship for {n!r}: pass weights='path/to/file' (official "
-            "SiLK .ckpt / SuperPoint .pth) or weights=None for random initialisation")
-    from asymloc_jax import weight_import
-
-    variables = weight_import.load(n, str(weights))
-    return Extractor(n, variables, info={"preset": n, "weights": str(weights)}, **options)
+    preset, variables, info = registry.resolve(name_or_workdir, weights)
+    return Extractor(preset, variables, info=info, **options)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from asymloc_jax import models, torch_weights
+from asymloc_jax.models import presets as models
+from asymloc_jax.models import torch_weights
 
 
 def _conv(sd, key):

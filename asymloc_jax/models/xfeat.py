@@ -44,7 +44,7 @@ def weights_path():
 
 @functools.lru_cache(maxsize=2)
 def _load(path):
-    from asymloc_jax import torch_weights
+    from asymloc_jax.models import torch_weights
 
     return variables_from_state_dict(torch_weights.load_state_dict(path))
 

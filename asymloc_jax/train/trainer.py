@@ -23,9 +23,13 @@ import time
 import jax
 import jax.numpy as jnp
 
-from asymloc_jax import checkpointing, data, models, sharding, shipped
-from asymloc_jax import train_step as ts
-from asymloc_jax import validation
+from asymloc_jax import data
+from asymloc_jax.train import checkpointing
+from asymloc_jax.models import presets as models
+from asymloc_jax.train import sharding
+from asymloc_jax.models import shipped
+from asymloc_jax.train import train_step as ts
+from asymloc_jax.train import validation
 
 log = logging.getLogger("asymloc_jax.train")
 
@@ -67,24 +71,24 @@ def load_teacher(cfg, workdir):
     ckpt = cfg.teacher.checkpoint
     if ckpt:
         if os.path.isdir(ckpt):
-            from asymloc_jax.api import _load_workdir
+            from asymloc_jax.models import workdir as workdir_lib
 
             for sub in ("", "teacher"):
                 p = os.path.join(ckpt, sub)
                 if os.path.exists(os.path.join(p, "export", "student.json")):
-                    return _load_workdir(p)[1]
+                    return workdir_lib.load(p)[1]
             raise FileNotFoundError(f"teacher.checkpoint {ckpt!r} holds no exported model")
-        from asymloc_jax import weight_import
+        from asymloc_jax.models import weight_import
 
         return weight_import.load(preset, ckpt)
     if preset == "xfeat":
-        from asymloc_jax import xfeat
+        from asymloc_jax.models import xfeat
 
         return xfeat.pretrained_variables()
     tdir = os.path.join(workdir, "teacher")
-    from asymloc_jax.api import _load_workdir
+    from asymloc_jax.models import workdir as workdir_lib
 
-    return _load_workdir(tdir)[1]
+    return workdir_lib.load(tdir)[1]
 
 
 def export(directory, preset, variables, card):
@@ -120,9 +124,9 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
             finished = json.load(f).get("steps", 0)
         if finished >= scfg.steps:
             log.info("stage %s already finished in %s; skipping", stage, stage_dir)
-            from asymloc_jax.api import _load_workdir
+            from asymloc_jax.models import workdir as workdir_lib
 
-            return _load_workdir(stage_dir)[1]
+            return workdir_lib.load(stage_dir)[1]
         log.info("stage %s finished %d steps; continuing to %d", stage, finished,
                  scfg.steps)
     loss_cfg = cfg.loss.copy_and_resolve_references()
@@ -220,7 +224,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
 
 def init_from(source, preset, like):
     """Student variables from a workdir or shipped student of the same preset."""
-    from asymloc_jax.api import load_extractor
+    from asymloc_jax.deploy.extractor import load_extractor
 
     ext = load_extractor(source)
     got = ext.info.get("preset", ext.name)

@@ -10,16 +10,13 @@ conv/dense multiply-accumulates (`nets.layers.count_macs`).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
-import json
-import sys
 
 import jax
 import jax.numpy as jnp
 
-from asymloc_jax.families import FAMILIES
+from asymloc_jax.models.families import FAMILIES
 from asymloc_jax.nets.layers import count_macs, param_count
 
 
@@ -104,21 +101,6 @@ def init_variables(name, seed=0, size=(64, 64)):
     return net.init(jax.random.key(seed), jnp.zeros((1, h, w, 1), jnp.float32))
 
 
-def is_pretrained(name):
-    """True where real weights ship or install with the package."""
-    if name == "xfeat":
-        try:
-            from asymloc_jax import xfeat
-
-            xfeat.weights_path()
-            return True
-        except FileNotFoundError:
-            return False
-    from asymloc_jax import shipped
-
-    return shipped.has_weights(name)
-
-
 @functools.lru_cache(maxsize=None)
 def stats(name):
     """{'params', 'gmacs_224', 'gmacs_480x640'} for a preset (analytic)."""
@@ -135,43 +117,3 @@ def stats(name):
 
     return {"params": param_count(v["params"]), "gmacs_224": gmacs(224, 224),
             "gmacs_480x640": gmacs(480, 640)}
-
-
-def table():
-    rows = []
-    for name, p in PRESETS.items():
-        s = stats(name)
-        rows.append({"name": name, "family": p.family, "role": p.role, "params": s["params"],
-                     "gmacs_224": round(s["gmacs_224"], 4),
-                     "gmacs_480x640": round(s["gmacs_480x640"], 4),
-                     "pretrained": is_pretrained(name), "teacher": p.teacher,
-                     "note": p.note})
-    from asymloc_jax import shipped
-
-    rows.extend(shipped.table_rows())
-    return rows
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.models",
-                                 description="List the model presets.")
-    ap.add_argument("--json", action="store_true", help="print a JSON list")
-    args = ap.parse_args(argv)
-    rows = table()
-    if args.json:
-        print(json.dumps(rows, indent=1))
-        return 0
-    hdr = f"{'name':24s} {'family':10s} {'role':8s} {'params':>9s} {'GMACs@224':>10s} " \
-          f"{'GMACs@480x640':>14s} {'pretrained':>10s}"
-    print(hdr)
-    print("-" * len(hdr))
-    for r in rows:
-        print(f"{r['name']:24s} {r['family']:10s} {r['role']:8s} {r['params']:9,d} "
-              f"{r['gmacs_224']:10.3f} {r['gmacs_480x640']:14.3f} {str(r['pretrained']):>10s}")
-    print("\nGMACs: analytic conv multiply-accumulates for one image; SiLK-family nets "
-          "are counted with same-size maps (as the paper's 47.3 G for SiLK at 224x224).")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

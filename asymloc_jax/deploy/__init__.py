@@ -1,0 +1,2 @@
+"""Deployment: the Extractor API, hloc HDF5 features/matches, the extract / match / export
+CLIs, OpenCV conversion and the on-disk feature cache."""

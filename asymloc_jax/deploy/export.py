@@ -1,0 +1,214 @@
+r"""Export the dense network (score map + descriptor map) for edge runtimes.
+
+    python -m asymloc_jax.export --model runs/xfeat --format stablehlo --size 480x640 \
+        --out student.stablehlo
+
+The exported function maps images [B, H, W, 1] float32 in [0, 1] (symbolic batch B) to
+(score [B, Hs, Ws], descriptors [B, Hd, Wd, D]); weights are baked in as constants.
+`postprocess_numpy` turns that dense output into the same keypoints the JAX extractor
+gives (NMS, border, top-K, descriptor sampling) with NumPy only.
+Formats:
+
+* stablehlo: core, through `jax.export`.
+* onnx: optional extra, through jax2onnx, checked with onnxruntime
+  (`pip install -r requirements-onnx.txt` and `pip install --no-deps jax2onnx==0.17.1`;
+  jax2onnx's metadata pins orbax-checkpoint < 0.11.37, which it does not need for export).
+* tflite: optional extra, through jax2tf + the TFLite converter, checked with LiteRT
+  (tensorflow-cpu and ai-edge-litert; about 2.4 GB, so in its own environment).
+
+Every export is compared with the JAX forward pass on a batch of 2 and the max |diff|
+printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def dense_fn(extractor):
+    fam, net, v = extractor.family, extractor.net, extractor.variables
+    if getattr(net, "shifted_small_convs", False):  # plain Conv ops for edge runtimes
+        net = net.clone(shifted_small_convs=False)
+
+    def f(images):
+        d = fam.dense(net, net.apply(v, images))
+        return d["score"], d["desc"]
+
+    return f
+
+
+def export_stablehlo(extractor, height, width):
+    from jax import export
+
+    b = export.symbolic_shape("b")[0]
+    spec = jax.ShapeDtypeStruct((b, height, width, 1), jnp.float32)
+    return export.export(jax.jit(dense_fn(extractor)))(spec)
+
+
+def load_stablehlo(path):
+    from jax import export
+
+    with open(path, "rb") as f:
+        return export.deserialize(bytearray(f.read()))
+
+
+ONNX_HINT = ("ONNX export needs the optional extra: pip install -r requirements-onnx.txt "
+             "&& pip install --no-deps jax2onnx==0.17.1")
+TFLITE_HINT = ("TFLite export needs the optional extra (its own environment, ~2.4 GB): "
+               "pip install -r requirements-tflite.txt")
+
+
+def export_onnx(extractor, height, width, path):
+    """Writes the dense network as ONNX (input "images" [B, H, W, 1], symbolic B)."""
+    try:
+        import onnx
+        from jax2onnx import to_onnx
+    except ImportError as e:
+        raise ImportError(f"{ONNX_HINT} ({e})") from e
+    model = to_onnx(dense_fn(extractor), [("B", height, width, 1)],
+                    model_name="asymloc_dense", input_names=["images"],
+                    output_names=["score", "descriptors"])
+    onnx.save(model, path)
+
+
+def run_onnx(path, images):
+    """images [B, H, W, 1] float32 -> (score, descriptors) through onnxruntime (CPU)."""
+    try:
+        import onnxruntime as ort
+    except ImportError as e:
+        raise ImportError(f"{ONNX_HINT} ({e})") from e
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return tuple(sess.run(None, {sess.get_inputs()[0].name: np.asarray(images, np.float32)}))
+
+
+def export_tflite(extractor, height, width, path):
+    """Writes the dense network as a TFLite flatbuffer (symbolic batch, built-in ops)."""
+    try:
+        import tensorflow as tf
+        from jax.experimental import jax2tf
+    except ImportError as e:
+        raise ImportError(f"{TFLITE_HINT} ({e})") from e
+    f = jax2tf.convert(dense_fn(extractor), polymorphic_shapes=[f"(b, {height}, {width}, 1)"],
+                       with_gradient=False)
+    tf_fn = tf.function(f, autograph=False, input_signature=[
+        tf.TensorSpec([None, height, width, 1], tf.float32, name="images")])
+    conv = tf.lite.TFLiteConverter.from_concrete_functions(
+        [tf_fn.get_concrete_function()], tf_fn)
+    conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    with open(path, "wb") as fh:
+        fh.write(conv.convert())
+
+
+def run_tflite(path, images):
+    """images [B, H, W, 1] float32 -> (score, descriptors) through the LiteRT interpreter."""
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ImportError as e:
+        raise ImportError(f"{TFLITE_HINT} ({e})") from e
+    x = np.asarray(images, np.float32)
+    it = Interpreter(model_path=str(path))
+    inp = it.get_input_details()[0]
+    it.resize_tensor_input(inp["index"], x.shape)
+    it.allocate_tensors()
+    it.set_tensor(inp["index"], x)
+    it.invoke()
+    outs = [it.get_tensor(o["index"]) for o in it.get_output_details()]
+    # output order in the flatbuffer is not guaranteed: the score map is the 3-D one
+    outs.sort(key=lambda a: a.ndim)
+    return tuple(outs)
+
+
+def write_stablehlo(extractor, height, width, path):
+    with open(path, "wb") as f:
+        f.write(export_stablehlo(extractor, height, width).serialize())
+
+
+def run_stablehlo(path, images):
+    return load_stablehlo(path).call(jnp.asarray(images, jnp.float32))
+
+
+# format -> (write(extractor, H, W, path), run(path, images [B, H, W, 1]) -> outputs)
+EXPORTERS = {"stablehlo": (write_stablehlo, run_stablehlo),
+             "onnx": (export_onnx, run_onnx), "tflite": (export_tflite, run_tflite)}
+
+
+def _np_local_max(s, r):
+    p = np.pad(s, r, constant_values=-np.inf)
+    out = np.full_like(s, -np.inf)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out = np.maximum(out, p[dy:dy + s.shape[0], dx:dx + s.shape[1]])
+    return out
+
+
+def _np_bilinear(fmap, uv):
+    h, w = fmap.shape[:2]
+    x0, y0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
+    out = 0
+    for dx, dy, wt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                       (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        xi, yi = x0 + dx, y0 + dy
+        ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        v = fmap[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)] * ok[:, None]
+        out = out + v * wt[:, None]
+    return out
+
+
+def postprocess_numpy(score, desc, *, k, nms_radius, border, threshold, score_offset,
+                      desc_stride, desc_offset):
+    """One image's dense output -> (keypoints [n, 2] (x, y), scores [n], desc [n, D]).
+
+    Integer-pixel keypoints with bilinear descriptors (the extractor with
+    subpixel=False and bilinear descriptor sampling gives the same set).
+    """
+    s = np.where(np.isnan(score), -np.inf, score)
+    cand = np.isfinite(s)
+    if nms_radius > 0:
+        cand &= s == _np_local_max(s, nms_radius)
+    h, w = s.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    cand &= (ys >= border) & (ys < h - border) & (xs >= border) & (xs < w - border)
+    if threshold is not None:
+        cand &= s > threshold
+    idx = np.flatnonzero(cand)
+    idx = idx[np.argsort(-s.ravel()[idx], kind="stable")][:k]
+    xy = np.stack([idx % w, idx // w], -1).astype(np.float32) + score_offset
+    d = _np_bilinear(desc, (xy - desc_offset) / desc_stride)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return xy, s.ravel()[idx], d.astype(np.float32)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.export")
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--format", choices=sorted(EXPORTERS), default="stablehlo")
+    ap.add_argument("--size", default="480x640", help="HxW")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    import asymloc_jax
+
+    h, w = (int(t) for t in a.size.lower().split("x"))
+    ext = asymloc_jax.load_extractor(a.model)
+    x = np.random.default_rng(0).uniform(0, 1, (2, h, w, 1)).astype(np.float32)
+    write, run = EXPORTERS[a.format]
+    try:
+        write(ext, h, w, a.out)
+        got = run(a.out, x)
+    except ImportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    ref = dense_fn(ext)(jnp.asarray(x))
+    diff = max(float(np.max(np.abs(np.asarray(r) - np.asarray(g)))) for r, g in zip(ref, got))
+    print(f"wrote {a.out}: {a.model} at {h}x{w} as {a.format}, symbolic batch; max |diff| "
+          f"vs JAX forward on a batch of 2: {diff:.2e}")
+    return 0 if diff <= 1e-4 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+r"""Benchmarks for any query model x database model pairing.
+
+    python -m asymloc_jax.evaluate hpatches --query xfeat-student-workdir --db xfeat \
+        --data path/to/hpatches-sequences-release [--assign random] [--out results.json]
+
+    python -m asymloc_jax.evaluate pose --query Q --db xfeat --data scannet_test_images \
+        --pairs scannet_test_pairs_with_gt.txt [--pose-threshold 0.5]
+
+MODEL is a preset / shipped name (`xfeat`) or a training workdir. Query features come
+from --query, map features from --db. HPatches: `--assign random` draws per pair (seeded)
+which image goes to the db model as the paper does; `--assign fixed` keeps image 1 on the
+db side. Resize: short side 480 (SiLK) by default, `--resize 480x640` (SuperPoint) or
+`none`. Metrics: MNN, OpenCV RANSAC 3 px, mean corner error, accuracy and AUC at
+1/3/5 px, overall and for i_ / v_ sequences. Pose: image 0 of each pair goes to the db
+model, image 1 to the query model; K scaled to the resize; OpenCV essential matrix +
+recoverPose; AUC of max(rotation, translation) error at 5/10/20 degrees. IMC: the
+IMC2022 train-folder layout (asymloc_jax/evaluation/imc.py), mAA over 10 threshold pairs,
+`--max-pairs` random subsets per scene (seeded) as the paper does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from asymloc_jax import cli, outputs
+from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import hpatches
+from asymloc_jax.cli import BadInput
+
+
+def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480",
+                  max_keypoints=4096, ransac_threshold=3.0, progress=True):
+    """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...], "failures": [...]}.
+
+    Every ground-truth file is read and checked before the first pair is matched (a bad
+    one is refused naming it). A pair that fails later (e.g. an image that cannot be
+    decoded) is recorded in "failures" with its error and the other pairs go on."""
+    from tqdm import tqdm
+
+    pairs = hpatches.list_pairs(root)
+    hpatches.check_pairs(pairs)
+    rng = np.random.default_rng(seed)
+    recs, failures = [], []
+    for seq, k, p1, pk, hp in tqdm(pairs, desc="hpatches pairs", disable=not progress):
+        db_first = True if assign == "fixed" else bool(rng.integers(2))
+        try:
+            i1, ik, H, size = hpatches.load_pair(p1, pk, hp, resize)
+            if db_first:  # image 1 -> db model, image k -> query model
+                f1, fk = db.extract(i1, max_keypoints), query.extract(ik, max_keypoints)
+            else:
+                f1, fk = query.extract(i1, max_keypoints), db.extract(ik, max_keypoints)
+            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold)
+        except (ValueError, OSError) as e:
+            failures.append({"seq": seq, "k": k, "error": f"{type(e).__name__}: {e}"})
+            continue
+        recs.append({"seq": seq, "k": k, **r, "db_image": 1 if db_first else k})
+    out = {"pairs": recs, "failures": failures}
+    for split in ("overall", "i", "v"):
+        sel = [r for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
+        if sel:
+            out[split] = {**evaluation.homography_summary([r["error"] for r in sel]),
+                          **evaluation.matching_summary(sel)}
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate")
+    ap.add_argument("benchmark", choices=["hpatches", "pose", "imc", "localize"])
+    ap.add_argument("--manifest", default=None, help="localize: JSON manifest "
+                    "(asymloc_jax/evaluation/localize.py load_manifest)")
+    ap.add_argument("--poses-out", default=None, help="localize: hloc-style results txt")
+    ap.add_argument("--colmap-model", default=None, help="localize: an existing COLMAP "
+                    "model giving the database cameras and poses (re-triangulated with "
+                    "the --db model's features)")
+    ap.add_argument("--triangulation", choices=["pycolmap", "dlt"], default="pycolmap",
+                    help="localize: COLMAP's triangulator (pycolmap) or DLT per match")
+    ap.add_argument("--map-dir", default=None, help="localize: where the COLMAP database "
+                    "and triangulated model are written (default: a temporary folder)")
+    ap.add_argument("--max-pairs", type=int, default=None, help="imc: random subset size")
+    ap.add_argument("--query", default="asymloc-xfeat-s170k",
+                    help="query-side model: shipped name, preset or workdir "
+                         "(default: the shipped asymloc-xfeat-s170k student)")
+    ap.add_argument("--db", default="xfeat",
+                    help="map-side model (default: the pretrained XFeat teacher)")
+    ap.add_argument("--data", required=True,
+                    help="HPatches-format folder, or the image root for pose")
+    ap.add_argument("--pairs", default=None, help="pose: SuperGlue 38-field .txt (ScanNet, "
+                    "YFCC), XFeat megadepth_1500.json, LoFTR MegaDepth scene-info npz "
+                    "(comma-separated) or LoFTR ScanNet test.npz (with --intrinsics)")
+    ap.add_argument("--intrinsics", default=None, help="pose: LoFTR intrinsics.npz")
+    ap.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv",
+                    help="pose: OpenCV essential matrix or PoseLib (pip install poselib)")
+    ap.add_argument("--pose-resize", default="640x480",
+                    help="pose: WxH the images are resized to, or none")
+    ap.add_argument("--pose-threshold", type=float, default=0.5,
+                    help="pose: RANSAC threshold in pixels (LoFTR 0.5, SuperGlue 1.0)")
+    ap.add_argument("--assign", choices=["random", "fixed"], default="random")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
+    ap.add_argument("--max-keypoints", type=int, default=4096)
+    ap.add_argument("--ransac-threshold", type=float, default=3.0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    import asymloc_jax
+
+    if args.out and os.path.isdir(args.out):
+        raise BadInput(f"--out {args.out} is a folder; give a .json file path")
+    if args.benchmark == "hpatches":  # every ground-truth file, before any model loads
+        hpatches.check_pairs(hpatches.list_pairs(args.data))
+
+    q = asymloc_jax.load_extractor(args.query)
+    d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
+    if args.benchmark == "pose":
+        return _pose_main(args, q, d)
+    if args.benchmark == "localize":
+        from asymloc_jax import data
+        from asymloc_jax.evaluation import localize
+
+        db_cams, db_poses, pairs, q_cams, retrieval, q_poses = localize.load_manifest(
+            args.manifest, args.colmap_model)
+        read = lambda names: {n: data.read_image(os.path.join(args.data, n))  # noqa: E731
+                              for n in names}
+        res = localize.run(d, q, read(db_cams), db_cams, db_poses, pairs, read(q_cams),
+                           q_cams, retrieval, q_poses, args.max_keypoints,
+                           triangulation=args.triangulation, map_dir=args.map_dir)
+        if args.poses_out:
+            localize.write_poses(args.poses_out, res["poses"])
+        print(f"map points={res['num_points']} recall={res.get('recall')}")
+        res["poses"] = {k: None if v is None else [np.asarray(v[0]).tolist(),
+                                                   np.asarray(v[1]).tolist()]
+                        for k, v in res["poses"].items()}
+        res.update(query=args.query, db=args.db, benchmark="localize")
+        if args.out:
+            outputs.write_json(args.out, res)
+        return 0
+    if args.benchmark == "imc":
+        from asymloc_jax.evaluation import imc
+
+        res = imc.evaluate(q, d, args.data, max_pairs=args.max_pairs, seed=args.seed,
+                           max_keypoints=args.max_keypoints)
+        print(f"imc mAA={res['mAA']:.3f} over {len(res['scenes'])} scenes")
+        res.update(query=args.query, db=args.db, benchmark="imc",
+                   overall={"mAA": res["mAA"]})
+        if args.out:
+            outputs.write_json(args.out, res)
+        return 0
+    res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
+                        resize=args.resize, max_keypoints=args.max_keypoints,
+                        ransac_threshold=args.ransac_threshold)
+    res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
+    for split in ("overall", "i", "v"):
+        if split in res:
+            s = res[split]
+            print(f"{split:8s} pairs={s['num_pairs']:4d} " + " ".join(
+                f"acc@{t}={s[f'acc@{t}']:.3f}" for t in (1, 3, 5)) + " " + " ".join(
+                f"auc@{t}={s[f'auc@{t}']:.3f}" for t in (1, 3, 5)))
+    for f in res["failures"]:
+        print(f"failed {f['seq']} 1-{f['k']}: {f['error']}", file=sys.stderr)
+    if args.out:
+        outputs.write_json(args.out, res)
+    return 1 if res["failures"] else 0
+
+
+def _pose_main(args, q, d):
+    from asymloc_jax.evaluation import pose
+
+    if not args.pairs:
+        raise BadInput("pose needs --pairs")
+    if args.pairs.endswith(".json"):
+        pairs = pose.read_xfeat_megadepth(args.pairs)
+    elif args.pairs.endswith(".npz") and "pair_infos" in __import__("numpy").load(
+            args.pairs, allow_pickle=True).files:
+        pairs = pose.read_loftr_megadepth(args.pairs.split(","))
+    elif args.pairs.endswith(".npz"):
+        if not args.intrinsics:
+            raise BadInput("a LoFTR test.npz needs --intrinsics intrinsics.npz")
+        pairs = pose.read_loftr_scannet(args.pairs, args.intrinsics)
+    else:
+        pairs = pose.read_superglue_pairs(args.pairs)
+    resize = None if args.pose_resize == "none" else tuple(
+        int(v) for v in args.pose_resize.lower().split("x"))
+    res = pose.evaluate_pairs(q, d, pairs, args.data, resize=resize,
+                              threshold=args.pose_threshold,
+                              max_keypoints=args.max_keypoints, estimator=args.estimator)
+    s = res["overall"]
+    print(f"pose pairs={s['num_pairs']} failures={s['failures']} " + " ".join(
+        f"auc@{t}={100 * s[f'auc@{t}']:.1f}" for t in (5, 10, 20)))
+    res.update(query=args.query, db=args.db, benchmark="pose")
+    if args.out:
+        outputs.write_json(args.out, res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli.run(main, prog="python -m asymloc_jax.evaluate"))

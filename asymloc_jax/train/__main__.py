@@ -1,0 +1,3 @@
+from asymloc_jax.train.trainer import _run
+
+_run()
