@@ -136,6 +136,9 @@ def match_mnn_numpy(desc0, desc1, min_similarity=None, block_size=DEFAULT_BLOCK,
                     return_scores=False):
     """Host helper: NumPy [N, D], [M, D] -> [K, 2] int64 index pairs (and [K] scores).
 
+    Descriptors holding NaN or Inf are refused with a ValueError naming the side and the
+    row count (a broken model or file, never silently unmatched).
+
     Both sides are zero-padded to `padded_rows` buckets with masks (padded rows never
     match), so matching many images with different keypoint counts reuses a bounded set
     of compiled programs."""
@@ -147,6 +150,11 @@ def match_mnn_numpy(desc0, desc1, min_similarity=None, block_size=DEFAULT_BLOCK,
     if desc0.shape[1] != desc1.shape[1]:
         raise ValueError(f"descriptor dimensions differ: {desc0.shape[1]} vs "
                          f"{desc1.shape[1]} (a student must emit its teacher's D)")
+    for name, d in (("desc0", desc0), ("desc1", desc1)):
+        bad = ~np.all(np.isfinite(d), axis=1)
+        if bad.any():  # refused, not silently unmatched: NaN rows mean a broken model
+            raise ValueError(f"{name} has {int(bad.sum())} of {len(d)} descriptor rows "
+                             f"with NaN or Inf (first: row {int(np.argmax(bad))})")
     if len(desc0) == 0 or len(desc1) == 0:
         pairs = np.zeros((0, 2), np.int64)
         return (pairs, np.zeros((0,), np.float32)) if return_scores else pairs

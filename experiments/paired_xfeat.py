@@ -87,7 +87,8 @@ def only_photos(records, names):
 
 def row(label, ref, c):
     a3, m = c["acc@3"], c["mma@3"]
-    photos = ", ".join(f"{p} {d:+.3f}" for p, d in c["photos"].items())
+    photos = (", ".join(f"{p} {d:+.3f}" for p, d in c["photos"].items())
+              if len(c["photos"]) <= 12 else f"({len(c['photos'])} photos)")
     (a_acc, b_acc), (a_mma, b_mma) = c["values"]["acc@3"], c["values"]["mma@3"]
     return (f"| {label} | {ref} | {a_acc:.2f} / {b_acc:.2f} | {a_mma:.3f} / {b_mma:.3f} | "
             f"{a3['diff']:+.2f} +- {a3['se']:.2f} | "

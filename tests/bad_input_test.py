@@ -28,7 +28,8 @@ def _hpatches(root, seqs=("v_a", "v_b"), n=3, size=(48, 64)):
 
 def _run(main, argv, capsys):
     rc = cli.run(main, argv, prog="tool")
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines()
+           if "%|" not in ln]  # progress bars are not messages
     return rc, err
 
 
@@ -83,3 +84,166 @@ def test_atomic_outputs_keep_the_old_file_when_writing_fails(tmp_path):
                 f.write("partial")
             raise RuntimeError("killed")
     assert json.loads(target.read_text()) == {"a": 1}
+
+
+# ----------------------------------------------------------------------------- extract
+
+
+MODEL = "asymloc-xfeat-s50k"  # a shipped student: real weights, small compile
+
+
+def _folder(root, n_good=2):
+    os.makedirs(root)
+    rng = np.random.default_rng(1)
+    for i in range(n_good):
+        cv2.imwrite(os.path.join(root, f"good{i}.png"),
+                    rng.integers(0, 255, (64, 96)).astype(np.uint8))
+    with open(os.path.join(root, "broken.png"), "w") as f:
+        f.write("not an image")
+    cv2.imwrite(os.path.join(root, "tiny.png"), np.zeros((1, 1), np.uint8))
+    return root
+
+
+def test_extract_skips_bad_images_writes_the_rest_and_refuses_other_settings(tmp_path,
+                                                                               capsys):
+    import h5py
+
+    from asymloc_jax.deploy import extract, hloc_io
+
+    imgs = _folder(str(tmp_path / "imgs"))
+    out = str(tmp_path / "f.h5")
+    with pytest.warns(UserWarning, match="skipping"):
+        rc, err = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out", out,
+                                      "--max-keypoints", "64"], capsys)
+    assert rc == 0
+    assert hloc_io.list_names(out) == ["good0.png", "good1.png"]
+    with h5py.File(out) as f:
+        skipped = json.loads(f.attrs["skipped"])
+        assert sorted(skipped) == ["broken.png", "tiny.png"]
+        assert "32x32" in skipped["tiny.png"]
+        assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])["model"] == MODEL
+    # the same settings resume (nothing new to write); other settings are refused
+    rc, _ = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out", out,
+                                "--max-keypoints", "64"], capsys)
+    assert rc == 0
+    rc, err = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out", out,
+                                  "--max-keypoints", "128"], capsys)
+    assert rc == 2 and len(err) == 1 and "'max_keypoints': 64" in err[0] \
+        and "'max_keypoints': 128" in err[0] and "--overwrite" in err[0]
+    # --strict: a skip is an error naming the image
+    rc, err = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out",
+                                  str(tmp_path / "s.h5"), "--strict"], capsys)
+    assert rc == 2 and "broken.png" in err[0]
+
+
+def test_extract_redoes_a_half_written_group_and_refuses_a_truncated_file(tmp_path,
+                                                                            capsys):
+    import h5py
+
+    from asymloc_jax.deploy import extract, hloc_io
+
+    imgs = str(tmp_path / "imgs")
+    os.makedirs(imgs)
+    cv2.imwrite(os.path.join(imgs, "a.png"), np.full((64, 64), 128, np.uint8))
+    out = str(tmp_path / "f.h5")
+    settings = extract.settings_record(MODEL, 32, None)
+    with h5py.File(out, "w") as f:  # a run killed inside write_features
+        f.attrs[hloc_io.SETTINGS_ATTR] = json.dumps(settings)
+        f.create_group("done.png").attrs[hloc_io.COMPLETE_ATTR] = True
+        f["done.png"].create_dataset("keypoints", data=np.zeros((1, 2)))
+        f.create_group("a.png").create_dataset("keypoints", data=np.zeros((1, 2)))
+    assert hloc_io.list_names(out) == ["done.png"]  # a.png is not done
+    r = extract.run(MODEL, imgs, out, max_keypoints=32, progress=False)
+    assert r["written"] == ["a.png"]
+    with open(str(tmp_path / "t.h5"), "wb") as f:  # killed before anything was written
+        f.write(b"\x89HDF\r\n\x1a\n" + b"\0" * 88)
+    rc, err = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out",
+                                  str(tmp_path / "t.h5")], capsys)
+    assert rc == 2 and len(err) == 1 and "not a readable HDF5 file" in err[0]
+    r = extract.run(MODEL, imgs, str(tmp_path / "t.h5"), overwrite=True, progress=False)
+    assert r["written"] == ["a.png"] and hloc_io.list_names(str(tmp_path / "t.h5")) == \
+        ["a.png"]
+
+
+# ----------------------------------------------------------------------------- match
+
+
+def _features(path, names, d=8, nan=False):
+    import h5py
+
+    from asymloc_jax.deploy import hloc_io
+
+    rng = np.random.default_rng(2)
+    with h5py.File(path, "w") as f:
+        for n in names:
+            desc = rng.normal(size=(5, d)).astype(np.float32)
+            if nan:
+                desc[1] = np.nan
+            hloc_io.write_features(f, n, {"keypoints": np.zeros((5, 2)), "descriptors": desc,
+                                          "keypoint_scores": np.ones(5),
+                                          "image_size": [10, 10]})
+
+
+def test_match_checks_every_pair_before_matching(tmp_path, capsys):
+    from asymloc_jax.deploy import hloc_io, match
+
+    feats = str(tmp_path / "f.h5")
+    _features(feats, ["a.png", "b.png", "c.png"])
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.png b.png\nb.png zz.png\nc.png a.png\n")
+    out = str(tmp_path / "m.h5")
+    rc, err = _run(match.main, ["--pairs", str(pairs), "--features", feats, "--out", out],
+                   capsys)
+    assert rc == 2 and len(err) == 1 and "zz.png" in err[0] and not os.path.exists(out)
+    rc, err = _run(match.main, ["--pairs", str(pairs), "--features", feats, "--out", out,
+                                "--skip-missing"], capsys)
+    assert rc == 0 and any("zz.png" in e for e in err)
+    import h5py
+    with h5py.File(out) as f:
+        assert sorted(f) == ["a.png", "c.png"]
+        m0 = f[hloc_io.names_to_pair("a.png", "b.png")]["matches0"][()]
+    # independent check: the MNN pairs of a brute-force NumPy re-derivation
+    da = hloc_io.read_features(feats, "a.png")["descriptors"]
+    db = hloc_io.read_features(feats, "b.png")["descriptors"]
+    s = da @ db.T
+    ref = [j if np.argmax(s[:, j]) == i else -1 for i, j in enumerate(np.argmax(s, 1))]
+    np.testing.assert_array_equal(m0, ref)
+    pairs.write_text("a.png b.png c.png\n")
+    rc, err = _run(match.main, ["--pairs", str(pairs), "--features", feats, "--out", out],
+                   capsys)
+    assert rc == 2 and "pairs.txt:1" in err[0] and "3 name(s)" in err[0]
+    rc, err = _run(match.main, ["--pairs", str(pairs), "--features", str(tmp_path / "no.h5"),
+                                "--out", str(tmp_path / "m2.h5")], capsys)
+    assert rc == 2 and not os.path.exists(tmp_path / "m2.h5")
+
+
+def test_match_refuses_nan_descriptors_naming_the_pair(tmp_path, capsys):
+    from asymloc_jax.deploy import match
+
+    feats = str(tmp_path / "f.h5")
+    _features(feats, ["a.png", "b.png"], nan=True)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.png b.png\n")
+    rc, err = _run(match.main, ["--pairs", str(pairs), "--features", feats, "--out",
+                                str(tmp_path / "m.h5")], capsys)
+    assert rc == 2 and "a.png b.png" in err[0] and "NaN" in err[0]
+
+
+# ----------------------------------------------------------------------------- API
+
+
+def test_api_refuses_a_fractional_keypoint_budget_and_nan_descriptors():
+    import asymloc_jax
+
+    ext = asymloc_jax.load_extractor(MODEL, max_num_keypoints=16)
+    for bad in (1.5, True, 0, "8"):
+        with pytest.raises(ValueError, match="max_num_keypoints"):
+            ext.extract(np.zeros((64, 64), np.uint8), max_num_keypoints=bad)
+    with pytest.raises(ValueError, match="max_num_keypoints"):
+        asymloc_jax.load_extractor(MODEL, max_num_keypoints=2.5)
+    d = np.eye(4, dtype=np.float32)
+    d2 = d.copy()
+    d2[2, 0] = np.nan
+    with pytest.raises(ValueError, match="desc1 has 1 of 4 descriptor rows with NaN"):
+        asymloc_jax.match_mnn(d, d2)
+    np.testing.assert_array_equal(asymloc_jax.match_mnn(d, d), [[i, i] for i in range(4)])

@@ -64,7 +64,7 @@ def test_extract_and_match_files_read_back_like_hloc(image_dir, tmp_path):
     cmd = [sys.executable, "-m", "asymloc_jax.extract", "--model", "xfeat", "--images", str(d),
            "--out", str(feats), "--max-keypoints", "512", "--resize-max", "300"]
     r = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    assert "wrote 3 images" in r.stdout
+    assert "written 3, skipped 0" in r.stdout
     with h5py.File(feats, "r") as f:
         g = f["db/a.png"]
         assert g["keypoints"].dtype == np.float32 and g["keypoints"].shape[1] == 2
@@ -75,7 +75,7 @@ def test_extract_and_match_files_read_back_like_hloc(image_dir, tmp_path):
         assert list(big["image_size"][()]) == [512, 384]
         assert big["keypoints"][()][:, 0].max() > 300  # original resolution, not resized
     r = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    assert "wrote 0 images" in r.stdout  # resume skips finished images
+    assert "written 0, skipped 0; 3 already in" in r.stdout  # resume skips finished images
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("query/q.png db/a.png\n")
     out = tmp_path / "m.h5"

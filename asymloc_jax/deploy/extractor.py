@@ -49,6 +49,16 @@ def _to_gray_float(image, name="image"):
     return x
 
 
+def _keypoint_budget(k):
+    """max_num_keypoints as a positive int; 1.5, True, 0 or -3 are refused, not cast."""
+    if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
+        raise ValueError(f"max_num_keypoints must be a positive integer, got {k!r} "
+                         f"({type(k).__name__})")
+    if k <= 0:
+        raise ValueError(f"max_num_keypoints must be positive, got {k}")
+    return int(k)
+
+
 class Extractor:
     """Keypoints + descriptors for any preset, shipped student or trained workdir."""
 
@@ -60,7 +70,7 @@ class Extractor:
         self.preset = models.get_preset(name) if name in models.PRESETS else None
         self.net, self.family = models.build(info["preset"] if info else name)
         self.variables = variables
-        self.max_num_keypoints = max_num_keypoints
+        self.max_num_keypoints = _keypoint_budget(max_num_keypoints)
         self.resize = resize  # scale the longer side to exactly this
         self.resize_max = resize_max  # only shrink images whose longer side exceeds it
         fam = self.family
@@ -148,11 +158,24 @@ class Extractor:
             x = cv2.resize(x, (w2, h2), interpolation=interp)
         return x, (w / w2, h / h2), (w, h)
 
+    def check(self, image, name=None):
+        """Raises ValueError naming `name` if this model cannot extract from `image`
+        (bad shape / dtype / values, or smaller than the network's minimum after
+        resizing); returns None. Lets a folder run skip one bad image instead of
+        failing a whole batch."""
+        pre = f"{name}: " if name else ""
+        try:
+            x, _, (w, h) = self._prepare(image)
+        except ValueError as e:
+            raise ValueError(f"{pre}{e}") from None
+        if self.family.name == "xfeat" and min(x.shape) < 32:
+            raise ValueError(f"{pre}image {h}x{w} is smaller than XFeat's minimum 32x32 "
+                             f"(after resizing: {x.shape[0]}x{x.shape[1]})")
+
     def extract_batch(self, images, max_num_keypoints=None):
         """Several images (any sizes; same-size ones share one compiled call)."""
-        k = int(self.max_num_keypoints if max_num_keypoints is None else max_num_keypoints)
-        if k <= 0:
-            raise ValueError(f"max_num_keypoints must be positive, got {k}")
+        k = _keypoint_budget(self.max_num_keypoints if max_num_keypoints is None
+                             else max_num_keypoints)
         prepared = [self._prepare(im) for im in images]
         results = [None] * len(images)
         groups = {}
