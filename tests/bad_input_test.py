@@ -247,3 +247,66 @@ def test_api_refuses_a_fractional_keypoint_budget_and_nan_descriptors():
     with pytest.raises(ValueError, match="desc1 has 1 of 4 descriptor rows with NaN"):
         asymloc_jax.match_mnn(d, d2)
     np.testing.assert_array_equal(asymloc_jax.match_mnn(d, d), [[i, i] for i in range(4)])
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def test_export_refuses_bad_sizes_and_never_destroys_an_existing_export(tmp_path, capsys):
+    from asymloc_jax.deploy import export
+
+    out = tmp_path / "student.stablehlo"
+    out.write_bytes(b"a good export")
+    for size, why in (("481x641", "multiples of"), ("0x0", "positive"), ("big", "HxW")):
+        rc, err = _run(export.main, ["--model", MODEL, "--size", size, "--out", str(out)],
+                       capsys)
+        assert rc == 2 and len(err) == 1 and why in err[0], (size, err)
+        assert out.read_bytes() == b"a good export"
+    assert sorted(os.listdir(tmp_path)) == ["student.stablehlo"]
+    # a real export replaces it only once written and checked against the JAX forward
+    rc, _ = _run(export.main, ["--model", MODEL, "--size", "64x96", "--out", str(out)],
+                 capsys)
+    assert rc == 0 and out.stat().st_size > 1000
+    assert sorted(os.listdir(tmp_path)) == ["student.stablehlo"]
+
+
+# ----------------------------------------------------------------------------- train
+
+
+def _train(args, cwd):
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return subprocess.run([sys.executable, "-m", "asymloc_jax.train",
+                           "--config", os.path.join(repo, "experiments", "xfeat.py"), *args],
+                          cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": repo})
+
+
+def test_train_refuses_unknown_keys_and_missing_folders_in_one_line(tmp_path):
+    wd = tmp_path / "wd"
+    r = _train(["--config.loss.lambda_kdd=1", f"--workdir={wd}"], tmp_path)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1, r.stderr
+    assert "lambda_kdd" in err[0] and 'Did you mean "lambda_kd"' in err[0]
+    r = _train([f"--config.data.folder={tmp_path / 'nope'}", f"--workdir={wd}"], tmp_path)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1 and "nope" in err[0], r.stderr
+    assert not wd.exists()  # refused before the workdir is made
+
+
+def test_metrics_of_replayed_steps_replace_the_earlier_lines(tmp_path):
+    from asymloc_jax.train.trainer import MetricWriter
+
+    path = tmp_path / "metrics.jsonl"
+    lines = [{"stage": "teacher", "step": s, "loss": 1.0} for s in (10, 20, 30, 40)]
+    lines += [{"stage": "student", "step": s, "loss": 2.0} for s in (10, 20, 30)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines) + '{"stage": "stu')
+    w = MetricWriter(str(tmp_path), "student", resume_step=10)  # checkpoint at 10
+    w.write(20, {"loss": 0.5})
+    recs = [json.loads(ln) for ln in path.read_text().splitlines()]
+    assert [(r["stage"], r["step"]) for r in recs] == [
+        ("teacher", 10), ("teacher", 20), ("teacher", 30), ("teacher", 40),
+        ("student", 10), ("student", 20)]
+    assert recs[-1]["loss"] == 0.5

@@ -2,6 +2,7 @@ import functools
 import glob
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -149,7 +150,7 @@ def test_sgd_steps_by_the_scheduled_rate():
 
 
 @pytest.mark.parametrize("schedule", ["constant", "cosine", "constant+ema"])
-def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule):
+def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule, capsys):
     def cfg():
         c = _std_cfg()
         with c.unlocked():
@@ -160,7 +161,9 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule):
     full, _ = _run(cfg(), tmp_path / "a")
     assert _run(cfg(), tmp_path / "b", stop_after=2) is None
     assert sorted(os.listdir(tmp_path / "b" / "ckpt"))[-1] == "2"
+    capsys.readouterr()
     resumed, _ = _run(cfg(), tmp_path / "b")
+    assert re.search(r"resumed student at step 2 from \S+ckpt", capsys.readouterr().out)
     chex.assert_trees_all_close(jax.device_get(full), jax.device_get(resumed), atol=1e-6)
     recs = [json.loads(l) for l in open(tmp_path / "b" / "metrics.jsonl")]
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3]

@@ -23,11 +23,15 @@ printed.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from asymloc_jax import cli, outputs
+from asymloc_jax.cli import BadInput
 
 
 def dense_fn(extractor):
@@ -184,6 +188,22 @@ def postprocess_numpy(score, desc, *, k, nms_radius, border, threshold, score_of
     return xy, s.ravel()[idx], d.astype(np.float32)
 
 
+def parse_size(text, multiple=1):
+    """'480x640' -> (480, 640); refuses malformed, non-positive or (for the family)
+    non-multiple sizes before anything is written."""
+    try:
+        h, w = (int(t) for t in str(text).lower().split("x"))
+    except ValueError:
+        raise BadInput(f"--size {text!r} must be HxW, e.g. 480x640") from None
+    if h <= 0 or w <= 0:
+        raise BadInput(f"--size {text!r}: height and width must be positive")
+    if h % multiple or w % multiple:
+        raise BadInput(f"--size {text!r}: this model needs H and W multiples of {multiple} "
+                       f"(e.g. {max(multiple, h // multiple * multiple)}x"
+                       f"{max(multiple, w // multiple * multiple)})")
+    return h, w
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.export")
     ap.add_argument("--model", required=True)
@@ -193,22 +213,38 @@ def main(argv=None):
     a = ap.parse_args(argv)
     import asymloc_jax
 
-    h, w = (int(t) for t in a.size.lower().split("x"))
+    parse_size(a.size)  # malformed sizes before the model loads
+    if os.path.isdir(a.out):
+        raise BadInput(f"--out {a.out} is a folder; give a file path")
     ext = asymloc_jax.load_extractor(a.model)
+    h, w = parse_size(a.size, ext.family.input_multiple)
     x = np.random.default_rng(0).uniform(0, 1, (2, h, w, 1)).astype(np.float32)
     write, run = EXPORTERS[a.format]
+    # written beside --out and renamed only once complete and checked against JAX: an
+    # existing export at --out survives any failure
     try:
-        write(ext, h, w, a.out)
-        got = run(a.out, x)
+        with outputs.atomic_path(a.out) as tmp:
+            write(ext, h, w, tmp)
+            got = run(tmp, x)
+            ref = dense_fn(ext)(jnp.asarray(x))
+            diff = max(float(np.max(np.abs(np.asarray(r) - np.asarray(g))))
+                       for r, g in zip(ref, got))
+            if not diff <= 1e-4:
+                raise _Mismatch(diff)
     except ImportError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    ref = dense_fn(ext)(jnp.asarray(x))
-    diff = max(float(np.max(np.abs(np.asarray(r) - np.asarray(g)))) for r, g in zip(ref, got))
+        raise BadInput(str(e)) from None
+    except _Mismatch as e:
+        print(f"not written: the {a.format} export differs from the JAX forward by "
+              f"{e.args[0]:.2e} (> 1e-4)", file=sys.stderr)
+        return 1
     print(f"wrote {a.out}: {a.model} at {h}x{w} as {a.format}, symbolic batch; max |diff| "
           f"vs JAX forward on a batch of 2: {diff:.2e}")
-    return 0 if diff <= 1e-4 else 1
+    return 0
+
+
+class _Mismatch(Exception):
+    pass
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main, prog="python -m asymloc_jax.export"))

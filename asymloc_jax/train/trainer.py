@@ -12,6 +12,7 @@ metrics.jsonl, results.json and export/student.{msgpack,json} (`load_extractor(w
 
 from __future__ import annotations
 
+import ast
 import functools
 import json
 import logging
@@ -23,7 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from asymloc_jax import data
+from asymloc_jax import cli, data
 from asymloc_jax.train import checkpointing
 from asymloc_jax.models import presets as models
 from asymloc_jax.train import sharding
@@ -41,15 +42,38 @@ class NonFiniteLoss(FloatingPointError):
 class MetricWriter:
     """metrics.jsonl (+ TensorBoard when tensorboardX is installed)."""
 
-    def __init__(self, workdir, prefix):
+    def __init__(self, workdir, prefix, resume_step=0):
         self.path = os.path.join(workdir, "metrics.jsonl")
         self.prefix = prefix
+        self._drop_replayed(resume_step)
         try:
             from tensorboardX import SummaryWriter
 
             self.tb = SummaryWriter(os.path.join(workdir, "tb", prefix))
         except ImportError:
             self.tb = None
+
+    def _drop_replayed(self, resume_step):
+        """Removes this stage's lines past `resume_step` (logged after the checkpoint the
+        run resumes from, so the replayed steps would repeat them): one line per step."""
+        if not os.path.exists(self.path):
+            return
+        with open(self.path) as f:
+            lines = f.readlines()
+        keep = []
+        for ln in lines:
+            try:
+                rec = json.loads(ln)
+            except json.JSONDecodeError:  # a line cut off by a kill
+                continue
+            if rec.get("stage") == self.prefix and rec.get("step", 0) > resume_step:
+                continue
+            keep.append(ln if ln.endswith("\n") else ln + "\n")
+        if keep != lines:
+            from asymloc_jax import outputs
+
+            with outputs.atomic_path(self.path) as tmp, open(tmp, "w") as f:
+                f.writelines(keep)
 
     def write(self, step, metrics):
         rec = {"stage": self.prefix, "step": int(step), **{k: float(v) for k, v in
@@ -153,8 +177,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     state = ts.create_train_state(variables, tx, cfg.seed)
     ckpt = checkpointing.Checkpointer(os.path.join(stage_dir, "ckpt"), keep=scfg.keep)
     state, start = ckpt.restore_or(state)
-    if start:
-        log.info("resumed %s stage at step %d from %s", stage, start, ckpt.directory)
+    if start:  # printed: absl's verbosity (WARNING, for orbax) hides INFO records
+        print(f"resumed {stage} at step {start} from {ckpt.directory}", flush=True)
     rep = sharding.replicated(mesh)
     state = jax.device_put(state, rep)
     if teacher_vars is not None:
@@ -166,7 +190,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
     stop = total if stop_after is None else min(total, stop_after)
-    writer = MetricWriter(workdir, stage)
+    writer = MetricWriter(workdir, stage, resume_step=start)
     val = validation.Validator(cfg, preset, teacher_vars if not is_teacher else None,
                                source=val_src)
     prefetch = data.Prefetcher(source, cfg.seed, cfg.data.batch_size, cfg.data, start, stop,
@@ -347,15 +371,50 @@ def main(argv):
     return 0
 
 
-def _run():
-    from absl import app, flags
+def flag_error(e):
+    """One line for a config / flag error (ml_collections' 'Did you mean' included)."""
+    text = str(e.args[0]) if isinstance(e, (KeyError, AttributeError)) and e.args else str(e)
+    for _ in range(3):  # KeyError inside AttributeError: quoted reprs nest
+        t = text.strip()
+        if len(t) > 1 and t[0] == t[-1] and t[0] in "'\"":
+            try:
+                text = ast.literal_eval(t)
+                continue
+            except (ValueError, SyntaxError):
+                pass
+        break
+    return "; ".join(ln.strip() for ln in str(text).splitlines() if ln.strip())
+
+
+def _run(argv=None):
+    """`python -m asymloc_jax.train`: flags and config checked in one line (exit 2) before
+    anything else; `--debug` keeps tracebacks."""
+    from absl import flags
     from ml_collections import config_flags
 
+    argv = list(sys.argv if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     config_flags.DEFINE_config_file("config", None, "experiment config file",
                                     lock_config=True)
     flags.DEFINE_string("workdir", None, "output folder (default runs/<config.name>)")
     flags.mark_flags_as_required(["config"])
-    app.run(lambda argv: sys.exit(main(argv)))
+    prog = "python -m asymloc_jax.train"
+    try:
+        rest = flags.FLAGS(argv)
+        flags.FLAGS.config.name  # noqa: B018 - a config file is loaded lazily: load it now
+    except Exception as e:  # noqa: BLE001 - every failure here is the command line's
+        if debug:
+            raise
+        cause = e.__cause__ or e.__context__
+        msg = flag_error(e)
+        if cause is not None and "Did you mean" in str(cause) and "Did you mean" not in msg:
+            msg += "; " + flag_error(cause)
+        if "Did you mean" in msg and msg.startswith("'"):
+            msg = f"unknown config key {msg}"
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(cli.run(main, rest[1:] + (["--debug"] if debug else []), prog=prog))
 
 
 if __name__ == "__main__":
