@@ -80,9 +80,10 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # the held-out photos).
     # eval.folder / eval.list / eval.split: validation photos picked like the training
     # ones (e.g. the `val` split of a manifest); pair i then comes from photo i % n.
-    # Empty: eval.photos.
+    # Empty: eval.photos. eval.figure: after training, draw tt / st / ss matches of the
+    # first validation pair into <workdir>/matches.png.
     c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024, photos="heldout",
-                  folder="", list="", split="",
+                  folder="", list="", split="", figure=False,
                   homography=dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3,
                                   translation=0.0))
     return c

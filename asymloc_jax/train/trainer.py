@@ -24,7 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from asymloc_jax import cli, data
+from asymloc_jax import cli, data, outputs
 from asymloc_jax.train import checkpointing
 from asymloc_jax.models import presets as models
 from asymloc_jax.train import sharding
@@ -334,8 +334,7 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
     os.makedirs(workdir, exist_ok=True)
     record = config_record(cfg, sources[2])
     record_config_changes(record, workdir)
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    outputs.write_json(os.path.join(workdir, "config.json"), record)
     stages = [s.strip() for s in cfg.stages.split(",") if s.strip()]
     for s in stages:
         if s not in ("teacher", "student"):
@@ -346,7 +345,30 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
         if out is None:
             return None
     summary = validation.summary_table(workdir)
+    if cfg.eval.get("figure", False) and "student" in stages and cfg.eval.num_pairs:
+        summary += f"\n\nmatch figure (tt / st / ss on validation pair 0): " \
+                   f"{match_figure(cfg, workdir, sources[1])}"
     return out, summary
+
+
+def match_figure(cfg, workdir, val_source):
+    """<workdir>/matches.png: teacher-teacher, student-teacher and student-student MNN
+    matches of validation pair 0, correct ones (<= 3 px under its H) in green."""
+    import asymloc_jax
+    from asymloc_jax.evaluation import report
+
+    pair = validation.validation_pairs(cfg, val_source)[0]
+    from asymloc_jax.deploy.extractor import Extractor
+
+    teacher = Extractor(cfg.teacher.preset, load_teacher(cfg, workdir))
+    student = asymloc_jax.load_extractor(workdir)
+    path = os.path.join(workdir, "matches.png")
+    with outputs.atomic_path(path) as tmp:
+        report.match_figure(pair["image_a"][..., 0], pair["image_b"][..., 0],
+                            pair["H_ab"], teacher, student, tmp + ".png",
+                            max_keypoints=cfg.eval.max_keypoints)
+        os.replace(tmp + ".png", tmp)
+    return path
 
 
 def main(argv):

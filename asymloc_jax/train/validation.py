@@ -11,7 +11,7 @@ import os
 
 import jax
 
-from asymloc_jax import data
+from asymloc_jax import data, outputs
 from asymloc_jax.evaluation import metrics as evaluation
 
 
@@ -104,20 +104,24 @@ def summary_table(workdir):
             r = json.loads(line)
             if any(k.startswith("val_") for k in r):
                 last[r["stage"]] = r
-    with open(os.path.join(workdir, "results.json"), "w") as f:
-        json.dump(last, f, indent=1)
+    outputs.write_json(os.path.join(workdir, "results.json"), last)
     lines = ["| stage | pairing | acc@1 | acc@3 | acc@5 | MMA@3 | matches |",
              "|---|---|---|---|---|---|---|"]
     for stage, r in last.items():
-        for combo, label in (("tt", "teacher-teacher"), ("st", "student-teacher (asym)"),
-                             ("ss", "student-student (sym)")):
+        # the teacher stage validates the model it trains against itself: its "ss"
+        # record is a teacher-teacher result
+        labels = ((("ss", "teacher-teacher (the teacher this stage trained)"),)
+                  if stage == "teacher" else
+                  (("tt", "teacher-teacher (tt)"), ("st", "student query, teacher map (st)"),
+                   ("ss", "student-student (ss)")))
+        for combo, label in labels:
             if f"val_{combo}_acc@1" in r:
-                # MMA and match counts are absent from runs logged before session 9
+                # MMA and match counts are absent from records of older runs
                 mma, nm = r.get(f"val_{combo}_mma@3"), r.get(f"val_{combo}_matches")
                 cells = [f"{r[f'val_{combo}_acc@{t}']:.3f}" for t in (1, 3, 5)] + [
                     "-" if mma is None else f"{mma:.3f}", "-" if nm is None else f"{nm:.0f}"]
                 lines.append(f"| {stage} | {label} | " + " | ".join(cells) + " |")
     table = "\n".join(lines)
-    with open(os.path.join(workdir, "results.md"), "w") as f:
+    with outputs.atomic_path(os.path.join(workdir, "results.md")) as tmp, open(tmp, "w") as f:
         f.write(table + "\n")
     return table

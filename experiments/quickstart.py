@@ -1,0 +1,32 @@
+r"""The README's main job: distil a 0.17M student from the pretrained XFeat teacher on
+the built-in photos in a few minutes of CPU, then print teacher-teacher (tt), student
+query against the teacher's map (st) and student-student (ss) accuracy on held-out
+pairs, and draw their matches.
+
+    python -m asymloc_jax.train --config experiments/quickstart.py
+
+A short run: the student is far from converged (the shipped `asymloc-xfeat-s170k`
+trained for 10k steps; RESULTS.md). `experiments/xfeat.py` is the full recipe,
+`experiments/silk.py` the SiLK-family entry point (a SiLK teacher must be trained from
+scratch first: no SiLK weights can be had without torch, see docs/training.md).
+"""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import xfeat  # noqa: E402
+
+
+def get_config(arg=None):
+    c = xfeat.get_config(arg)
+    c.name = "quickstart"
+    c.train.steps = 500
+    c.train.log_every = 50
+    c.train.ckpt_every = 250
+    c.train.eval_every = 0  # one validation, at the end
+    c.eval.size = (240, 320)
+    c.eval.num_pairs = 12
+    c.eval.max_keypoints = 1024
+    c.eval.figure = True
+    return c
