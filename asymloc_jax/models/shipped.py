@@ -37,14 +37,33 @@ def load_variables(name):
         return serialization.msgpack_restore(f.read())
 
 
+PATH_KEYS = ("init", "folder", "list", "checkpoint", "workdir")
+
+
+def portable_card(card):
+    """The card with every path of the machine that trained it reduced to a name: an
+    absolute value of a path key (student.init, data.folder, data.list,
+    teacher.checkpoint, ...) becomes its last component (the run's or file's name). The
+    data themselves are identified by the card's file-set hashes, not by paths."""
+    if isinstance(card, dict):
+        return {k: (os.path.basename(os.path.normpath(v))
+                    if k in PATH_KEYS and isinstance(v, str) and os.path.isabs(v)
+                    else portable_card(v)) for k, v in card.items()}
+    if isinstance(card, list):
+        return [portable_card(v) for v in card]
+    return card
+
+
 def save(name, variables, card_dict, directory=None):
-    """Writes a shipped model (atomically: temp file + rename)."""
+    """Writes a shipped model (atomically: temp file + rename); the card goes through
+    portable_card first."""
     from flax import serialization
     import jax
 
     directory = directory or WEIGHTS_DIR
     os.makedirs(directory, exist_ok=True)
     blob = serialization.msgpack_serialize(jax.device_get(variables))
+    card_dict = portable_card(card_dict)
     for ext, data, mode in ((".msgpack", blob, "wb"),
                             (".json", json.dumps(card_dict, indent=1), "w")):
         tmp = os.path.join(directory, f".{name}{ext}.tmp")
