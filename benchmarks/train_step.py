@@ -5,7 +5,6 @@ pipeline's pairs/s (it must be at least 3x what the step consumes).
                                            # (b) silk -> silk-s130k, 164x164 crops, batch 1
 """
 
-import functools
 import os
 import subprocess
 import sys
@@ -40,16 +39,21 @@ def run_case(name, steps=6):
     tx = ts.make_optimizer(cfg.opt)
     state = ts.create_train_state(models.init_variables(student), tx, 0)
     mesh = sharding.make_mesh()
-    fn = jax.jit(functools.partial(ts.train_step, student_net=net, teacher_net=tnet,
-                                   family=fam, tx=tx, loss_cfg=cfg.loss),
-                 donate_argnames=("state",))
+    # the step exactly as the trainer builds it (replicated state and teacher,
+    # out_shardings, donation), so no call after the first compiles again
+    fn, rep = ts.jit_train_step(student_net=net, teacher_net=tnet, family=fam, tx=tx,
+                                loss_cfg=cfg.loss, mesh=mesh)
+    state, tvars = jax.device_put(state, rep), jax.device_put(tvars, rep)
     src = data.ImageSource(None, "train")
+    warm = 2  # compile + one steady call, neither timed
     batches = [sharding.shard_batch(data.make_batch(src, 0, i, bs, cfg.data), mesh)
-               for i in range(steps + 1)]
-    state, m = fn(state, tvars, batches[0])
+               for i in range(steps + warm)]
+    for b in batches[:warm]:
+        state, m = fn(state, tvars, b)
     jax.block_until_ready(m)
+    batches = batches[warm:]
     t = time.perf_counter()
-    for b in batches[1:]:
+    for b in batches:
         state, m = fn(state, tvars, b)
     jax.block_until_ready(m)
     step_rate = steps * bs / (time.perf_counter() - t)

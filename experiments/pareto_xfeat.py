@@ -6,7 +6,7 @@ r"""Figure 5 of RESULTS.md (the Pareto curves) from the shipped XFeat students.
 Every student is evaluated with results_xfeat.py's protocol (held-out synthetic pairs
 from the three held-out photos, the paper's random teacher/student assignment, MNN,
 OpenCV RANSAC 3 px, 2048 keypoints; default 12 sequences per photo = 180 pairs, the set
-of sessions 7-13), student-teacher (st: the asymmetric curve) and student-student (ss:
+of the built-in held-out photos), student-teacher (st: the asymmetric curve) and student-student (ss:
 the symmetric one), and the teacher teacher-teacher. A student is a shipped name or a
 training workdir. A shipped student's evaluation is cached in `--cache/<name>/`
 (tables_xfeat.shipped_folder: a copy of its weights, refreshed with its cache when the

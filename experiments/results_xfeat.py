@@ -129,7 +129,7 @@ def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss"
 def release_compiled():
     """Drop JAX's compiled functions after a student is done. Each student compiles its
     own XLA executables; a dozen in one process exhausted this VM's memory-map limit
-    (LLVM "Cannot allocate memory") in session 4. Cached features are kept."""
+    (LLVM "Cannot allocate memory") (seen 2026-12-15). Cached features are kept."""
     import jax
 
     jax.clear_caches()

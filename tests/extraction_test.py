@@ -116,3 +116,23 @@ def test_opencv_adapter_with_bfmatcher(rnd):
     assert all(k.pt[0] < 40.5 for k in kps_m)
     kp2, d2 = asymloc_jax.to_cv2(rnd.extract(img, 10))
     assert len(kp2) == 10 and d2.shape == (10, 128)
+
+
+def test_subpixel_is_honoured_for_the_xfeat_family_not_ignored():
+    """subpixel=True used to be silently ignored on the XFeat path (identical keypoints).
+    Now it refines the same keypoint set: every refined keypoint lies within half a
+    pixel (per axis) of an integer keypoint of the exact-parity path, and most move."""
+    import asymloc_jax
+
+    img = np.random.default_rng(5).uniform(0, 1, (96, 128)).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 1.5)
+    exact = asymloc_jax.load_extractor("asymloc-xfeat-s50k", max_num_keypoints=64)
+    fine = asymloc_jax.load_extractor("asymloc-xfeat-s50k", max_num_keypoints=64,
+                                      subpixel=True)
+    k0 = exact.extract(img)["keypoints"]
+    k1 = fine.extract(img)["keypoints"]
+    np.testing.assert_array_equal(k0, np.round(k0))  # parity path: integer pixels
+    assert len(k1) == len(k0) > 10
+    d = np.abs(k1[:, None, :] - k0[None, :, :]).max(-1).min(1)  # Chebyshev to nearest
+    assert np.all(d <= 0.5 + 1e-5)
+    assert np.mean(np.abs(k1 - np.round(k1)).max(-1) > 1e-3) > 0.5

@@ -76,16 +76,15 @@ def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):
 
 
 def test_cards_hold_no_paths_of_the_training_machine():
-    card = {"config": {"student": {"init": "/tmp/runs/td0_12k"},
+    card = {"config": {"student": {"init": "/tmp/x/runs/w14k/method=csd"},
                        "data": {"folder": "../shared/data/photos", "list": "/home/u/l.tsv"}},
             "training_chain": [{"config": {"student": {"init": "/srv/x/run_a/"}}}],
             "note": "kept /as written"}
     out = shipped.portable_card(card)
-    assert out["config"]["student"]["init"] == "td0_12k"
+    assert out["config"]["student"]["init"] == "runs/w14k/method=csd"
     assert out["config"]["data"] == {"folder": "../shared/data/photos", "list": "l.tsv"}
     assert out["training_chain"][0]["config"]["student"]["init"] == "run_a"
     assert out["note"] == "kept /as written"
-    import os
     for n in shipped.names():  # every shipped card, as it is in the package
         text = json.dumps(shipped.card(n))
         assert "/tmp/" not in text and "/work/" not in text and "/home/" not in text, n

@@ -92,6 +92,12 @@ class Extractor:
         self._shapes = set()
 
     @property
+    def _official_xfeat(self):
+        """XFeat-family models go through XFeat's own detectAndCompute path (exact parity
+        with subpixel=False; refined keypoints with subpixel=True)."""
+        return self.family.name == "xfeat" and self._dense_fn is None
+
+    @property
     def descriptor_dim(self):
         return self.net.desc_dim
 
@@ -100,11 +106,12 @@ class Extractor:
         if k in self._fns:
             return self._fns[k]
         fam, net = self.family, self.net
-        if fam.name == "xfeat" and self._dense_fn is None:
+        if self._official_xfeat:
             def one(v, img):
                 return xfeat_lib.detect_and_compute(v, img[..., None], top_k=k,
                                                     threshold=self.threshold, net=net,
-                                                    pixel_centre=True)
+                                                    pixel_centre=True,
+                                                    subpixel=self.subpixel)
 
             fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
         else:
@@ -143,7 +150,7 @@ class Extractor:
         elif self.resize_max and max(h, w) > self.resize_max:
             s = self.resize_max / max(h, w)
         m = self.family.input_multiple
-        if self.family.name == "xfeat" and self._dense_fn is None:
+        if self._official_xfeat:
             m = 1  # XFeat resizes to multiples of 32 itself (bilinear, floor), as upstream
         # Floor to the family's multiple, as XFeat itself does (400x600 -> 384x576).
         h2 = max(m, int(h * s) // m * m) if m > 1 else max(1, int(round(h * s)))

@@ -40,14 +40,23 @@ def load_variables(name):
 PATH_KEYS = ("init", "folder", "list", "checkpoint", "workdir")
 
 
+def _run_name(path):
+    """'/tmp/runs/w14k/method=csd' -> 'runs/w14k/method=csd' (from a `runs` folder on);
+    any other absolute path -> its last component."""
+    parts = os.path.normpath(path).split(os.sep)
+    if "runs" in parts:
+        return "/".join(parts[len(parts) - 1 - parts[::-1].index("runs"):])
+    return parts[-1]
+
+
 def portable_card(card):
     """The card with every path of the machine that trained it reduced to a name: an
     absolute value of a path key (student.init, data.folder, data.list,
-    teacher.checkpoint, ...) becomes its last component (the run's or file's name). The
+    teacher.checkpoint, ...) becomes the run's name (from a `runs` folder on) or the
+    file's name. The
     data themselves are identified by the card's file-set hashes, not by paths."""
     if isinstance(card, dict):
-        return {k: (os.path.basename(os.path.normpath(v))
-                    if k in PATH_KEYS and isinstance(v, str) and os.path.isabs(v)
+        return {k: (_run_name(v) if k in PATH_KEYS and isinstance(v, str) and os.path.isabs(v)
                     else portable_card(v)) for k, v in card.items()}
     if isinstance(card, list):
         return [portable_card(v) for v in card]

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from asymloc_jax import keypoints as kp_lib
 from asymloc_jax import sampling
+from asymloc_jax.extraction import subpixel_offsets
 from asymloc_jax.nets import layers
 from asymloc_jax.nets.xfeat import XFeatNet, variables_from_state_dict
 
@@ -97,20 +98,25 @@ def dense_scores(out, shape):
     return K, score
 
 
-def sparse(det_out, desc_out, shape, *, top_k, threshold):
+def sparse(det_out, desc_out, shape, *, top_k, threshold, subpixel=False):
     """XFeat's sparse step on one image's network outputs (no batch axis): 5x5 NMS on the
     keypoint probability above `threshold`, top-K of probability x reliability, bicubic
     descriptors. Keypoints come from det_out and descriptors from desc_out (the same
     outputs for detectAndCompute; two networks for the swap diagnostic).
 
-    shape: (H, W) of the network input. Returns (xy [K, 2] int32 pixels of the input,
-    scores [K], mask [K] bool, descriptors [K, D] L2-normalised).
+    shape: (H, W) of the network input. Returns (xy [K, 2] pixels of the input: int32,
+    or with subpixel=True float32 refined by a 3x3 quadratic fit of log K around each
+    peak (extraction.subpixel_offsets, at most half a pixel per axis) with descriptors
+    sampled at the refined points; scores [K], mask [K] bool, descriptors [K, D]
+    L2-normalised).
     """
     H, W = shape
     K, score = dense_scores(det_out, (H, W))
     cand = kp_lib.nms_mask(K, 2) & (K > threshold)
     xy, vals, mask = kp_lib.top_k_positions(score, cand, top_k)
     mask = mask & (vals > 0)
+    if subpixel:
+        xy = xy.astype(jnp.float32) + subpixel_offsets(K, xy)
     h, w = desc_out["descriptors"].shape[:2]
     uv = xy.astype(jnp.float32) * jnp.array([w / (W - 1), h / (H - 1)]) - 0.5
     desc = sampling.l2_normalize(sampling.bicubic(desc_out["descriptors"], uv))
@@ -118,7 +124,7 @@ def sparse(det_out, desc_out, shape, *, top_k, threshold):
 
 
 def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None,
-                       pixel_centre=False):
+                       pixel_centre=False, subpixel=False):
     """XFeat detectAndCompute for ONE image (jittable; vmap for batches).
 
     Args:
@@ -126,6 +132,8 @@ def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None
       pixel_centre: False reproduces XFeat's rescale x * r exactly (parity); True maps
         back with the package convention (x + 0.5) * r - 0.5 (differs only when the
         image is resized, by 0.5 * (r - 1) px).
+      subpixel: False (parity) keeps XFeat's integer keypoints; True refines them (see
+        `sparse`).
     Returns:
       dict keypoints [K, 2] float32 (x, y) input pixels, scores [K], descriptors [K, 64]
       L2-normalised, mask [K] bool (False for padded entries).
@@ -133,7 +141,8 @@ def detect_and_compute(variables, image, *, top_k=4096, threshold=0.05, net=None
     net = net or XFeatNet()
     x, (rh, rw) = preprocess(image)
     out = jax.tree.map(lambda a: a[0], net.apply(variables, x[None]))
-    xy, vals, mask, desc = sparse(out, out, x.shape[:2], top_k=top_k, threshold=threshold)
+    xy, vals, mask, desc = sparse(out, out, x.shape[:2], top_k=top_k, threshold=threshold,
+                                  subpixel=subpixel)
     r = jnp.array([rw, rh], jnp.float32)
     kpts = xy.astype(jnp.float32) * r
     if pixel_centre:

@@ -6,6 +6,7 @@ The teacher is data: its variables are an argument, run in inference mode under
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -188,3 +189,19 @@ def train_step(state, teacher_vars, batch, *, student_net, teacher_net, family, 
                               opt_state=opt_state)
     metrics = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads)}
     return new_state, metrics
+
+
+def jit_train_step(*, student_net, teacher_net, family, tx, loss_cfg, mesh):
+    """(jitted step, replicated sharding): the step as training runs it. State and
+    teacher variables are to be placed replicated on `mesh` (`jax.device_put(x, rep)`),
+    the batch sharded over its data axis; outputs come back replicated and the state is
+    donated, so every call after the first reuses one compiled program. The trainer
+    and benchmarks/train_step.py both build their step here."""
+    from asymloc_jax.train import sharding
+
+    rep = sharding.replicated(mesh)
+    fn = jax.jit(functools.partial(train_step, student_net=student_net,
+                                   teacher_net=teacher_net, family=family, tx=tx,
+                                   loss_cfg=loss_cfg),
+                 donate_argnames=("state",), out_shardings=(rep, rep))
+    return fn, rep

@@ -13,7 +13,6 @@ metrics.jsonl, results.json and export/student.{msgpack,json} (`load_extractor(w
 from __future__ import annotations
 
 import ast
-import functools
 import json
 import logging
 import math
@@ -179,14 +178,11 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     state, start = ckpt.restore_or(state)
     if start:  # printed: absl's verbosity (WARNING, for orbax) hides INFO records
         print(f"resumed {stage} at step {start} from {ckpt.directory}", flush=True)
-    rep = sharding.replicated(mesh)
+    step_fn, rep = ts.jit_train_step(student_net=net, teacher_net=teacher_net,
+                                     family=family, tx=tx, loss_cfg=loss_cfg, mesh=mesh)
     state = jax.device_put(state, rep)
     if teacher_vars is not None:
         teacher_vars = jax.device_put(teacher_vars, rep)
-    step_fn = jax.jit(functools.partial(ts.train_step, student_net=net,
-                                        teacher_net=teacher_net, family=family, tx=tx,
-                                        loss_cfg=loss_cfg),
-                      donate_argnames=("state",), out_shardings=(rep, rep))
     source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
     stop = total if stop_after is None else min(total, stop_after)

@@ -88,8 +88,8 @@ class Validator:
             s = evaluation.homography_summary([r["error"] for r in recs])
             out.update({f"val_{name}_{k}": v for k, v in s.items() if k != "num_pairs"})
             # MNN matches per pair and the correct ones: a student can be as precise as
-            # another against the teacher yet form fewer mutual matches (RESULTS.md,
-            # session 9), which costs RANSAC accuracy
+            # another against the teacher yet form fewer mutual matches (RESULTS.md),
+            # which costs RANSAC accuracy
             m = evaluation.matching_summary(recs)
             out.update({f"val_{name}_{k}": m[k] for k in ("mma@3", "correct@3", "matches")})
         return out
