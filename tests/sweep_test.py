@@ -29,3 +29,30 @@ def test_sweep_runs_each_setting_and_writes_tables(tmp_path):
     assert "loss.lambda_kd" in md and md.count("\n") == 4
     assert os.path.exists(tmp_path / "sweep.csv")
     assert os.path.exists(tmp_path / "lambda_kd=1" / "export" / "student.json")
+
+
+def test_sweep_list_index_and_collect_for_job_arrays(tmp_path, capsys, monkeypatch):
+    from asymloc_jax import cli
+
+    grid = ["--config", "experiments/xfeat.py:smoke,student=xfeat-s50k", "--grid",
+            "loss.lambda_kd=0,1,2", "--workdir", str(tmp_path), "--set",
+            "eval.num_pairs=1", "train.steps=1"]
+    assert sweep.main(grid + ["--list"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [ln.split("\t")[:2] for ln in lines] == [["0", "lambda_kd=0"], ["1", "lambda_kd=1"],
+                                                   ["2", "lambda_kd=2"]]
+    assert cli.run(sweep.main, grid + ["--index", "3"]) == 2
+    assert "out of range" in capsys.readouterr().err
+    bad = grid[:4] + ["loss.lambda_kdd=0,1"] + grid[5:]
+    assert cli.run(sweep.main, bad + ["--index", "0"]) == 2  # refused before any training
+    assert not os.listdir(tmp_path)
+    require_xfeat_weights()
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "1")
+    assert sweep.main(grid) == 0  # trains setting 1 only
+    assert sorted(os.listdir(tmp_path)) == ["lambda_kd=1"]
+    capsys.readouterr()
+    assert sweep.main(grid + ["--collect"]) == 0
+    out = capsys.readouterr().out
+    assert "unfinished (2 of 3): lambda_kd=0, lambda_kd=2" in out
+    md = open(tmp_path / "sweep.md").read()
+    assert md.count("| 1 |") == 1 and "unfinished, not in the table" in md
