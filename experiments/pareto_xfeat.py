@@ -34,18 +34,16 @@ from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 # (curve label, students smallest first): one recipe per curve, so a curve shows the
 # effect of size alone (RESULTS.md, "Shipped", says how each student was trained)
 CURVES = (
-    ("AsymLoc tau_desc=0", ("asymloc-xfeat-s50k-td0", "asymloc-xfeat-s100k-td0",
-                            "asymloc-xfeat-s170k-td0")),
-    ("AsymLoc", ("asymloc-xfeat-s50k", "asymloc-xfeat-s100k", "asymloc-xfeat-s170k",
-                 "asymloc-xfeat-s500k")),
-    ("CSD", ("csd-xfeat-s170k-14k",)),
+    ("AsymLoc tau_desc=0", ("asymloc-xfeat-s50k", "asymloc-xfeat-s100k")),
+    ("AsymLoc", ("asymloc-xfeat-s170k", "asymloc-xfeat-s500k")),
+    ("CSD", ("csd-xfeat-s170k",)),
     ("Standard", ("standard-xfeat-s170k",)),
 )
 TEACHER = "xfeat"
-PANELS = (("A", "hpatches_acc@3", "gmacs", "held-out acc@3 vs online GMACs"),
-          ("B", "hpatches_acc@3", "per_gmac", "held-out acc@3 per GMAC vs params"),
-          ("C", "hpatches_mma@3", "gmacs", "held-out MMA@3 vs online GMACs"),
-          ("D", "hpatches_mma@3", "per_gmac", "held-out MMA@3 per GMAC vs params"))
+PANELS = (("A", "hpatches_acc@3", "gmacs", "acc@3 vs online GMACs"),
+          ("B", "hpatches_acc@3", "per_gmac", "acc@3 per GMAC vs params"),
+          ("C", "hpatches_mma@3", "gmacs", "MMA@3 vs online GMACs"),
+          ("D", "hpatches_mma@3", "per_gmac", "MMA@3 per GMAC vs params"))
 
 
 def parse_curve(text):
@@ -114,15 +112,19 @@ def main(argv=None):
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=12)
+    ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
+                    help="heldout: the 180 built-in held-out pairs; val: one pair per val "
+                         "photo of the shared corpus (328 pairs)")
     a = ap.parse_args(argv)
     try:
         curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
         folders = {n: tx.shipped_folder(n, a.cache) for _, names in curves for n in names}
     except ValueError as e:
         ap.error(str(e))
-    sets = rx.eval_sets(a.seqs_per_image, a.shared)
-    set_name = rx.heldout_name(a.seqs_per_image)
-    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
+    sets = rx.eval_sets(a.seqs_per_image if a.photos != "val" else 4, a.shared, a.photos)
+    set_name = rx.heldout_name(a.seqs_per_image, a.photos)
+    key = tx.protocol_key(a.seqs_per_image if a.photos != "val" else 4, a.max_keypoints,
+                          sets)
     teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER))
     tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints)
     entries, rows = [], [teacher_row(tt)]

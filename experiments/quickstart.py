@@ -5,8 +5,9 @@ pairs, and draw their matches.
 
     python -m asymloc_jax.train --config experiments/quickstart.py
 
-A short run: the student is far from converged (the shipped `asymloc-xfeat-s170k`
-trained for 10k steps; RESULTS.md). `experiments/xfeat.py` is the full recipe,
+A short run (1,200 steps, about 5k training pairs): the student is far from converged;
+the table's last rows are the shipped `asymloc-xfeat-s170k` (24k steps) on the same
+pairs, for scale (RESULTS.md). `experiments/xfeat.py` is the full recipe,
 `experiments/silk.py` the SiLK-family entry point (a SiLK teacher must be trained from
 scratch first: no SiLK weights can be had without torch, see docs/training.md).
 """
@@ -21,12 +22,14 @@ import xfeat  # noqa: E402
 def get_config(arg=None):
     c = xfeat.get_config(arg)
     c.name = "quickstart"
-    c.train.steps = 500
+    c.train.steps = 1200
     c.train.log_every = 50
-    c.train.ckpt_every = 250
+    c.train.ckpt_every = 300
+    c.loss.tau_desc = 0.0  # every descriptor supervised by L_match (RESULTS.md, Findings)
     c.train.eval_every = 0  # one validation, at the end
     c.eval.size = (240, 320)
     c.eval.num_pairs = 12
     c.eval.max_keypoints = 1024
     c.eval.figure = True
+    c.eval.reference = "asymloc-xfeat-s170k"  # the shipped student, for scale
     return c

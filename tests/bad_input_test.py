@@ -310,3 +310,34 @@ def test_metrics_of_replayed_steps_replace_the_earlier_lines(tmp_path):
         ("teacher", 10), ("teacher", 20), ("teacher", 30), ("teacher", 40),
         ("student", 10), ("student", 20)]
     assert recs[-1]["loss"] == 0.5
+
+
+# ----------------------------------------------------------------------------- pose
+
+
+def test_pose_refuses_missing_images_first_and_records_a_later_failure(tmp_path):
+    from asymloc_jax.evaluation import pose
+
+    class Fake:  # an extractor that must never be reached for the refused list
+        calls = 0
+
+        def extract(self, img, k):
+            Fake.calls += 1
+            rng = np.random.default_rng(Fake.calls)
+            return {"keypoints": rng.uniform(0, 60, (20, 2)).astype(np.float32),
+                    "descriptors": rng.normal(size=(20, 8)).astype(np.float32)}
+
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 1.0
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((48, 64), 100, np.uint8))
+    (tmp_path / "bad.png").write_text("not an image")
+    pair = lambda n0, n1: {"name0": n0, "name1": n1, "K0": K, "K1": K, "T_0to1": T}  # noqa
+    with pytest.raises(FileNotFoundError, match="nope.png"):
+        pose.evaluate_pairs(Fake(), Fake(), [pair("a.png", "a.png"), pair("a.png", "nope.png")],
+                            str(tmp_path), resize=None, progress=False)
+    assert Fake.calls == 0
+    res = pose.evaluate_pairs(Fake(), Fake(), [pair("a.png", "a.png"), pair("a.png", "bad.png")],
+                              str(tmp_path), resize=None, progress=False)
+    assert len(res["pairs"]) == 1 and len(res["failures"]) == 1
+    assert res["failures"][0]["name1"] == "bad.png"

@@ -102,7 +102,7 @@ def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypa
     name = _fake_shipped(tmp_path, monkeypatch)
     ev = {SET: {"st": _metrics(0.30, 0.45), "ss": _metrics(0.25, 0.50)}}
     seen = []
-    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared: {SET: "root"})
+    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos="heldout": {SET: "root"})
     monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, root, k: _metrics(0.42, 0.6))
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n: "teacher")
     monkeypatch.setattr(p.tx, "cached_eval",

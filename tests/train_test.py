@@ -286,7 +286,9 @@ def test_teacher_then_student_stages_with_validation(tmp_path):
     out, table = _run(c, tmp_path / "w")
     res = json.load(open(tmp_path / "w" / "results.json"))
     assert {"teacher", "student"} <= set(res)
-    assert "val_st_acc@3" in res["student"] and "student-teacher" in table
+    assert "val_st_acc@3" in res["student"] and "student query, teacher map (st)" in table
+    # the teacher stage's row says what it measured: the trained teacher against itself
+    assert "| teacher | teacher-teacher (the teacher this stage trained) |" in table
     r = res["student"]
     for combo in ("tt", "st", "ss"):
         # the globally most similar pair is always mutual, so non-empty features give
@@ -375,8 +377,8 @@ def test_summary_table_reads_the_last_validation_of_each_stage(tmp_path):
     with open(tmp_path / "metrics.jsonl", "w") as f:
         f.write("\n".join(json.dumps(r) for r in recs) + "\n")
     lines = validation.summary_table(str(tmp_path)).splitlines()
-    assert lines[2] == "| teacher | teacher-teacher | 0.100 | 0.200 | 0.300 | - | - |"
-    assert lines[3] == ("| student | student-teacher (asym) | 0.000 | 0.750 | 0.500 | "
+    assert lines[2] == "| teacher | teacher-teacher (tt) | 0.100 | 0.200 | 0.300 | - | - |"
+    assert lines[3] == ("| student | student query, teacher map (st) | 0.000 | 0.750 | 0.500 | "
                         "0.500 | 100 |")
     assert json.load(open(tmp_path / "results.json"))["student"]["step"] == 30
 

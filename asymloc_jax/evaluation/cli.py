@@ -190,9 +190,11 @@ def _pose_main(args, q, d):
     print(f"pose pairs={s['num_pairs']} failures={s['failures']} " + " ".join(
         f"auc@{t}={100 * s[f'auc@{t}']:.1f}" for t in (5, 10, 20)))
     res.update(query=args.query, db=args.db, benchmark="pose")
+    for f in res.get("failures", []):
+        print(f"failed {f['name0']} {f['name1']}: {f['error']}", file=sys.stderr)
     if args.out:
         outputs.write_json(args.out, res)
-    return 0
+    return 1 if res.get("failures") else 0
 
 
 if __name__ == "__main__":

@@ -154,24 +154,37 @@ def pose_summary(errors, thresholds=(5, 10, 20)):
 
 def evaluate_pairs(query, db, pairs, image_root, *, resize=(640, 480), threshold=0.5,
                    max_keypoints=4096, progress=True, estimator="opencv"):
-    """image 0 -> db model (map), image 1 -> query model. Returns summary + per pair."""
+    """image 0 -> db model (map), image 1 -> query model. Returns summary + per pair, and
+    the pairs that failed (e.g. an image that cannot be decoded) under "failures"; a
+    missing image is refused before any pair is matched."""
     from tqdm import tqdm
 
     from asymloc_jax import data, matching
 
-    errs, recs = [], []
+    missing = sorted({n for p in pairs for n in (p["name0"], p["name1"])
+                      if not os.path.isfile(os.path.join(image_root, n))})
+    if missing:  # every image is checked before the first pair is matched
+        raise FileNotFoundError(
+            f"{len(missing)} image(s) of the pairs are missing below {image_root}: "
+            f"{', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}")
+    errs, recs, failures = [], [], []
     for p in tqdm(pairs, desc="pose pairs", disable=not progress):
         feats, Ks = [], []
-        for name, K, model in ((p["name0"], p["K0"], db), (p["name1"], p["K1"], query)):
-            path = os.path.join(image_root, name)
-            img = data.read_image(path)
-            h, w = img.shape
-            ks = p.get("K_size", (w, h))
-            if resize:
-                img = cv2.resize(img, resize, interpolation=cv2.INTER_AREA)
-            W, H = img.shape[1], img.shape[0]
-            Ks.append(scale_intrinsics(K, W / ks[0], H / ks[1]))
-            feats.append(model.extract(img, max_keypoints))
+        try:
+            for name, K, model in ((p["name0"], p["K0"], db), (p["name1"], p["K1"], query)):
+                path = os.path.join(image_root, name)
+                img = data.read_image(path)
+                h, w = img.shape
+                ks = p.get("K_size", (w, h))
+                if resize:
+                    img = cv2.resize(img, resize, interpolation=cv2.INTER_AREA)
+                W, H = img.shape[1], img.shape[0]
+                Ks.append(scale_intrinsics(K, W / ks[0], H / ks[1]))
+                feats.append(model.extract(img, max_keypoints))
+        except (ValueError, OSError) as e:  # recorded; the other pairs go on
+            failures.append({"name0": p["name0"], "name1": p["name1"],
+                             "error": f"{type(e).__name__}: {e}"})
+            continue
         pr = matching.match_mnn_numpy(feats[0]["descriptors"], feats[1]["descriptors"])
         fn = estimate_pose_poselib if estimator == "poselib" else estimate_pose
         est = fn(feats[0]["keypoints"][pr[:, 0]].astype(np.float64),
@@ -180,4 +193,4 @@ def evaluate_pairs(query, db, pairs, image_root, *, resize=(640, 480), threshold
         e = pose_error(est, p["T_0to1"])
         errs.append(e)
         recs.append({"name0": p["name0"], "name1": p["name1"], "error": e, "matches": len(pr)})
-    return {"overall": pose_summary(np.array(errs)), "pairs": recs}
+    return {"overall": pose_summary(np.array(errs)), "pairs": recs, "failures": failures}

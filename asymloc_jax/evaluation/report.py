@@ -19,6 +19,8 @@ import sys
 
 import numpy as np
 
+from asymloc_jax import cli, outputs
+
 
 def model_info(name):
     """(label, preset, method) of a preset name, shipped name or workdir."""
@@ -169,7 +171,7 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
         fig.tight_layout(rect=(0, 0.03 + 0.025 * ((len(handles) + 2) // 3), 1, 1))
     else:
         fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    outputs.savefig(fig, path, dpi=150)
     plt.close(fig)
     return path
 
@@ -209,7 +211,7 @@ def match_figure(img0, img1, H_0to1, teacher, student, path, max_keypoints=1024,
                      fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
+    outputs.savefig(fig, path, dpi=dpi)
     plt.close(fig)
     return path
 
@@ -239,10 +241,12 @@ def main(argv=None):
         t = asymloc_jax.load_extractor(a.teacher)
         s = asymloc_jax.load_extractor(a.student)
         i0, i1 = data.read_image(a.matches[0]), data.read_image(a.matches[1])
-        H = np.loadtxt(a.matches[2]).reshape(3, 3)
+        from asymloc_jax.evaluation import hpatches
+
+        H = hpatches.read_homography(a.matches[2], image_size=(i0.shape[1], i0.shape[0]))
         print("wrote", match_figure(i0, i1, H, t, s, os.path.join(a.out, "matches.png")))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli.run(main, prog="python -m asymloc_jax.report"))

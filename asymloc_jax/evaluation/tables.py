@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import os
 
+from asymloc_jax import outputs
+
 
 def write_csv_and_markdown(rows, csv_path, md_path, columns=None, fmt=None):
     """rows: list of dicts. CSV gets every key; Markdown the `columns` (default: all),
@@ -12,7 +14,7 @@ def write_csv_and_markdown(rows, csv_path, md_path, columns=None, fmt=None):
     Returns the Markdown text."""
     cols = list(dict.fromkeys(k for r in rows for k in r))
     os.makedirs(os.path.dirname(os.path.abspath(csv_path)), exist_ok=True)
-    with open(csv_path, "w", newline="") as f:
+    with outputs.atomic_path(csv_path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, cols)
         w.writeheader()
         w.writerows(rows)
@@ -30,6 +32,6 @@ def write_csv_and_markdown(rows, csv_path, md_path, columns=None, fmt=None):
     lines = ["| " + " | ".join(show) + " |", "|" + "---|" * len(show)]
     lines += ["| " + " | ".join(cell(r, c) for c in show) + " |" for r in rows]
     md = "\n".join(lines) + "\n"
-    with open(md_path, "w") as f:
+    with outputs.atomic_path(md_path) as tmp, open(tmp, "w") as f:
         f.write(md)
     return md

@@ -64,15 +64,13 @@ def portable_card(card):
 
 
 def save(name, variables, card_dict, directory=None):
-    """Writes a shipped model (atomically: temp file + rename); the card goes through
-    portable_card first."""
+    """Writes a shipped model or a workdir export (atomically: temp file + rename)."""
     from flax import serialization
     import jax
 
     directory = directory or WEIGHTS_DIR
     os.makedirs(directory, exist_ok=True)
     blob = serialization.msgpack_serialize(jax.device_get(variables))
-    card_dict = portable_card(card_dict)
     for ext, data, mode in ((".msgpack", blob, "wb"),
                             (".json", json.dumps(card_dict, indent=1), "w")):
         tmp = os.path.join(directory, f".{name}{ext}.tmp")
@@ -127,7 +125,7 @@ def ship_workdir(workdir, name, note="", extra=None, directory=None):
     card = {**card, "name": name, "note": note, **(extra or {})}
     card["training_chain"] = training_chain(card)
     card["total_steps"] = sum(int(r["steps"] or 0) for r in card["training_chain"])
-    save(name, variables, card, directory)
+    save(name, variables, portable_card(card), directory)  # chain resolved, then no paths
     return card
 
 

@@ -81,9 +81,11 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # eval.folder / eval.list / eval.split: validation photos picked like the training
     # ones (e.g. the `val` split of a manifest); pair i then comes from photo i % n.
     # Empty: eval.photos. eval.figure: after training, draw tt / st / ss matches of the
-    # first validation pair into <workdir>/matches.png.
+    # first validation pair into <workdir>/matches.png. eval.reference: a shipped
+    # student or workdir evaluated on the same validation pairs at the end, as a row of
+    # the summary table (what a longer training reaches).
     c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024, photos="heldout",
-                  folder="", list="", split="", figure=False,
+                  folder="", list="", split="", figure=False, reference="",
                   homography=dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3,
                                   translation=0.0))
     return c

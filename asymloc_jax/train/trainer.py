@@ -341,10 +341,31 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
         if out is None:
             return None
     summary = validation.summary_table(workdir)
+    if cfg.eval.get("reference", "") and "student" in stages and cfg.eval.num_pairs:
+        summary += "\n" + reference_rows(cfg, workdir, sources[1])
     if cfg.eval.get("figure", False) and "student" in stages and cfg.eval.num_pairs:
         summary += f"\n\nmatch figure (tt / st / ss on validation pair 0): " \
                    f"{match_figure(cfg, workdir, sources[1])}"
     return out, summary
+
+
+def reference_rows(cfg, workdir, val_source):
+    """Table rows (st, ss) of cfg.eval.reference on this run's validation pairs."""
+    import asymloc_jax
+
+    ref = cfg.eval.reference
+    v = validation.Validator(cfg, None, load_teacher(cfg, workdir), source=val_source)
+    ext = asymloc_jax.load_extractor(ref, max_num_keypoints=cfg.eval.max_keypoints)
+    m = v.evaluate(ext, v._extractor(cfg.teacher.preset, v.teacher_vars))
+    steps = ext.info.get("total_steps", ext.info.get("steps", "?"))
+    lines = []
+    for combo, label in (("st", "student query, teacher map (st)"),
+                         ("ss", "student-student (ss)")):
+        cells = [f"{m[f'val_{combo}_acc@{t}']:.3f}" for t in (1, 3, 5)] + [
+            f"{m[f'val_{combo}_mma@3']:.3f}", f"{m[f'val_{combo}_matches']:.0f}"]
+        lines.append(f"| reference {ref} ({steps} steps) | {label} | " + " | ".join(cells)
+                     + " |")
+    return "\n".join(lines)
 
 
 def match_figure(cfg, workdir, val_source):
@@ -358,13 +379,10 @@ def match_figure(cfg, workdir, val_source):
 
     teacher = Extractor(cfg.teacher.preset, load_teacher(cfg, workdir))
     student = asymloc_jax.load_extractor(workdir)
-    path = os.path.join(workdir, "matches.png")
-    with outputs.atomic_path(path) as tmp:
-        report.match_figure(pair["image_a"][..., 0], pair["image_b"][..., 0],
-                            pair["H_ab"], teacher, student, tmp + ".png",
-                            max_keypoints=cfg.eval.max_keypoints)
-        os.replace(tmp + ".png", tmp)
-    return path
+    return report.match_figure(pair["image_a"][..., 0], pair["image_b"][..., 0],
+                               pair["H_ab"], teacher, student,
+                               os.path.join(workdir, "matches.png"),
+                               max_keypoints=cfg.eval.max_keypoints)
 
 
 def main(argv):

@@ -71,12 +71,19 @@ class Validator:
             return {}
         stud = self._extractor(self.preset, {"params": state.params,
                                              "batch_stats": state.batch_stats})
+        teacher = (self._extractor(self.cfg.teacher.preset, self.teacher_vars)
+                   if self.teacher_vars is not None else None)
+        return self.evaluate(stud, teacher)
+
+    def evaluate(self, stud, teacher=None):
+        """val_{ss,tt,st}_* metrics of extractor `stud` (and `teacher`) on the pairs."""
+        if not self.pairs:
+            return {}
         sa, sb = self._features(stud)
         combos = {"ss": (sa, sb)}
-        if self.teacher_vars is not None:
+        if teacher is not None:
             if self._teacher_feats is None:
-                self._teacher_feats = self._features(
-                    self._extractor(self.cfg.teacher.preset, self.teacher_vars))
+                self._teacher_feats = self._features(teacher)
             ta, tb = self._teacher_feats
             combos["tt"] = (ta, tb)
             combos["st"] = (ta, sb)
@@ -110,7 +117,8 @@ def summary_table(workdir):
     for stage, r in last.items():
         # the teacher stage validates the model it trains against itself: its "ss"
         # record is a teacher-teacher result
-        labels = ((("ss", "teacher-teacher (the teacher this stage trained)"),)
+        labels = ((("tt", "teacher-teacher (tt)"),
+                   ("ss", "teacher-teacher (the teacher this stage trained)"))
                   if stage == "teacher" else
                   (("tt", "teacher-teacher (tt)"), ("st", "student query, teacher map (st)"),
                    ("ss", "student-student (ss)")))
