@@ -2,7 +2,7 @@ r"""SiLK family: train a VGGnp-4 teacher from scratch (no SiLK weights can be ha
 then distil the 0.13M student with AsymLoc, on the built-in photos.
 
     python -m asymloc_jax.train --config experiments/silk.py            # ~15 min, 2 CPUs
-    python -m asymloc_jax.train --config experiments/silk.py:smoke --workdir /tmp/s
+    python -m asymloc_jax.train --config experiments/silk.py:smoke --workdir runs/silk_smoke
     python -m asymloc_jax.train --config experiments/silk.py:student=silk-s40k,method=csd
     # official weights instead of the teacher stage:
     python -m asymloc_jax.train --config experiments/silk.py:stages=student \

@@ -3,7 +3,7 @@ imported with --config.teacher.checkpoint=superpoint_v1.pth and stages=student),
 the 0.08M student distilled with AsymLoc.
 
     python -m asymloc_jax.train --config experiments/superpoint.py
-    python -m asymloc_jax.train --config experiments/superpoint.py:smoke --workdir /tmp/sp
+    python -m asymloc_jax.train --config experiments/superpoint.py:smoke --workdir runs/sp_smoke
 """
 
 from asymloc_jax.train import config_lib

@@ -143,11 +143,13 @@ def main(argv=None):
         res = imc.evaluate(q, d, args.data, max_pairs=args.max_pairs, seed=args.seed,
                            max_keypoints=args.max_keypoints)
         print(f"imc mAA={res['mAA']:.3f} over {len(res['scenes'])} scenes")
+        for f in res["failures"]:
+            print(f"failed {f['scene']} {f['pair']}: {f['error']}", file=sys.stderr)
         res.update(query=args.query, db=args.db, benchmark="imc",
                    overall={"mAA": res["mAA"]})
         if args.out:
             outputs.write_json(args.out, res)
-        return 0
+        return 1 if res["failures"] else 0
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
                         resize=args.resize, max_keypoints=args.max_keypoints,
                         ransac_threshold=args.ransac_threshold)

@@ -120,24 +120,38 @@ def estimate_from_matches(k0, k1, K0, K1, threshold=0.25):
 
 def evaluate(query, db, root, *, max_pairs=None, seed=0, max_keypoints=4096,
              threshold=0.25, progress=True):
-    """image 0 of each pair -> db model, image 1 -> query model. {'mAA', 'scenes'}."""
+    """image 0 of each pair -> db model, image 1 -> query model. {'mAA', 'scenes',
+    'failures'}: every scene's files are checked before the first pair; a pair whose
+    image cannot be decoded later is listed under 'failures' and the rest goes on."""
     from tqdm import tqdm
 
     from asymloc_jax import data, matching
 
     scales = scaling_factors(root)
     rng = np.random.default_rng(seed)
-    out = {}
-    for scene in sorted(scales):
+    out, failures, scenes = {}, [], {}
+    for scene in sorted(scales):  # every scene's ground truth and images, before any work
         calib, pairs = load_scene(root, scene)
         if max_pairs and len(pairs) > max_pairs:
             pairs = [pairs[i] for i in rng.choice(len(pairs), max_pairs, replace=False)]
+        missing = sorted({n for p in pairs for n in p if not os.path.isfile(
+            os.path.join(root, scene, "images", n + ".jpg"))})
+        if missing:
+            raise FileNotFoundError(f"IMC scene {scene}: {len(missing)} image(s) of its "
+                                    f"pairs are missing: {', '.join(missing[:10])}")
+        scenes[scene] = (calib, pairs)
+    for scene, (calib, pairs) in scenes.items():
         eq, et = [], []
         for a, b in tqdm(pairs, desc=f"imc {scene}", disable=not progress):
-            fa = db.extract(data.read_image(os.path.join(root, scene, "images", a + ".jpg")),
-                            max_keypoints)
-            fb = query.extract(data.read_image(os.path.join(root, scene, "images",
-                                                            b + ".jpg")), max_keypoints)
+            try:
+                fa = db.extract(data.read_image(os.path.join(root, scene, "images",
+                                                             a + ".jpg")), max_keypoints)
+                fb = query.extract(data.read_image(os.path.join(root, scene, "images",
+                                                                b + ".jpg")), max_keypoints)
+            except (ValueError, OSError) as e:  # recorded; the other pairs go on
+                failures.append({"scene": scene, "pair": [a, b],
+                                 "error": f"{type(e).__name__}: {e}"})
+                continue
             pr = matching.match_mnn_numpy(fa["descriptors"], fb["descriptors"])
             R, t = estimate_from_matches(fa["keypoints"][pr[:, 0]].astype(np.float64),
                                          fb["keypoints"][pr[:, 1]].astype(np.float64),
@@ -148,4 +162,4 @@ def evaluate(query, db, root, *, max_pairs=None, seed=0, max_keypoints=4096,
             et.append(tt)
         out[scene] = {"mAA": maa(eq, et), "num_pairs": len(pairs)}
     return {"mAA": float(np.mean([s["mAA"] for s in out.values()])) if out else 0.0,
-            "scenes": out}
+            "scenes": out, "failures": failures}
