@@ -1,8 +1,10 @@
 """Training throughput (pairs/s) and peak memory of the jitted train step, and the input
 pipeline's pairs/s (it must be at least 3x what the step consumes).
 
-    python benchmarks/train_step.py        # (a) xfeat -> xfeat-s170k, 256x256, batch 8
-                                           # (b) silk -> silk-s130k, 164x164 crops, batch 1
+    python benchmarks/train_step.py        # (a) xfeat -> xfeat-s170k, 128x128, batch 4
+                                           #     (the Table-1 chain's first phase)
+                                           # (b) the same at 256x256, batch 8
+                                           # (c) silk -> silk-s130k, 164x164 crops, batch 1
 """
 
 import os
@@ -20,7 +22,8 @@ from asymloc_jax.train import sharding  # noqa: E402
 from asymloc_jax.train import train_step as ts  # noqa: E402
 from benchmarks.common import header, peak_rss_mb  # noqa: E402
 
-CASES = {"xfeat": ("experiments/xfeat.py", "xfeat", "xfeat-s170k", (256, 256), 8),
+CASES = {"xfeat128": ("experiments/xfeat.py", "xfeat", "xfeat-s170k", (128, 128), 4),
+         "xfeat": ("experiments/xfeat.py", "xfeat", "xfeat-s170k", (256, 256), 8),
          "silk": ("experiments/silk.py", "silk", "silk-s130k", (164, 164), 1)}
 
 

@@ -157,7 +157,8 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
             (lambda v, _: f"{v:g}") if kind == "gmacs" else (lambda v, _: f"{v / 1e6:g}M")))
         ax.set_xlabel("online GMACs at 480x640" if kind == "gmacs" else
                       "online parameters")
-        ax.set_ylabel(metric if kind == "gmacs" else f"{metric} / GMAC")
+        label = metric.split("_", 1)[-1]  # "hpatches_acc@3" -> "acc@3"
+        ax.set_ylabel(label if kind == "gmacs" else f"{label} / GMAC")
         ax.grid(alpha=0.3)
         if legend == "panel":
             ax.legend(fontsize=6)
