@@ -341,3 +341,16 @@ def test_pose_refuses_missing_images_first_and_records_a_later_failure(tmp_path)
                               str(tmp_path), resize=None, progress=False)
     assert len(res["pairs"]) == 1 and len(res["failures"]) == 1
     assert res["failures"][0]["name1"] == "bad.png"
+
+
+def test_extract_warns_about_names_an_hloc_pairs_file_cannot_hold(tmp_path):
+    from asymloc_jax.deploy import extract, hloc_io
+
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    cv2.imwrite(str(imgs / "my photo.png"), np.full((64, 64), 90, np.uint8))
+    with pytest.warns(UserWarning, match="whitespace.*'my photo.png'"):
+        r = extract.run(MODEL, str(imgs), str(tmp_path / "f.h5"), max_keypoints=16,
+                        progress=False)
+    assert r["written"] == ["my photo.png"]
+    assert hloc_io.list_names(str(tmp_path / "f.h5")) == ["my photo.png"]
