@@ -246,8 +246,8 @@ def to_uint8(img):
     return np.round(to_gray(img) * 255.0).astype(np.uint8)
 
 
-def read_image_u8(path):
-    """Reads a file as HxW uint8 grey; raises ValueError naming it if unreadable."""
+def _imread(path):
+    """cv2.imread(path, UNCHANGED), refusing a missing, empty or undecodable file by name."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"image {path!r} not found")
     if os.path.getsize(path) == 0:
@@ -255,6 +255,12 @@ def read_image_u8(path):
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"image {path!r} is unreadable or corrupt")
+    return img
+
+
+def read_image_u8(path):
+    """Reads a file as HxW uint8 grey; raises ValueError naming it if unreadable."""
+    img = _imread(path)
     if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] >= 3:
         return cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
     if img.ndim == 3 and img.shape[2] >= 3:
@@ -264,13 +270,7 @@ def read_image_u8(path):
 
 def read_image(path):
     """Reads a file as grey float [0, 1]; raises ValueError naming it if unreadable."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"image {path!r} not found")
-    if os.path.getsize(path) == 0:
-        raise ValueError(f"image {path!r} is empty (0 bytes)")
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"image {path!r} is unreadable or corrupt")
+    img = _imread(path)
     if img.ndim == 3 and img.shape[2] >= 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
     return to_gray(img)

@@ -41,7 +41,7 @@ PATH_KEYS = ("init", "folder", "list", "checkpoint", "workdir")
 
 
 def _run_name(path):
-    """'/tmp/runs/w14k/method=csd' -> 'runs/w14k/method=csd' (from a `runs` folder on);
+    """'/any/where/runs/w14k/method=csd' -> 'runs/w14k/method=csd' (from a `runs` folder on);
     any other absolute path -> its last component."""
     parts = os.path.normpath(path).split(os.sep)
     if "runs" in parts:
