@@ -1,14 +1,13 @@
-"""Training data on the host: images, crops, homographic pairs, photometric augmentation.
+"""Training data on the host: image folders and lists, decoding, a byte-bounded cache,
+crops.
 
-A batch is a dict of NumPy arrays:
-    image_a [B, h, w, 1] float32 in [0, 1]   the crop
-    image_b [B, h, w, 1] float32             the crop warped by H_ab, then augmented
-    H_ab    [B, 3, 3] float32                maps A pixels to B pixels
-    valid_b [B, h, w] bool                   B pixels whose source lies inside A
-
-Sample i of step s is generated from a NumPy Generator seeded by (seed, s, i) and a
-JAX key folded the same way, so a run resumed at step s sees exactly the batches it
-would have seen (the iterator's whole state is the step number).
+The host only decodes and crops: the crops of step s are a dict
+    crop [B, h, w] uint8
+with crop i drawn from a NumPy Generator seeded by (seed, s, i) (make_crops); the train
+step makes the homographic pairs and augments them on the device (asymloc_jax/pairs.py)
+from keys folded the same way, so a run resumed at step s sees exactly the batches it
+would have seen (the iterator's whole state is the step number). Validation pairs are
+made here with OpenCV (eval_pair), the fixed evaluation protocol.
 """
 
 from __future__ import annotations
@@ -409,7 +408,7 @@ def training_source(data_cfg):
                        cache_mb=data_cfg.get("cache_mb", 512))
 
 
-# ----------------------------------------------------------------------------- augmentation
+# ----------------------------------------------------------------------------- crops
 def random_crop(rng, img, size):
     """Crop of (h, w); smaller images are reflect-padded first."""
     h, w = size
@@ -422,48 +421,37 @@ def random_crop(rng, img, size):
     return img[y:y + h, x:x + w]
 
 
-def photometric(rng, img, cfg):
-    """SiLK recipe A on a grey float image (docs/silk.md 4.2), each op with its p."""
-    if rng.random() > cfg.p_any:
-        return img
-    x = img.astype(np.float32)
-    if rng.random() < cfg.p_gamma:
-        x = np.power(np.clip(x, 0, 1), rng.uniform(*cfg.gamma))
-    if rng.random() < cfg.p_hsv:  # value shift (hue / saturation do not survive grey)
-        x = x + rng.uniform(*cfg.value_shift) / 255.0
-    if rng.random() < cfg.p_blur:
-        k = int(rng.integers(cfg.blur[0] // 2, cfg.blur[1] // 2 + 1)) * 2 + 1
-        x = cv2.blur(x, (k, k))
-    if rng.random() < cfg.p_motion_blur:
-        k = int(rng.integers(cfg.motion_blur[0] // 2, cfg.motion_blur[1] // 2 + 1)) * 2 + 1
-        kern = np.zeros((k, k), np.float32)
-        kern[k // 2] = 1.0
-        rot = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), rng.uniform(0, 180), 1.0)
-        kern = cv2.warpAffine(kern, rot, (k, k))
-        x = cv2.filter2D(x, -1, kern / max(kern.sum(), 1e-6))
-    if rng.random() < cfg.p_brightness_contrast:
-        b = rng.uniform(*cfg.brightness)
-        c = 1.0 + rng.uniform(*cfg.contrast)
-        x = (x - 0.5) * c + 0.5 + b
-    if rng.random() < cfg.p_noise:
-        var = rng.uniform(*cfg.noise_var) / 255.0 ** 2
-        x = x + rng.normal(0, np.sqrt(var), x.shape).astype(np.float32)
-    return np.clip(x, 0.0, 1.0)
-
-
 _sample_H = jax.jit(geometry.sample_homography, static_argnames=("image_size", "scale",
                                                                   "tilt", "rotation",
                                                                   "translation"))
 
 
-def make_pair(source, seed, step, i, cfg, image_index=None):
-    """One training pair (see module docstring) from (seed, step, i); `image_index`
-    overrides the photo the pair's generator draws (the rest of the draws unchanged)."""
+def crop_of(source, seed, step, i, crop, image_index=None):
+    """The uint8 crop [h, w] of pair i of step `step`: photo and offset drawn from a
+    NumPy Generator seeded by (seed, step, i); `image_index` overrides the photo."""
     rng = np.random.default_rng([seed, step, i])
-    crop = tuple(cfg.crop)
     j = int(rng.integers(len(source)))
     img = source.get_u8(j if image_index is None else image_index)
-    a = random_crop(rng, img, crop).astype(np.float32) / 255.0
+    return random_crop(rng, img, tuple(crop))
+
+
+def make_crops(source, seed, step, batch_size, crop, rows=None):
+    """{"crop": uint8 [hi - lo, h, w]}: the crops of pairs lo..hi-1 (rows, default all
+    batch_size) of step `step`; the train step makes the pairs from them on the device
+    (asymloc_jax/pairs.py). A process of a multi-process run makes only its rows
+    (sharding.local_rows); crop i is the same whichever process makes it."""
+    lo, hi = rows or (0, batch_size)
+    return {"crop": np.stack([crop_of(source, seed, step, i, crop) for i in range(lo, hi)])}
+
+
+def eval_pair(source, seed, step, i, cfg, image_index=None):
+    """One validation pair, without augmentation, made on the host with OpenCV (the
+    fixed evaluation protocol: the pairs every recorded validation number was measured
+    on): the crop of (seed, step, i) and its warp by the H drawn from the key folded
+    from (seed, step, i). cfg: a data config (crop, homography). Returns the batch
+    dict of pairs.py for one pair (image_a [h, w, 1], image_b, H_ab [3, 3], valid_b)."""
+    crop = tuple(cfg.crop)
+    a = crop_of(source, seed, step, i, crop, image_index).astype(np.float32) / 255.0
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), step), i)
     H = np.asarray(_sample_H(key, crop, scale=tuple(cfg.homography.scale),
                              tilt=cfg.homography.tilt, rotation=cfg.homography.rotation,
@@ -472,35 +460,27 @@ def make_pair(source, seed, step, i, cfg, image_index=None):
     b = cv2.warpPerspective(a, H, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
     valid = cv2.warpPerspective(np.ones_like(a), H, (w, h), flags=cv2.INTER_NEAREST,
                                 borderValue=0) > 0.5
-    aug = cfg.augment
-    if aug.enabled:
-        a_aug, b = photometric(rng, a, aug), photometric(rng, b, aug)
-    else:
-        a_aug = a
-    return {"image_a": a_aug[..., None], "image_b": b[..., None],
+    return {"image_a": a[..., None], "image_b": b[..., None],
             "H_ab": H.astype(np.float32), "valid_b": valid}
 
 
-def make_batch(source, seed, step, batch_size, cfg):
-    items = [make_pair(source, seed, step, i, cfg) for i in range(batch_size)]
-    return {k: np.stack([it[k] for it in items]) for k in items[0]}
-
-
 class Prefetcher:
-    """Iterates batches for steps [start, stop) with a thread pool working ahead."""
+    """Iterates the crops (make_crops; rows `rows` of each batch, default all) of steps
+    [start, stop) with a thread pool working ahead."""
 
-    def __init__(self, source, seed, batch_size, cfg, start, stop, workers=2, ahead=4):
-        self.args = (source, seed, batch_size, cfg)
+    def __init__(self, source, seed, batch_size, cfg, start, stop, workers=2, ahead=4,
+                 rows=None):
+        self.args = (source, seed, batch_size, tuple(cfg.crop), rows)
         self.pool = cf.ThreadPoolExecutor(max_workers=workers)
         self.next_step, self.stop, self.ahead = start, stop, ahead
         self.futures = {}
         self._fill(start)
 
     def _fill(self, step):
-        src, seed, bs, cfg = self.args
+        src, seed, bs, crop, rows = self.args
         for s in range(step, min(step + self.ahead, self.stop)):
             if s not in self.futures:
-                self.futures[s] = self.pool.submit(make_batch, src, seed, s, bs, cfg)
+                self.futures[s] = self.pool.submit(make_crops, src, seed, s, bs, crop, rows)
 
     def __iter__(self):
         return self

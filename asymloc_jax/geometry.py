@@ -29,7 +29,7 @@ def apply_homography(H, pts):
     """Warps points. H: [3, 3]; pts: [N, 2] (x, y) -> [N, 2].
 
     Points that land at infinity (w ~ 0) come back as NaN-free large values; use
-    `points_in_front` to mask them.
+    `points_in_front` to mask them and the ones behind the target camera.
     """
     p = to_homogeneous(pts) @ H.T
     w = p[..., 2:3]
@@ -37,9 +37,21 @@ def apply_homography(H, pts):
     return p[..., :2] / w
 
 
-def points_in_front(H, pts):
-    """[N] bool: the warped homogeneous coordinate is positive (not behind the camera)."""
-    return (to_homogeneous(pts) @ H.T)[..., 2] > 1e-12
+def points_in_front(H, pts, target_size):
+    """[N] bool: points pts [N, 2] of the source lie on the same side of H's vanishing
+    line (w = 0) as the source point that H maps to the centre of the target image of
+    `target_size` (h, w), which the target sees: those are imaged in front of the
+    target's camera, the others behind it.
+
+    A homography is defined up to scale, sign included, so the sign of w alone says
+    nothing: a sampled H normalised to H33 = 1 has w < 0 at every visible point in
+    about 10% of SiLK-style samples (tests/geometry_test.py)."""
+    h, w = target_size
+    centre = jnp.array([[(w - 1) / 2.0, (h - 1) / 2.0]], H.dtype)
+    ref = apply_homography(jnp.linalg.inv(H), centre)  # [1, 2], the source point
+    w_ref = (to_homogeneous(ref) @ H.T)[0, 2]
+    w_pts = (to_homogeneous(pts) @ H.T)[..., 2]
+    return w_pts * jnp.sign(w_ref) > 1e-12
 
 
 def compose(H_1to2, H_0to1):
@@ -208,7 +220,7 @@ def warp_image(image, H_0to1, out_size):
     grid = pixel_grid(h1, w1)
     H_1to0 = jnp.linalg.inv(H_0to1)
     src = apply_homography(H_1to0, grid)
-    front = points_in_front(H_1to0, grid)
+    front = points_in_front(H_0to1, src, (h1, w1))
     vals = sampling.bilinear(image, src)
     inside = ((src[:, 0] >= -0.5) & (src[:, 0] <= w0 - 0.5) & (src[:, 1] >= -0.5)
               & (src[:, 1] <= h0 - 0.5) & front)
@@ -306,7 +318,7 @@ def dense_mutual_correspondences(shape0, shape1, H_0to1, *, stride=1.0, offset=0
         cells = pixel_grid(hs, ws)
         pts = cells * stride + offset
         q = (apply_homography(H, pts) - offset) / stride
-        ok = points_in_front(H, pts)
+        ok = points_in_front(H, pts, (hd * stride, wd * stride))
         qi = jnp.floor(q + 0.5).astype(jnp.int32)
         inside = (qi[:, 0] >= 0) & (qi[:, 0] < wd) & (qi[:, 1] >= 0) & (qi[:, 1] < hd) & ok
         return jnp.where(inside, qi[:, 1] * wd + qi[:, 0], -1)

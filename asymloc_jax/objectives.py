@@ -97,7 +97,7 @@ def pair_positions(key, teacher_a, image_shape, H_ab, valid_b, n, per_cell=False
             jnp.ones(image_shape)
         pos_a = sample_positions(key, jax.lax.stop_gradient(weight), n, image_shape)
     pos_b = geometry.apply_homography(H_ab, pos_a)
-    ok = geometry.points_in_front(H_ab, pos_a)
+    ok = geometry.points_in_front(H_ab, pos_a, valid_b.shape)
     vb = sampling.nearest(valid_b[..., None].astype(jnp.float32), pos_b)[:, 0] > 0.5
     return pos_a, pos_b, ok & vb
 

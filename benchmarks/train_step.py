@@ -45,11 +45,12 @@ def run_case(name, steps=6):
     # the step exactly as the trainer builds it (replicated state and teacher,
     # out_shardings, donation), so no call after the first compiles again
     fn, rep = ts.jit_train_step(student_net=net, teacher_net=tnet, family=fam, tx=tx,
-                                loss_cfg=cfg.loss, mesh=mesh)
+                                loss_cfg=cfg.loss, mesh=mesh, data_cfg=cfg.data)
     state, tvars = jax.device_put(state, rep), jax.device_put(tvars, rep)
     src = data.ImageSource(None, "train")
     warm = 2  # compile + one steady call, neither timed
-    batches = [sharding.shard_batch(data.make_batch(src, 0, i, bs, cfg.data), mesh)
+    # the host's crops; the step makes the pairs on the device, as in training
+    batches = [sharding.shard_batch(data.make_crops(src, 0, i, bs, crop), mesh)
                for i in range(steps + warm)]
     for b in batches[:warm]:
         state, m = fn(state, tvars, b)

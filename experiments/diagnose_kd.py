@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import data, objectives  # noqa: E402
+from asymloc_jax import data, objectives, pairs  # noqa: E402
 from asymloc_jax.train import config_lib  # noqa: E402
 from asymloc_jax.models import presets as models  # noqa: E402
 from asymloc_jax.train import trainer as train  # noqa: E402
@@ -77,8 +77,10 @@ def teacher_samples(cfg, teacher, batches, modes):
     src = data.training_source(cfg.data)
     bsz = cfg.data.batch_size
     out = {name: [] for name, _, _ in modes}
+    make_pairs = jax.jit(lambda k, s, c: pairs.make_batch(k, s, c, cfg.data))
     for step in range(batches):
-        batch = data.make_batch(src, cfg.seed, step, bsz, cfg.data)
+        crops = data.make_crops(src, cfg.seed, step, bsz, cfg.data.crop)["crop"]
+        batch = make_pairs(jax.random.key(cfg.seed), step, crops)
         images = jnp.concatenate([batch["image_a"], batch["image_b"]], 0)
         arr, consts = ts.split_dense(fam.dense(tnet, tnet.apply(tvars, images, train=False)))
         for i in range(bsz):

@@ -48,24 +48,27 @@ def test_grey_rgba_16bit_and_small_images(tmp_path):
         assert im.shape == (20, 30) and im.dtype == np.float32
         assert 0.0 <= im.min() and im.max() <= 1.0
     src = data.ImageSource(str(tmp_path))
-    b = data.make_batch(src, 0, 0, 2, _cfg())  # crops larger than the images
-    assert b["image_a"].shape == (2, 48, 48, 1)
+    b = data.make_crops(src, 0, 0, 2, (48, 48))  # crops larger than the images
+    assert b["crop"].shape == (2, 48, 48) and b["crop"].dtype == np.uint8
 
 
-def test_pairs_are_reproducible_and_consistent_with_H():
+def test_crops_are_a_function_of_seed_step_and_index():
+    src = data.ImageSource(None, "train")
+    c1 = data.make_crops(src, 3, 7, 4, (48, 48))["crop"]
+    np.testing.assert_array_equal(c1, data.make_crops(src, 3, 7, 4, (48, 48))["crop"])
+    # a process making rows 2..3 makes exactly those rows of the global batch
+    np.testing.assert_array_equal(c1[2:], data.make_crops(src, 3, 7, 4, (48, 48),
+                                                          rows=(2, 4))["crop"])
+    assert not np.array_equal(c1, data.make_crops(src, 3, 8, 4, (48, 48))["crop"])
+
+
+def test_eval_pair_is_the_crop_warped_by_opencv():
     src = data.ImageSource(None, "train")
     cfg = _cfg()
-    b1 = data.make_batch(src, 3, 7, 2, cfg)
-    b2 = data.make_batch(src, 3, 7, 2, cfg)
-    for k in b1:
-        np.testing.assert_array_equal(b1[k], b2[k])
-    b3 = data.make_batch(src, 3, 8, 2, cfg)
-    assert not np.array_equal(b1["H_ab"], b3["H_ab"])
-    # Without augmentation, B is exactly A warped by H (OpenCV convention).
-    with cfg.unlocked():
-        cfg.augment.enabled = False
-    p = data.make_pair(src, 0, 0, 0, cfg)
-    ref = cv2.warpPerspective(p["image_a"][..., 0], p["H_ab"].astype(np.float64), (48, 48))
+    p = data.eval_pair(src, 0, 0, 0, cfg)
+    a = data.crop_of(src, 0, 0, 0, cfg.crop).astype(np.float32) / 255.0
+    np.testing.assert_array_equal(p["image_a"][..., 0], a)
+    ref = cv2.warpPerspective(a, p["H_ab"].astype(np.float64), (48, 48))
     np.testing.assert_allclose(p["image_b"][..., 0], ref, atol=1e-6)
     assert p["valid_b"].mean() > 0.2
 
@@ -73,17 +76,10 @@ def test_pairs_are_reproducible_and_consistent_with_H():
 def test_prefetcher_yields_steps_in_order():
     src = data.ImageSource(None, "train")
     pf = data.Prefetcher(src, 0, 2, _cfg(), start=3, stop=6, workers=2)
-    steps = [s for s, _ in pf]
-    assert steps == [3, 4, 5]
-
-
-def test_photometric_augmentation_is_seeded_and_bounded():
-    cfg = _cfg().augment
-    img = np.random.default_rng(0).uniform(0, 1, (32, 32)).astype(np.float32)
-    a = data.photometric(np.random.default_rng(5), img, cfg)
-    b = data.photometric(np.random.default_rng(5), img, cfg)
-    np.testing.assert_array_equal(a, b)
-    assert a.min() >= 0 and a.max() <= 1
+    got = list(pf)
+    assert [s for s, _ in got] == [3, 4, 5]
+    np.testing.assert_array_equal(got[1][1]["crop"],
+                                  data.make_crops(src, 0, 4, 2, _cfg().crop)["crop"])
 
 
 def _have_photo_wheels():

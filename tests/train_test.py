@@ -40,9 +40,9 @@ def _setup(c, mesh):
     state = ts.create_train_state(models.init_variables(c.student.preset), tx, 0)
     tvars = models.init_variables(c.teacher.preset, seed=1)
     fn = jax.jit(functools.partial(ts.train_step, student_net=net, teacher_net=tnet,
-                                   family=fam, tx=tx, loss_cfg=c.loss))
+                                   family=fam, tx=tx, loss_cfg=c.loss, data_cfg=c.data))
     src = data.ImageSource(None, "train")
-    batch = data.make_batch(src, 0, 0, 4, c.data)
+    batch = data.make_crops(src, 0, 0, 4, c.data.crop)
     rep = sharding.replicated(mesh)
     return (fn, jax.device_put(state, rep), jax.device_put(tvars, rep),
             sharding.shard_batch(batch, mesh), tvars)
@@ -70,7 +70,7 @@ def test_four_devices_match_one_device():
         c.opt.b1 = 0.0
     fn1, s1, t1, b1, _ = _setup(c, sharding.make_mesh(1))
     fn4, s4, t4, b4, _ = _setup(c, sharding.make_mesh(4))
-    assert len(b4["image_a"].sharding.device_set) == 4
+    assert len(b4["crop"].sharding.device_set) == 4
     n1, m1 = fn1(s1, t1, b1)
     n4, m4 = fn4(s4, t4, b4)
     assert float(m1["loss"]) == pytest.approx(float(m4["loss"]), abs=1e-5)
@@ -87,7 +87,7 @@ def test_no_retracing_across_steps():
     @chex.assert_max_traces(n=1)
     def step(state, tv, batch):
         return ts.train_step(state, tv, batch, student_net=net, teacher_net=tnet, family=fam,
-                             tx=tx, loss_cfg=c.loss)
+                             tx=tx, loss_cfg=c.loss, data_cfg=c.data)
 
     fn = jax.jit(step)
     _, state, tv, batch, _ = _setup(c, sharding.make_mesh(1))

@@ -72,8 +72,19 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
                warmup_steps=0, decay_steps=0, end_lr_frac=0.0, ema_decay=0.0)
     c.opt = dict(opt)
     c.teacher_opt = dict(opt)
-    c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
-    c.teacher_train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3)
+    # train.stop_after > 0: this invocation ends after that many more steps, with a
+    # checkpoint (a job under a time limit); rerunning the command resumes the stage.
+    c.train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3,
+                   stop_after=0)
+    c.teacher_train = dict(steps=steps, log_every=10, ckpt_every=100, eval_every=0, keep=3,
+                           stop_after=0)
+    # Several processes (hosts): dist.coordinator="HOST:PORT" (process 0's address),
+    # dist.num_processes=N, dist.process_id=I on each; or dist.auto=True for JAX's
+    # cluster detection (SLURM, Open MPI, Kubernetes, TPU). dist.timeout_s: how long
+    # start-up waits for every process. The run is the same for any process count
+    # (train/distributed.py).
+    c.dist = dict(coordinator="", num_processes=1, process_id=0, auto=False,
+                  timeout_s=300)
     # Validation pairs under milder, HPatches-like viewpoint changes, from the held-out
     # photos (eval.photos="heldout") or from the training images ("train": other crops
     # and homographies of data.folder / data.builtin, for choices that must not look at

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from asymloc_jax import objectives
+from asymloc_jax import objectives, pairs
 from asymloc_jax.extraction import split_dense  # noqa: F401 (re-used by experiments)
 
 
@@ -143,16 +143,24 @@ def _split_ab(tree, b):
 
 
 def train_step(state, teacher_vars, batch, *, student_net, teacher_net, family, tx,
-               loss_cfg):
+               loss_cfg, data_cfg=None):
     """One optimisation step over a batch of pairs.
 
     Args:
       state: TrainState of the student.
       teacher_vars: frozen teacher variables (or None for method 'standard').
-      batch: dict image_a/image_b [B, h, w, 1], H_ab [B, 3, 3], valid_b [B, h, w].
+      batch: the host's crops {"crop": uint8 [B, h, w]} (data.make_crops), from which
+        the pairs of step state.step are made here (pairs.make_batch with data_cfg, the
+        config's data block); or ready pairs {image_a/image_b [B, h, w, 1], H_ab
+        [B, 3, 3], valid_b [B, h, w]} (notebooks, diagnostics).
     Returns:
       (new_state, metrics dict of scalars).
     """
+    if "crop" in batch:
+        if data_cfg is None:
+            raise ValueError("a batch of crops needs data_cfg (config.data) to make pairs")
+        batch = pairs.make_batch(jax.random.wrap_key_data(state.rng), state.step,
+                                 batch["crop"], data_cfg)
     b = batch["image_a"].shape[0]
     images = jnp.concatenate([batch["image_a"], batch["image_b"]], axis=0)
     key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
@@ -191,10 +199,11 @@ def train_step(state, teacher_vars, batch, *, student_net, teacher_net, family, 
     return new_state, metrics
 
 
-def jit_train_step(*, student_net, teacher_net, family, tx, loss_cfg, mesh):
+def jit_train_step(*, student_net, teacher_net, family, tx, loss_cfg, mesh, data_cfg=None):
     """(jitted step, replicated sharding): the step as training runs it. State and
     teacher variables are to be placed replicated on `mesh` (`jax.device_put(x, rep)`),
-    the batch sharded over its data axis; outputs come back replicated and the state is
+    the batch (crops, with data_cfg = config.data) sharded over its data axis; outputs
+    come back replicated and the state is
     donated, so every call after the first reuses one compiled program. The trainer
     and benchmarks/train_step.py both build their step here."""
     from asymloc_jax.train import sharding
@@ -202,6 +211,6 @@ def jit_train_step(*, student_net, teacher_net, family, tx, loss_cfg, mesh):
     rep = sharding.replicated(mesh)
     fn = jax.jit(functools.partial(train_step, student_net=student_net,
                                    teacher_net=teacher_net, family=family, tx=tx,
-                                   loss_cfg=loss_cfg),
+                                   loss_cfg=loss_cfg, data_cfg=data_cfg),
                  donate_argnames=("state",), out_shardings=(rep, rep))
     return fn, rep

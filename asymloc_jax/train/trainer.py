@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from asymloc_jax import cli, data, outputs
-from asymloc_jax.train import checkpointing
+from asymloc_jax.train import checkpointing, distributed
 from asymloc_jax.models import presets as models
 from asymloc_jax.train import sharding
 from asymloc_jax.models import shipped
@@ -167,43 +167,51 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
             raise ValueError("student and teacher descriptor dimensions differ")
         teacher_vars = load_teacher(cfg, workdir)
     mesh = mesh or sharding.make_mesh()
+    main = distributed.is_main()
+    rows = sharding.local_rows(mesh, cfg.data.batch_size)
     opt_cfg = cfg.opt if not is_teacher else cfg.teacher_opt
     tx = ts.make_optimizer(opt_cfg, scfg.steps)
     lr_at = ts.make_schedule(opt_cfg, scfg.steps)
     variables = models.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
     if not is_teacher and cfg.student.init:
         variables = init_from(cfg.student.init, preset, variables)
-    state = ts.create_train_state(variables, tx, cfg.seed)
+    # replicated over every device of every process before the restore, so that Orbax
+    # restores into that layout whatever the process count of the run that saved it
+    state = sharding.replicate(ts.create_train_state(variables, tx, cfg.seed), mesh)
     ckpt = checkpointing.Checkpointer(os.path.join(stage_dir, "ckpt"), keep=scfg.keep)
     state, start = ckpt.restore_or(state)
-    if start:  # printed: absl's verbosity (WARNING, for orbax) hides INFO records
+    if start and main:  # printed: absl's verbosity (WARNING, for orbax) hides INFO records
         print(f"resumed {stage} at step {start} from {ckpt.directory}", flush=True)
     step_fn, rep = ts.jit_train_step(student_net=net, teacher_net=teacher_net,
-                                     family=family, tx=tx, loss_cfg=loss_cfg, mesh=mesh)
-    state = jax.device_put(state, rep)
+                                     family=family, tx=tx, loss_cfg=loss_cfg, mesh=mesh,
+                                     data_cfg=cfg.data)
+    teacher_host = teacher_vars
     if teacher_vars is not None:
-        teacher_vars = jax.device_put(teacher_vars, rep)
+        teacher_vars = sharding.replicate(teacher_vars, mesh)
     source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
+    if stop_after is None and scfg.get("stop_after", 0):
+        stop_after = start + scfg.stop_after
     stop = total if stop_after is None else min(total, stop_after)
-    writer = MetricWriter(workdir, stage, resume_step=start)
-    val = validation.Validator(cfg, preset, teacher_vars if not is_teacher else None,
-                               source=val_src)
+    writer = MetricWriter(workdir, stage, resume_step=start) if main else None
+    val = (validation.Validator(cfg, preset, teacher_host if not is_teacher else None,
+                                source=val_src) if main else None)
     prefetch = data.Prefetcher(source, cfg.seed, cfg.data.batch_size, cfg.data, start, stop,
-                               workers=cfg.data.workers)
+                               workers=cfg.data.workers, rows=rows)
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=start, desc=f"{stage} {preset}", unit="step",
-               disable=not cfg.progress, dynamic_ncols=True)
+               disable=not (cfg.progress and main), dynamic_ncols=True)
     t0, seen = time.perf_counter(), 0
     last_good = start
     try:
         for step, batch in prefetch:
-            state, metrics = step_fn(state, teacher_vars, sharding.shard_batch(batch, mesh))
+            state, metrics = step_fn(state, teacher_vars,
+                                     sharding.shard_batch(batch, mesh, cfg.data.batch_size))
             seen += cfg.data.batch_size
             done = step + 1
             if done % scfg.log_every == 0 or done == stop:
-                m = jax.device_get(metrics)
+                m = sharding.to_host(metrics)
                 if not all(math.isfinite(float(v)) for v in m.values()):
                     raise NonFiniteLoss(
                         f"non-finite loss at step {done} of stage {stage} "
@@ -212,33 +220,39 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
                 rate = seen / (time.perf_counter() - t0)
                 m["pairs_per_s"] = rate
                 m["lr"] = float(lr_at(step))  # the rate this step's update used
-                writer.write(done, m)
+                if main:
+                    writer.write(done, m)
                 bar.set_postfix(loss=f"{float(m['loss']):.3f}", pairs_s=f"{rate:.1f}")
             if done % scfg.ckpt_every == 0 or done == stop:
-                ckpt.save(done, state)
+                ckpt.save(done, state)  # every process: Orbax writes cooperatively
                 last_good = done
-            if scfg.eval_every and done % scfg.eval_every == 0 and done != total:
-                res = val.run(state.replace(params=ts.averaged_params(state)))
+            if scfg.eval_every and done % scfg.eval_every == 0 and done != total and main:
+                host = sharding.to_host(state)
+                res = val.run(host.replace(params=ts.averaged_params(host)))
                 writer.write(done, res)
             bar.update(1)
     finally:
         bar.close()
         prefetch.close()
         ckpt.wait()
-    log.info("stage %s reached step %d (checkpoint %s)", stage, last_good, ckpt.directory)
-    if stop < total:
-        ckpt.close()
-        return None
+    if main:
+        log.info("stage %s reached step %d (checkpoint %s)", stage, last_good,
+                 ckpt.directory)
     ckpt.close()
-    final = {"params": ts.averaged_params(state), "batch_stats": state.batch_stats}
-    results = val.run(state.replace(params=final["params"]))
-    writer.write(total, results)
-    export(stage_dir, preset, final, {"teacher": cfg.teacher.preset, "stage": stage,
-                                      "method": loss_cfg.method, "steps": total,
-                                      "metrics": results, "config": _to_dict(cfg),
-                                      "data_files": files,
-                                      "config_changes": read_config_changes(workdir),
-                                      "bad_images_skipped": source.bad})
+    if stop < total:
+        return None
+    host = sharding.to_host(state)
+    final = {"params": ts.averaged_params(host), "batch_stats": host.batch_stats}
+    if main:
+        results = val.run(host.replace(params=final["params"]))
+        writer.write(total, results)
+        export(stage_dir, preset, final, {"teacher": cfg.teacher.preset, "stage": stage,
+                                          "method": loss_cfg.method, "steps": total,
+                                          "metrics": results, "config": _to_dict(cfg),
+                                          "data_files": files,
+                                          "config_changes": read_config_changes(workdir),
+                                          "bad_images_skipped": source.bad})
+    distributed.barrier(f"export {stage}")  # the next stage may read this export
     return final
 
 
@@ -259,7 +273,9 @@ def init_from(source, preset, like):
 
 CHANGES_FILE = "config_changes.jsonl"
 # settings that change how a run is shown or fed, not what it computes
-_NOT_RECIPE = ("progress", "data.workers", "data.cache_mb")
+_NOT_RECIPE = ("progress", "data.workers", "data.cache_mb", "train.stop_after",
+               "teacher_train.stop_after", "dist.coordinator", "dist.num_processes",
+               "dist.process_id", "dist.auto", "dist.timeout_s")
 
 
 def config_changes(old, new, prefix=""):
@@ -327,10 +343,13 @@ def config_record(cfg, files):
 
 def train_and_evaluate(cfg, workdir, *, stop_after=None):
     sources = data_sources(cfg)  # bad data keys fail here, before the workdir exists
-    os.makedirs(workdir, exist_ok=True)
     record = config_record(cfg, sources[2])
-    record_config_changes(record, workdir)
-    outputs.write_json(os.path.join(workdir, "config.json"), record)
+    distributed.check_agreement(record)
+    if distributed.is_main():
+        os.makedirs(workdir, exist_ok=True)
+        record_config_changes(record, workdir)
+        outputs.write_json(os.path.join(workdir, "config.json"), record)
+    distributed.barrier("config.json")
     stages = [s.strip() for s in cfg.stages.split(",") if s.strip()]
     for s in stages:
         if s not in ("teacher", "student"):
@@ -340,6 +359,8 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
         out = run_stage(cfg, s, workdir, stop_after=stop_after, sources=sources)
         if out is None:
             return None
+    if not distributed.is_main():
+        return out, ""
     summary = validation.summary_table(workdir)
     if cfg.eval.get("reference", "") and "student" in stages and cfg.eval.num_pairs:
         summary += "\n" + reference_rows(cfg, workdir, sources[1])
@@ -394,14 +415,22 @@ def main(argv):
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax is chatty at INFO
-    print(f"workdir: {os.path.abspath(workdir)}", flush=True)
+    distributed.initialize(cfg.dist)  # before anything touches a device
+    main_process = distributed.is_main()
+    if main_process:
+        print(f"workdir: {os.path.abspath(workdir)}", flush=True)
     try:
         res = train_and_evaluate(cfg, workdir)
     except NonFiniteLoss as e:
         print(f"ERROR: {e}", file=sys.stderr)
         return 3
-    if res:
-        print(res[1])
+    if not main_process:
+        return 0
+    if res is None:
+        print("stopped after a checkpoint (train.stop_after); run the same command to "
+              "resume")
+        return 0
+    print(res[1])
     print(f"done; student in {os.path.abspath(workdir)} "
           f"(asymloc_jax.load_extractor({workdir!r}))")
     return 0

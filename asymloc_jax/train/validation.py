@@ -40,7 +40,7 @@ def validation_pairs(cfg, src=None):
         vcfg.augment.enabled = False
         vcfg.homography = cfg.eval.homography
     in_turn = bool(cfg.eval.get("folder", ""))
-    return [data.make_pair(src, cfg.seed + 12345, 0, i, vcfg,
+    return [data.eval_pair(src, cfg.seed + 12345, 0, i, vcfg,
                            image_index=i % len(src) if in_turn else None)
             for i in range(cfg.eval.num_pairs)]
 

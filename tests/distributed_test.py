@@ -1,0 +1,176 @@
+"""Multi-process training on 127.0.0.1: JAX's runtime with CPU (gloo) collectives, each
+process with emulated CPU devices, against one process with the same devices in total.
+
+The optimiser in the runs compared is SGD: two reductions in a different order
+(in-process against gloo) differ by float32 rounding, about 1e-7 of a gradient, and
+Adam turns that into an lr-sized step on parameters whose gradient is near zero, so
+with Adam no two data-parallel layouts agree to 1e-5 even on one machine; SGD keeps the
+difference at rounding size, so 1e-5 tests that the same pairs, steps and updates were
+applied.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BASE = ["--config", os.path.join(ROOT, "experiments", "xfeat.py:smoke"),
+        "--config.train.steps=3", "--config.eval.num_pairs=0", "--config.opt.name=sgd",
+        "--config.data.workers=1"]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(devices):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("JAX_PLATFORMS", None)
+    return env
+
+
+def _launch(workdir, processes, devices, *extra, timeout=240):
+    """Runs `python -m asymloc_jax.train` as `processes` processes of `devices` emulated
+    CPU devices each; returns [(returncode, output)] in process order."""
+    args = [sys.executable, "-m", "asymloc_jax.train", *BASE, "--workdir", str(workdir),
+            *extra]
+    if processes > 1:
+        args += [f"--config.dist.coordinator=127.0.0.1:{_free_port()}",
+                 f"--config.dist.num_processes={processes}", "--config.dist.timeout_s=120"]
+    procs = [subprocess.Popen(args + ([f"--config.dist.process_id={i}"]
+                                      if processes > 1 else []),
+                              env=_env(devices), cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+             for i in range(processes)]
+    out = []
+    for p in procs:
+        try:
+            text, _ = p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+        out.append((p.returncode, text))
+    return out
+
+
+def _ok(results):
+    for rc, text in results:
+        assert rc == 0, text[-3000:]
+
+
+def _params(workdir):
+    from flax import serialization
+
+    with open(os.path.join(workdir, "export", "student.msgpack"), "rb") as f:
+        return serialization.msgpack_restore(f.read())
+
+
+def _losses(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [r for r in map(json.loads, f) if "loss" in r]
+
+
+def _assert_close(a, b, tol=1e-5):
+    import jax
+
+    la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for (path, x), y in zip(la, lb):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=tol,
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory):
+    """The reference: one process with four emulated devices, uninterrupted."""
+    wd = tmp_path_factory.mktemp("one_process")
+    _ok(_launch(wd, 1, 4))
+    return wd
+
+
+def test_two_processes_train_the_same_student_as_one(single, tmp_path):
+    wd = tmp_path / "two"
+    res = _launch(wd, 2, 2)
+    _ok(res)
+    _assert_close(_params(single), _params(wd))
+    # one writer: process 0 printed the table and wrote the logs, process 1 nothing
+    assert "done; student in" in res[0][1] and "done; student in" not in res[1][1]
+    ref, got = _losses(single), _losses(wd)
+    assert [r["step"] for r in got] == [1, 2, 3]  # one line a step, not one per process
+    for r, g in zip(ref, got):  # the same global batch: the same losses
+        assert abs(r["loss"] - g["loss"]) <= 1e-5 * abs(r["loss"])
+    # the checkpoint was written cooperatively into the one workdir
+    assert sorted(os.listdir(wd / "ckpt")) == ["1", "2", "3"]
+
+
+def test_stopped_two_process_run_resumes_with_one_process(single, tmp_path):
+    wd = tmp_path / "stopped"
+    _ok(_launch(wd, 2, 2, "--config.train.stop_after=2"))
+    assert not os.path.exists(wd / "export")
+    assert max(int(n) for n in os.listdir(wd / "ckpt")) == 2
+    # one process with two devices (a different process and device count) finishes it
+    (rc, text), = _launch(wd, 1, 2)
+    assert rc == 0, text[-3000:]
+    assert "resumed student at step 2" in text
+    _assert_close(_params(single), _params(wd))
+
+
+@pytest.mark.parametrize("what", ["config", "devices"])
+def test_disagreeing_processes_stop_with_an_error(tmp_path, what):
+    port = _free_port()
+    base = [sys.executable, "-m", "asymloc_jax.train", *BASE, "--workdir",
+            str(tmp_path / "w"), f"--config.dist.coordinator=127.0.0.1:{port}",
+            "--config.dist.num_processes=2", "--config.dist.timeout_s=60"]
+    procs = []
+    for i in range(2):
+        extra = ["--config.loss.lambda_kd=1"] if what == "config" and i == 1 else []
+        devices = 2 if what == "devices" and i == 1 else 1
+        procs.append(subprocess.Popen(base + [f"--config.dist.process_id={i}"] + extra,
+                                      env=_env(devices), cwd=ROOT, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True))
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    expect = ("process 1 runs a different config than process 0" if what == "config"
+              else "process 1 has 2 local devices, process 0 has 1")
+    for p, text in zip(procs, outs):
+        assert p.returncode == 2, text[-2000:]
+        assert expect in text, text[-2000:]
+    assert not os.path.exists(tmp_path / "w" / "ckpt")
+
+
+def test_a_coordinator_that_never_answers_is_an_error_not_a_hang(tmp_path):
+    args = [sys.executable, "-m", "asymloc_jax.train", *BASE, "--workdir",
+            str(tmp_path / "w"), f"--config.dist.coordinator=127.0.0.1:{_free_port()}",
+            "--config.dist.num_processes=2", "--config.dist.process_id=1",
+            "--config.dist.timeout_s=3"]
+    p = subprocess.run(args, env=_env(1), cwd=ROOT, capture_output=True, text=True,
+                       timeout=90)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "not every process reached the coordinator 127.0.0.1:" in p.stderr
+    assert "dist.timeout_s=3 s" in p.stderr
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--config.dist.num_processes=2"], "is not HOST:PORT"),
+    (["--config.dist.num_processes=2", "--config.dist.coordinator=h:1",
+      "--config.dist.process_id=2"], "dist.process_id 2 is outside 0..1"),
+    (["--config.dist.auto=True", "--config.dist.num_processes=2"], "dist.auto=True"),
+])
+def test_bad_dist_settings_are_refused_naming_the_key(flags, message):
+    from asymloc_jax.train import config_lib, distributed
+
+    cfg, _ = config_lib.load_config(os.path.join(ROOT, "experiments", "xfeat.py:smoke"))
+    for f in flags:
+        k, _, v = f[len("--config."):].partition("=")
+        config_lib.set_override(cfg, k, v)
+    with pytest.raises(ValueError, match=message.replace(".", r"\.")):
+        distributed.check_config(cfg.dist)
