@@ -354,3 +354,27 @@ def test_extract_warns_about_names_an_hloc_pairs_file_cannot_hold(tmp_path):
                         progress=False)
     assert r["written"] == ["my photo.png"]
     assert hloc_io.list_names(str(tmp_path / "f.h5")) == ["my photo.png"]
+
+
+def test_extract_scales_are_checked_recorded_and_a_change_refused(tmp_path, capsys):
+    import h5py
+
+    from asymloc_jax.deploy import extract, hloc_io
+
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(imgs / "a.png"), rng.integers(0, 255, (96, 128)).astype(np.uint8))
+    out = str(tmp_path / "f.h5")
+    rc, err = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
+                                  "--scales", "1,-0.5"], capsys)
+    assert rc == 2 and "--scales" in err[0] and "-0.5" in err[0]
+    assert not os.path.exists(out)
+    rc, _ = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
+                                "--scales", "1,0.5", "--max-keypoints", "64"], capsys)
+    assert rc == 0
+    with h5py.File(out) as f:
+        assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])["scales"] == [1.0, 0.5]
+    rc, err = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
+                                  "--max-keypoints", "64"], capsys)  # single scale now
+    assert rc == 2 and "'scales': [1.0, 0.5]" in err[0]

@@ -136,3 +136,39 @@ def test_subpixel_is_honoured_for_the_xfeat_family_not_ignored():
     d = np.abs(k1[:, None, :] - k0[None, :, :]).max(-1).min(1)  # Chebyshev to nearest
     assert np.all(d <= 0.5 + 1e-5)
     assert np.mean(np.abs(k1 - np.round(k1)).max(-1) > 1e-3) > 0.5
+
+
+def _boat_like(seed=0, size=(120, 160)):
+    """A textured test image: smoothed noise with a few bright blobs."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random(size).astype(np.float32), (0, 0), 2.0)
+    return (255 * (img - img.min()) / np.ptp(img)).astype(np.uint8)
+
+
+def test_multi_scale_map_is_the_union_of_scales_mapped_back_and_cut_by_score():
+    img = _boat_like()
+    ms = asymloc_jax.load_extractor("xfeat", max_num_keypoints=300, scales=(1.0, 0.5))
+    got = ms.extract(img)
+    # independently: each scale by hand (cv2 area resize), pixel-centre map-back, merge
+    single = asymloc_jax.load_extractor("xfeat", max_num_keypoints=300)
+    half = cv2.resize(img.astype(np.float32) / 255.0, (80, 60), interpolation=cv2.INTER_AREA)
+    f1, f2 = single.extract(img), single.extract(half)
+    kp2 = (f2["keypoints"] + 0.5) * 2.0 - 0.5
+    kp = np.concatenate([f1["keypoints"], kp2])
+    sc = np.concatenate([f1["keypoint_scores"], f2["keypoint_scores"]])
+    de = np.concatenate([f1["descriptors"], f2["descriptors"]])
+    order = np.argsort(-sc, kind="stable")[:300]
+    np.testing.assert_allclose(got["keypoints"], kp[order], atol=1e-4)
+    np.testing.assert_allclose(got["descriptors"], de[order], atol=1e-5)
+    assert got["keypoints"].shape == (300, 2) and list(got["image_size"]) == [160, 120]
+    # both scales contribute, and every keypoint lies inside the input image
+    assert 0 < np.isin(got["keypoint_scores"], f2["keypoint_scores"]).sum() < 300
+    assert got["keypoints"].min() >= -0.5 and (got["keypoints"] <= [159.5, 119.5]).all()
+
+
+@pytest.mark.parametrize("scales, message", [
+    ((1.0, 0.0), "positive and finite"), ((1.0, float("nan")), "positive and finite"),
+    ((), "empty"), ((1.0, 1.0), "repeated"), ("1,x", "list of numbers")])
+def test_bad_scale_lists_are_refused_naming_the_value(scales, message):
+    with pytest.raises(ValueError, match=message):
+        asymloc_jax.load_extractor("xfeat", scales=scales)

@@ -29,10 +29,14 @@ from asymloc_jax.cli import BadInput
 from asymloc_jax.deploy import hloc_io
 
 
-def settings_record(model, max_keypoints, resize_max):
-    """What the file's features depend on (stored in its `asymloc_settings` attribute)."""
-    return {"model": str(model), "max_keypoints": int(max_keypoints),
-            "resize_max": None if resize_max is None else int(resize_max)}
+def settings_record(model, max_keypoints, resize_max, scales=(1.0,)):
+    """What the file's features depend on (stored in its `asymloc_settings` attribute;
+    `scales` only when it is not the single scale 1, so older files still match)."""
+    rec = {"model": str(model), "max_keypoints": int(max_keypoints),
+           "resize_max": None if resize_max is None else int(resize_max)}
+    if tuple(scales) != (1.0,):
+        rec["scales"] = [float(s) for s in scales]
+    return rec
 
 
 def _existing_settings(out):
@@ -48,7 +52,8 @@ def _existing_settings(out):
     return None if raw is None else json.loads(raw)
 
 
-def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=False):
+def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=False,
+         scales=(1.0,)):
     """Everything checked before any image is read: (names, paths, done set, settings).
 
     Refuses a missing image folder, an empty one, an output that is a folder, and an
@@ -61,7 +66,7 @@ def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=F
     if not paths:
         raise BadInput(f"no images below {images!r} (looked for {', '.join(data.IMAGE_EXTS)})")
     names = [os.path.relpath(p, images).replace(os.sep, "/") for p in paths]
-    settings = settings_record(model, max_keypoints, resize_max)
+    settings = settings_record(model, max_keypoints, resize_max, scales)
     done = set()
     if os.path.exists(out) and not overwrite:
         have = _existing_settings(out)
@@ -73,17 +78,24 @@ def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=F
 
 
 def run(model, images, out, *, resize_max=None, max_keypoints=4096, batch_size=8,
-        progress=True, strict=False, overwrite=False):
-    """Returns {"written": [names], "skipped": {name: reason}, "kept": n already done}."""
+        progress=True, strict=False, overwrite=False, scales=(1.0,)):
+    """Returns {"written": [names], "skipped": {name: reason}, "kept": n already done}.
+    scales: a multi-scale map (Extractor._multi_scale), e.g. (1, 0.7071, 0.5, 1.4142)."""
     import asymloc_jax
+    from asymloc_jax.deploy.extractor import check_scales
     from tqdm import tqdm
 
+    try:
+        scales = check_scales(scales)
+    except ValueError as e:
+        raise BadInput(f"--scales: {e}") from None
     names, paths, done, settings = plan(model, images, out, max_keypoints=max_keypoints,
-                                        resize_max=resize_max, overwrite=overwrite)
+                                        resize_max=resize_max, overwrite=overwrite,
+                                        scales=scales)
     if batch_size < 1:
         raise BadInput(f"--batch-size must be at least 1, got {batch_size}")
     ext = asymloc_jax.load_extractor(model, max_num_keypoints=max_keypoints,
-                                     resize_max=resize_max)
+                                     resize_max=resize_max, scales=scales)
     spaced = [n for n in names if any(c.isspace() for c in n)]
     if spaced:
         warnings.warn(f"{len(spaced)} image name(s) hold whitespace, which hloc's pairs "
@@ -135,6 +147,10 @@ def main(argv=None):
     ap.add_argument("--resize-max", type=int, default=None)
     ap.add_argument("--max-keypoints", type=int, default=4096)
     ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--scales", default="1",
+                    help="comma-separated image scales for a multi-scale map, e.g. "
+                         "1,0.7071,0.5,1.4142 (keypoints in input pixels, one budget "
+                         "shared by score)")
     ap.add_argument("--strict", action="store_true",
                     help="an unreadable or too-small image is an error, not a skip")
     ap.add_argument("--overwrite", action="store_true",
@@ -143,7 +159,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     r = run(a.model, a.images, a.out, resize_max=a.resize_max,
             max_keypoints=a.max_keypoints, batch_size=a.batch_size, strict=a.strict,
-            overwrite=a.overwrite)
+            overwrite=a.overwrite, scales=a.scales)
     sk = r["skipped"]
     print(f"written {len(r['written'])}, skipped {len(sk)}"
           + (": " + ", ".join(f"{n} ({why})" for n, why in sk.items()) if sk else "")

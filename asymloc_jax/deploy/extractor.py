@@ -65,8 +65,9 @@ class Extractor:
     def __init__(self, name, variables, *, max_num_keypoints=4096, resize=None,
                  resize_max=None,
                  nms_radius=None, border=None, threshold=_RAISE, subpixel=None,
-                 dense_fn=None, info=None, max_compiled_shapes=64):
+                 dense_fn=None, info=None, max_compiled_shapes=64, scales=(1.0,)):
         self.name = name
+        self.scales = check_scales(scales)
         self.preset = models.get_preset(name) if name in models.PRESETS else None
         self.net, self.family = models.build(info["preset"] if info else name)
         self.variables = variables
@@ -141,14 +142,18 @@ class Extractor:
             jax.clear_caches()
         self._shapes.add(key)
 
-    def _prepare(self, image):
+    def _resize_factor(self, h, w):
+        """The factor `resize` / `resize_max` apply to an h x w input (1 when unset)."""
+        if self.resize:
+            return self.resize / max(h, w)
+        if self.resize_max and max(h, w) > self.resize_max:
+            return self.resize_max / max(h, w)
+        return 1.0
+
+    def _prepare(self, image, apply_resize=True):
         x = _to_gray_float(image)
         h, w = x.shape
-        s = 1.0
-        if self.resize:
-            s = self.resize / max(h, w)
-        elif self.resize_max and max(h, w) > self.resize_max:
-            s = self.resize_max / max(h, w)
+        s = self._resize_factor(h, w) if apply_resize else 1.0
         m = self.family.input_multiple
         if self._official_xfeat:
             m = 1  # XFeat resizes to multiples of 32 itself (bilinear, floor), as upstream
@@ -178,12 +183,61 @@ class Extractor:
         if self.family.name == "xfeat" and min(x.shape) < 32:
             raise ValueError(f"{pre}image {h}x{w} is smaller than XFeat's minimum 32x32 "
                              f"(after resizing: {x.shape[0]}x{x.shape[1]})")
+        small = min(self.scales)
+        if self.family.name == "xfeat" and round(min(x.shape) * small) < 32:
+            raise ValueError(f"{pre}image {h}x{w} at scale {small} is smaller than "
+                             f"XFeat's minimum 32x32")
 
     def extract_batch(self, images, max_num_keypoints=None):
-        """Several images (any sizes; same-size ones share one compiled call)."""
+        """Several images (any sizes; same-size ones share one compiled call). With
+        several `scales`, see _multi_scale."""
         k = _keypoint_budget(self.max_num_keypoints if max_num_keypoints is None
                              else max_num_keypoints)
-        prepared = [self._prepare(im) for im in images]
+        if self.scales != (1.0,):
+            return self._multi_scale(images, k)
+        return self._single_scale(images, k)
+
+    def _multi_scale(self, images, k):
+        """Features from every scale s of self.scales: the image resized by s (area
+        interpolation down, bilinear up), extracted with budget k, its keypoints mapped
+        back to the input's pixels (pixel-centre convention: x_in = (x_s + 0.5) * w_in /
+        w_s - 0.5); the union is cut to the k highest scores (the budget is shared:
+        scales compete by score, none has a quota). Keypoints of different scales at the
+        same place are all kept: each carries its scale's descriptor, which is what a
+        query at another scale matches."""
+        grey = [_to_gray_float(im, f"image {i}") for i, im in enumerate(images)]
+        per_scale = []
+        for s in self.scales:
+            scaled = []
+            for x in grey:
+                h, w = x.shape
+                f = s * self._resize_factor(h, w)  # resize / resize_max, then the scale
+                hs, ws = max(1, int(round(h * f))), max(1, int(round(w * f)))
+                interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
+                scaled.append(x if (hs, ws) == (h, w) else
+                              cv2.resize(x, (ws, hs), interpolation=interp))
+            per_scale.append(self._single_scale(scaled, k, apply_resize=False))
+        out = []
+        for i, x in enumerate(grey):
+            h, w = x.shape
+            kps, scores, descs = [], [], []
+            for feats in per_scale:
+                f = feats[i]
+                ws, hs = f["image_size"]
+                kps.append((f["keypoints"] + 0.5) * np.array([w / ws, h / hs], np.float32)
+                           - 0.5)
+                scores.append(f["keypoint_scores"])
+                descs.append(f["descriptors"])
+            kp, sc, de = np.concatenate(kps), np.concatenate(scores), np.concatenate(descs)
+            order = np.argsort(-sc, kind="stable")[:k]
+            out.append({"keypoints": kp[order].astype(np.float32),
+                        "keypoint_scores": sc[order].astype(np.float32),
+                        "descriptors": de[order].astype(np.float32),
+                        "image_size": np.array([w, h], np.int64)})
+        return out
+
+    def _single_scale(self, images, k, apply_resize=True):
+        prepared = [self._prepare(im, apply_resize) for im in images]
         results = [None] * len(images)
         groups = {}
         for i, (x, _, _) in enumerate(prepared):
@@ -211,6 +265,26 @@ class Extractor:
     __call__ = extract
 
 
+def check_scales(scales):
+    """A tuple of positive finite floats (the first need not be 1); anything else is
+    refused naming the value."""
+    if isinstance(scales, str):
+        scales = [t for t in scales.replace(" ", "").split(",") if t]
+    try:
+        vals = tuple(float(s) for s in scales)
+    except (TypeError, ValueError):
+        raise ValueError(f"scales must be a list of numbers, got {scales!r}") from None
+    if not vals:
+        raise ValueError("scales is empty")
+    bad = [v for v in vals if not (np.isfinite(v) and v > 0)]
+    if bad:
+        raise ValueError(f"scales must be positive and finite, got {bad[0]!r} in "
+                         f"{list(vals)}")
+    if len(set(vals)) != len(vals):
+        raise ValueError(f"scales has a repeated value: {list(vals)}")
+    return vals
+
+
 def load_extractor(name_or_workdir, weights=_RAISE, **options):
     """Returns an `Extractor`.
 
@@ -221,7 +295,8 @@ def load_extractor(name_or_workdir, weights=_RAISE, **options):
         (SiLK .ckpt, SuperPoint .pth, XFeat .pt) or None for RANDOM weights (explicit
         only, never silent).
       **options: max_num_keypoints, resize, resize_max, nms_radius, border, threshold,
-        subpixel, max_compiled_shapes.
+        subpixel, max_compiled_shapes, scales (e.g. (1, 0.7071, 0.5, 1.4142): a
+        multi-scale map, see Extractor._multi_scale).
     """
     preset, variables, info = registry.resolve(name_or_workdir, weights)
     return Extractor(preset, variables, info=info, **options)

@@ -103,6 +103,9 @@ def main(argv=None):
     ap.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
     ap.add_argument("--max-keypoints", type=int, default=4096)
     ap.add_argument("--ransac-threshold", type=float, default=3.0)
+    ap.add_argument("--db-scales", default="1",
+                    help="the map side's image scales, e.g. 1,0.7071,0.5,1.4142 (a "
+                         "multi-scale map; the query stays single-scale)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     import asymloc_jax
@@ -112,8 +115,15 @@ def main(argv=None):
     if args.benchmark == "hpatches":  # every ground-truth file, before any model loads
         hpatches.check_pairs(hpatches.list_pairs(args.data))
 
+    from asymloc_jax.deploy.extractor import check_scales
+
+    try:
+        db_scales = check_scales(args.db_scales)
+    except ValueError as e:
+        raise BadInput(f"--db-scales: {e}") from None
     q = asymloc_jax.load_extractor(args.query)
-    d = q if args.db == args.query else asymloc_jax.load_extractor(args.db)
+    d = q if args.db == args.query and db_scales == (1.0,) else \
+        asymloc_jax.load_extractor(args.db, scales=db_scales)
     if args.benchmark == "pose":
         return _pose_main(args, q, d)
     if args.benchmark == "localize":
@@ -154,6 +164,7 @@ def main(argv=None):
                         resize=args.resize, max_keypoints=args.max_keypoints,
                         ransac_threshold=args.ransac_threshold)
     res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
+    res["db_scales"] = list(db_scales)
     for split in ("overall", "i", "v"):
         if split in res:
             s = res[split]
