@@ -278,7 +278,8 @@ def read_image(path):
 class ByteLRU:
     """A least-recently-used cache of arrays bounded by their total bytes (not count).
 
-    capacity_bytes 0 disables it. Thread-safe.
+    capacity_bytes 0 disables it. Thread-safe; a pickled copy (a loader's worker
+    process) starts empty with the same capacity.
     """
 
     def __init__(self, capacity_bytes):
@@ -286,6 +287,12 @@ class ByteLRU:
         self.bytes = 0
         self._d = collections.OrderedDict()
         self._lock = threading.Lock()
+
+    def __getstate__(self):
+        return {"capacity": self.capacity}
+
+    def __setstate__(self, state):
+        self.__init__(state["capacity"])
 
     def __len__(self):
         return len(self._d)
@@ -350,6 +357,13 @@ class ImageSource:
 
     def __len__(self):
         return len(self.paths)
+
+    def __getstate__(self):  # picklable for worker processes (the lock is per process)
+        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     @property
     def bad(self):
@@ -468,9 +482,9 @@ class Prefetcher:
     """Iterates the crops (make_crops; rows `rows` of each batch, default all) of steps
     [start, stop) with a thread pool working ahead."""
 
-    def __init__(self, source, seed, batch_size, cfg, start, stop, workers=2, ahead=4,
+    def __init__(self, source, seed, batch_size, crop, start, stop, workers=2, ahead=4,
                  rows=None):
-        self.args = (source, seed, batch_size, tuple(cfg.crop), rows)
+        self.args = (source, seed, batch_size, tuple(crop), rows)
         self.pool = cf.ThreadPoolExecutor(max_workers=workers)
         self.next_step, self.stop, self.ahead = start, stop, ahead
         self.futures = {}

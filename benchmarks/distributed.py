@@ -61,7 +61,7 @@ def main():
     ap.add_argument("--crop", type=int, default=128)
     ap.add_argument("--batch", type=int, default=4)
     args = ap.parse_args()
-    header()
+    print(header())
     print(f"xfeat -> xfeat-s170k, {args.crop}x{args.crop}, global batch {args.batch}, "
           f"{args.steps} steps")
     out = {}

@@ -63,7 +63,7 @@ def run_case(name, steps=6):
     step_rate = steps * bs / (time.perf_counter() - t)
     t = time.perf_counter()
     n = 0
-    pf = data.Prefetcher(src, 1, bs, cfg.data, 0, max(4, 32 // bs), workers=2)
+    pf = data.Prefetcher(src, 1, bs, crop, 0, max(4, 32 // bs), workers=2)
     for _, b in pf:
         n += bs
     pipe_rate = n / (time.perf_counter() - t)

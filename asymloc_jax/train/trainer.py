@@ -196,8 +196,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     writer = MetricWriter(workdir, stage, resume_step=start) if main else None
     val = (validation.Validator(cfg, preset, teacher_host if not is_teacher else None,
                                 source=val_src) if main else None)
-    prefetch = data.Prefetcher(source, cfg.seed, cfg.data.batch_size, cfg.data, start, stop,
-                               workers=cfg.data.workers, rows=rows)
+    prefetch = data.Prefetcher(source, cfg.seed, cfg.data.batch_size, cfg.data.crop, start,
+                               stop, workers=cfg.data.workers, rows=rows)
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=start, desc=f"{stage} {preset}", unit="step",
