@@ -23,12 +23,28 @@ import jax.numpy as jnp
 
 
 def _correlate(x, kernel):
-    """x [h, w] correlated with kernel [2R+1, 2R+1], border reflected (REFLECT_101)."""
+    """x [h, w] correlated with kernel [2R+1, 2R+1], border reflected (REFLECT_101): a
+    sum of shifted copies (vmapped over a batch with per-image kernels, XLA fuses it into
+    one loop; a vmapped convolution with per-image kernels is several times slower on
+    CPU)."""
     r = kernel.shape[0] // 2
+    h, w = x.shape
     xp = jnp.pad(x, r, mode="reflect")
-    out = jax.lax.conv_general_dilated(xp[None, None], kernel[None, None], (1, 1), "VALID",
-                                       precision=jax.lax.Precision.HIGHEST)
-    return out[0, 0]
+    out = jnp.zeros_like(x)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out = out + kernel[dy, dx] * xp[dy:dy + h, dx:dx + w]
+    return out
+
+
+def _box(x, r, R):
+    """cv2.blur(x, (2r+1, 2r+1)) as two 1-D passes in a (2R+1) frame."""
+    h, w = x.shape
+    wts = jnp.where(jnp.abs(jnp.arange(-R, R + 1)) <= r, 1.0 / (2 * r + 1.0), 0.0)
+    xp = jnp.pad(x, ((0, 0), (R, R)), mode="reflect")
+    y = sum(wts[d] * xp[:, d:d + w] for d in range(2 * R + 1))
+    yp = jnp.pad(y, ((R, R), (0, 0)), mode="reflect")
+    return sum(wts[d] * yp[d:d + h, :] for d in range(2 * R + 1))
 
 
 def _offsets(R):
@@ -61,7 +77,7 @@ def motion_kernel(r, angle_deg, R):
 
 
 def blur(x, r, R):
-    return _correlate(x, box_kernel(r, R))
+    return _box(x, r, R)
 
 
 def motion_blur(x, r, angle_deg, R):

@@ -29,16 +29,27 @@ def _gather(fmap, xi, yi):
     return jnp.where(inside[..., None], v, 0.0)
 
 
+def _tap(flat, w, h, xi, yi):
+    """flat [h*w, C] (row-major map); integer xi, yi [N] -> [N, C], zero outside."""
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    v = flat[jnp.clip(yi, 0, h - 1) * w + jnp.clip(xi, 0, w - 1)]
+    return jnp.where(inside[:, None], v, 0.0)
+
+
 def bilinear(fmap, uv):
     """fmap: [h, w, C]; uv: [N, 2] map coordinates -> [N, C]."""
+    h, w = fmap.shape[:2]
     u, v = uv[:, 0], uv[:, 1]
     x0, y0 = jnp.floor(u), jnp.floor(v)
-    fx, fy = u - x0, v - y0
+    fx, fy = (u - x0)[:, None], (v - y0)[:, None]
     x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    xi = jnp.stack([x0, x0 + 1, x0, x0 + 1], axis=1)
-    yi = jnp.stack([y0, y0, y0 + 1, y0 + 1], axis=1)
-    wts = jnp.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
-    return jnp.sum(_gather(fmap, xi, yi) * wts[..., None], axis=1)
+    # four gathers of whole rows of a flattened map: on CPU several times faster than
+    # one gather of [N, 4] (row, column) index pairs into [h, w, C]
+    flat = fmap.reshape(h * w, fmap.shape[2])
+    return ((1 - fx) * (1 - fy) * _tap(flat, w, h, x0, y0)
+            + fx * (1 - fy) * _tap(flat, w, h, x0 + 1, y0)
+            + (1 - fx) * fy * _tap(flat, w, h, x0, y0 + 1)
+            + fx * fy * _tap(flat, w, h, x0 + 1, y0 + 1))
 
 
 def _cubic_weights(t, A=-0.75):
