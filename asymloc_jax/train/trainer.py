@@ -190,6 +190,9 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
         teacher_vars = sharding.replicate(teacher_vars, mesh)
     source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
+    if scfg.get("stop_after", 0) < 0:
+        raise ValueError(f"{'teacher_train' if is_teacher else 'train'}.stop_after must be "
+                         f">= 0 (0: run to the end), got {scfg.stop_after}")
     if stop_after is None and scfg.get("stop_after", 0):
         stop_after = start + scfg.stop_after
     stop = total if stop_after is None else min(total, stop_after)
