@@ -1,11 +1,19 @@
-"""Test set-up: 4 emulated CPU devices (exercises the `data` mesh), shared/ location."""
+"""Test set-up: 4 emulated CPU devices (exercises the `data` mesh), shared/ location, and
+JAX's persistent compilation cache in a temporary folder shared by the test processes
+and the trainings they launch (the same train step is compiled by many tests: about 30 s
+each time on 2 cores without it; programs compiling in under a second are not cached)."""
 
 import os
+import tempfile
 
-import jax
+CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
+    tempfile.gettempdir(), f"asymloc_jax_test_cache_{os.getuid()}"))
+
+import jax  # noqa: E402
 
 jax.config.update("jax_num_cpu_devices", 4)
 jax.config.update("jax_default_matmul_precision", "highest")
+jax.config.update("jax_compilation_cache_dir", CACHE)
 
 import pytest  # noqa: E402
 

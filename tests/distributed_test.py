@@ -11,6 +11,7 @@ applied.
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -98,10 +99,17 @@ def single(tmp_path_factory):
     return wd
 
 
-def test_two_processes_train_the_same_student_as_one(single, tmp_path):
-    wd = tmp_path / "two"
+@pytest.fixture(scope="module")
+def two(tmp_path_factory):
+    """The same run as two processes with two emulated devices each."""
+    wd = tmp_path_factory.mktemp("two_processes")
     res = _launch(wd, 2, 2)
     _ok(res)
+    return wd, res
+
+
+def test_two_processes_train_the_same_student_as_one(single, two):
+    wd, res = two
     _assert_close(_params(single), _params(wd))
     # one writer: process 0 printed the table and wrote the logs, process 1 nothing
     assert "done; student in" in res[0][1] and "done; student in" not in res[1][1]
@@ -113,16 +121,21 @@ def test_two_processes_train_the_same_student_as_one(single, tmp_path):
     assert sorted(os.listdir(wd / "ckpt")) == ["1", "2", "3"]
 
 
-def test_stopped_two_process_run_resumes_with_one_process(single, tmp_path):
+def test_a_two_process_run_stopped_after_a_checkpoint_resumes_with_one_process(
+        single, two, tmp_path):
+    """The two-process run as if it had stopped right after its step-2 checkpoint (a
+    crash: later checkpoints and the export gone), finished by ONE process with four
+    devices: the same student as the uninterrupted runs."""
+    src, _ = two
     wd = tmp_path / "stopped"
-    _ok(_launch(wd, 2, 2, "--config.train.stop_after=2"))
-    assert not os.path.exists(wd / "export")
-    assert max(int(n) for n in os.listdir(wd / "ckpt")) == 2
-    # one process with two devices (a different process and device count) finishes it
-    (rc, text), = _launch(wd, 1, 2)
+    shutil.copytree(src, wd)
+    shutil.rmtree(wd / "ckpt" / "3")
+    shutil.rmtree(wd / "export")
+    (rc, text), = _launch(wd, 1, 4)
     assert rc == 0, text[-3000:]
     assert "resumed student at step 2" in text
     _assert_close(_params(single), _params(wd))
+    assert [r["step"] for r in _losses(wd)] == [1, 2, 3]  # step 3 logged once
 
 
 @pytest.mark.parametrize("what", ["config", "devices"])

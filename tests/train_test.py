@@ -406,3 +406,16 @@ def test_validation_pairs_come_from_the_photos_eval_photos_names(tmp_path):
     assert inside_fraction("heldout") < 0.5
     with pytest.raises(ValueError, match="eval.photos"):
         inside_fraction("bogus")
+
+
+def test_train_stop_after_ends_an_invocation_at_a_checkpoint(tmp_path):
+    c = _std_cfg()
+    with c.unlocked():
+        c.train.stop_after = 2
+    assert _run(c, tmp_path) is None  # stopped: no export yet
+    assert sorted(os.listdir(tmp_path / "ckpt")) == ["1", "2"]
+    assert not (tmp_path / "export").exists()
+    with c.unlocked():
+        c.train.stop_after = -1
+    with pytest.raises(ValueError, match="train.stop_after must be >= 0"):
+        _run(c, tmp_path)
