@@ -24,17 +24,20 @@ import jax.numpy as jnp
 
 def _correlate(x, kernel):
     """x [h, w] correlated with kernel [2R+1, 2R+1], border reflected (REFLECT_101): a
-    sum of shifted copies (vmapped over a batch with per-image kernels, XLA fuses it into
-    one loop; a vmapped convolution with per-image kernels is several times slower on
-    CPU)."""
+    sum of shifted copies, a loop over the kernel's rows with its columns unrolled
+    (vmapped over a batch with per-image kernels XLA keeps it one fused loop nest; a
+    vmapped convolution with per-image kernels is several times slower on CPU, and a
+    fully unrolled sum compiles slowly)."""
     r = kernel.shape[0] // 2
     h, w = x.shape
     xp = jnp.pad(x, r, mode="reflect")
-    out = jnp.zeros_like(x)
-    for dy in range(2 * r + 1):
-        for dx in range(2 * r + 1):
-            out = out + kernel[dy, dx] * xp[dy:dy + h, dx:dx + w]
-    return out
+
+    def row(dy, out):
+        band = jax.lax.dynamic_slice_in_dim(xp, dy, h, axis=0)  # [h, w + 2r]
+        k = jax.lax.dynamic_index_in_dim(kernel, dy, axis=0, keepdims=False)
+        return out + sum(k[dx] * band[:, dx:dx + w] for dx in range(2 * r + 1))
+
+    return jax.lax.fori_loop(0, 2 * r + 1, row, jnp.zeros_like(x))
 
 
 def _box(x, r, R):

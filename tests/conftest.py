@@ -1,5 +1,5 @@
-"""Test set-up: 4 emulated CPU devices (exercises the `data` mesh), shared/ location, and
-JAX's persistent compilation cache in a temporary folder shared by the test processes
+"""Test set-up: 4 emulated CPU devices (exercises the `data` mesh), shared/ location,
+LLVM -O0 (FAST_COMPILE), and JAX's persistent compilation cache in a temporary folder shared by the test processes
 and the trainings they launch (the same train step is compiled by many tests: about 30 s
 each time on 2 cores without it; programs compiling in under a second are not cached)."""
 
@@ -8,6 +8,11 @@ import tempfile
 
 CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
     tempfile.gettempdir(), f"asymloc_jax_test_cache_{os.getuid()}"))
+# LLVM at -O0 for the tests (and the trainings they launch): a third less compile time
+# for the train step; XLA's graph passes, and so the computation, are unchanged
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_COMPILE).strip()
 
 import jax  # noqa: E402
 
