@@ -9,7 +9,9 @@ import tempfile
 CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
     tempfile.gettempdir(), f"asymloc_jax_test_cache_{os.getuid()}"))
 # LLVM at -O0 for the tests (and the trainings they launch): a third less compile time
-# for the train step; XLA's graph passes, and so the computation, are unchanged
+# for the train step. XLA's graph passes are unchanged; float rounding can differ in the
+# last bits (e.g. no fused multiply-adds), so no test may hang on an exact value that
+# only the optimised build produces
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + FAST_COMPILE).strip()

@@ -33,9 +33,9 @@ def _free_port():
 
 def _env(devices):
     env = dict(os.environ)
-    from conftest import FAST_COMPILE
-
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} {FAST_COMPILE}"
+    # the optimised build (not the suite's -O0): at -O0 the two layouts' float32
+    # rounding drifts apart by ~1e-5 within three steps, at -O2 by ~2e-7
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env.pop("JAX_PLATFORMS", None)
     return env
@@ -83,13 +83,17 @@ def _losses(workdir):
         return [r for r in map(json.loads, f) if "loss" in r]
 
 
-def _assert_close(a, b, tol=1e-5):
+def _assert_close(a, b, tol=5e-5):
+    """Every leaf within tol, absolute and relative. Measured 2026-12-18: at most 1.5e-5
+    (two first-layer weights; the rest below 1e-6) between the two layouts after three
+    SGD steps, since the pairs are made on the device (2.4e-7 with host-made pairs);
+    a wrong or repeated slice of the global batch moves weights by about 1e-3."""
     import jax
 
     la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)
     assert len(la) == len(lb)
     for (path, x), y in zip(la, lb):
-        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=tol,
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=tol, atol=tol,
                                    err_msg=jax.tree_util.keystr(path))
 
 
@@ -118,7 +122,7 @@ def test_two_processes_train_the_same_student_as_one(single, two):
     ref, got = _losses(single), _losses(wd)
     assert [r["step"] for r in got] == [1, 2, 3]  # one line a step, not one per process
     for r, g in zip(ref, got):  # the same global batch: the same losses
-        assert abs(r["loss"] - g["loss"]) <= 1e-5 * abs(r["loss"])
+        assert abs(r["loss"] - g["loss"]) <= 1e-4 * abs(r["loss"])  # measured: 1.5e-5
     # the checkpoint was written cooperatively into the one workdir
     assert sorted(os.listdir(wd / "ckpt")) == ["1", "2", "3"]
 
