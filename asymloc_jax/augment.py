@@ -55,13 +55,6 @@ def _offsets(R):
     return d[:, None], d[None, :]  # dy [2R+1, 1], dx [1, 2R+1]
 
 
-def box_kernel(r, R):
-    """The (2r+1)^2 box kernel (weights 1 / (2r+1)^2) in a (2R+1)^2 frame; r <= R."""
-    dy, dx = _offsets(R)
-    inside = (jnp.abs(dy) <= r) & (jnp.abs(dx) <= r)
-    return jnp.where(inside, 1.0 / (2 * r + 1.0) ** 2, 0.0)
-
-
 def motion_kernel(r, angle_deg, R):
     """The normalised motion-blur kernel of size k = 2r+1 at `angle_deg` degrees, in a
     (2R+1)^2 frame: the middle row of the k x k kernel rotated about its centre the way
