@@ -2,7 +2,8 @@ r"""Multi-scale maps: a single-scale query against the teacher's map extracted a
 scales, against the paper's single-scale teacher pipeline.
 
     python experiments/multiscale_xfeat.py [--student asymloc-xfeat-s170k] \
-        [--scales 1,0.7071,0.5,1.4142] [--max-keypoints 2048] [--out FILE]
+        [--scales 1,0.7071,0.5,1.4142] [--max-keypoints 2048] [--out FILE] \
+        [--subpixel] [--merge score:2,equal:0] [--sets val,zoom,hpatches,boat]
 
 Sets: the 328 `val` photos of ../shared/data/photos (one 240x320 pair each) under the
 validation homographies (scale 0.7-1.0, tilt and rotation +-0.3 rad) and under strong
@@ -12,6 +13,11 @@ paper's teacher pipeline), tt with the multi-scale map, st (student query, teach
 single- and multi-scale, each with the paper's random query/map assignment per pair,
 MNN, OpenCV RANSAC 3 px. Paired differences against tt on the same pairs: acc@T on the
 discordant pairs, MMA@3 with its paired standard error.
+
+--subpixel adds the same four rows with sub-pixel keypoints on both sides (3x3
+quadratic refinement, models/xfeat.sparse); --merge adds tt rows whose map merges the
+scales otherwise (BUDGET:RADIUS, deploy/multiscale.py: budget "score" or "equal",
+cross-scale suppression radius in input pixels; the default map is score:0).
 """
 
 import argparse
@@ -24,6 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import paired_xfeat as px  # noqa: E402
 import results_xfeat as rx  # noqa: E402
+from asymloc_jax.deploy import multiscale  # noqa: E402
 from asymloc_jax.deploy.extractor import check_scales  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 from asymloc_jax.evaluation import hpatches  # noqa: E402
@@ -31,18 +38,36 @@ from asymloc_jax.evaluation import hpatches  # noqa: E402
 ZOOM = dict(scale=(0.35, 0.6), tilt=0.3, rotation=0.3)
 
 
-def sets(shared, tmp):
-    imgs, names = rx.val_photos(shared)
-    out = {
-        "val pairs (scale 0.7-1.0)": hpatches.write_synthetic(
-            os.path.join(tmp, "v"), imgs, names, pairs_per_seq=1, seed=0, size=rx.VAL_SIZE),
-        "val pairs, strong zoom (scale 0.35-0.6)": hpatches.write_synthetic(
+SETS = ("val", "zoom", "hpatches", "boat")
+
+
+def parse_merge(token):
+    """'equal:2' -> ('equal', 2.0); refused naming the token."""
+    budget, _, r = token.partition(":")
+    try:
+        return multiscale.check_budget(budget), multiscale.check_radius(r or 0)
+    except ValueError as e:
+        raise SystemExit(f"--merge {token!r}: {e}") from None
+
+
+def sets(shared, tmp, which=SETS):
+    bad = [w for w in which if w not in SETS]
+    if bad:
+        raise SystemExit(f"--sets: unknown set {bad[0]!r} (known: {', '.join(SETS)})")
+    out = {}
+    if "val" in which or "zoom" in which:
+        imgs, names = rx.val_photos(shared)
+    if "val" in which:
+        out["val pairs (scale 0.7-1.0)"] = hpatches.write_synthetic(
+            os.path.join(tmp, "v"), imgs, names, pairs_per_seq=1, seed=0, size=rx.VAL_SIZE)
+    if "zoom" in which:
+        out["val pairs, strong zoom (scale 0.35-0.6)"] = hpatches.write_synthetic(
             os.path.join(tmp, "z"), imgs, names, pairs_per_seq=1, seed=1, size=rx.VAL_SIZE,
-            homography=ZOOM)}
+            homography=ZOOM)
     hp = os.path.join(shared, "data", "hpatches-sample")
-    if os.path.isdir(hp):
+    if "hpatches" in which and os.path.isdir(hp):
         out[rx.HPATCHES_SAMPLE] = hp
-    b = rx.boat_set(os.path.join(tmp, "b"), shared)
+    b = rx.boat_set(os.path.join(tmp, "b"), shared) if "boat" in which else None
     if b:
         out[rx.BOAT] = b
     return out
@@ -55,20 +80,37 @@ def main(argv=None):
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--subpixel", action="store_true")
+    ap.add_argument("--merge", default="", help="extra map merges, e.g. score:2,equal:0")
+    ap.add_argument("--sets", default="val,zoom,hpatches,boat")
     a = ap.parse_args(argv)
     scales = check_scales(a.scales)
+    merges = [parse_merge(t) for t in a.merge.split(",") if t]
     k = a.max_keypoints
-    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
-    ms_map = CachedExtractor(asymloc_jax.load_extractor("xfeat", scales=scales))
-    student = CachedExtractor(asymloc_jax.load_extractor(a.student))
-    rows = {"tt": (teacher, teacher), f"tt, map at {a.scales}": (teacher, ms_map),
-            "st": (student, teacher), f"st, map at {a.scales}": (student, ms_map)}
-    lines = [f"query {a.student} (st) or xfeat (tt); map xfeat; {k} keypoints\n",
+    rows = {}
+    for sp in ((False, True) if a.subpixel else (False,)):
+        tag = ", sub-pixel" if sp else ""
+        teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
+        ms_map = CachedExtractor(asymloc_jax.load_extractor("xfeat", scales=scales,
+                                                            subpixel=sp))
+        student = CachedExtractor(asymloc_jax.load_extractor(a.student, subpixel=sp))
+        rows.update({f"tt{tag}": (teacher, teacher),
+                     f"tt{tag}, map at {a.scales}": (teacher, ms_map),
+                     f"st{tag}": (student, teacher),
+                     f"st{tag}, map at {a.scales}": (student, ms_map)})
+        if not sp:
+            for budget, r in merges:
+                m = CachedExtractor(asymloc_jax.load_extractor(
+                    "xfeat", scales=scales, scale_budget=budget, scale_nms=r))
+                rows[f"tt, map at {a.scales} ({budget} budget, nms {r:g} px)"] = (
+                    teacher, m)
+    lines = [f"query {a.student} (st) or xfeat (tt); map xfeat; {k} keypoints; "
+             f"differences against tt\n",
              "| set | pairing | pairs | acc@1 | acc@3 | acc@5 | AUC@5 | MMA@3 | "
-             "d acc@3 vs tt (+- s.e.) | d MMA@3 vs tt (+- s.e.) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "d acc@3 vs tt (+- s.e.) | d AUC@5 vs tt (+- s.e.) | d MMA@3 vs tt (+- s.e.) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as tmp:
-        for set_name, root in sets(a.shared, tmp).items():
+        for set_name, root in sets(a.shared, tmp, a.sets.split(",")).items():
             res = {label: rx.evaluate_pairing(q, d, root, k) for label, (q, d) in
                    rows.items()}
             for label, m in res.items():
@@ -77,7 +119,8 @@ def main(argv=None):
                     f"| {set_name} | {label} | {m['num_pairs']} | {m['acc@1']:.3f} | "
                     f"{m['acc@3']:.3f} | {m['acc@5']:.3f} | {m['auc@5']:.3f} | "
                     f"{m['mma@3']:.3f} | {c['acc@3']['diff']:+.3f} +- "
-                    f"{c['acc@3']['se']:.3f} | {c['mma@3']['diff']:+.3f} +- "
+                    f"{c['acc@3']['se']:.3f} | {c['auc@5']['diff']:+.3f} +- "
+                    f"{c['auc@5']['se']:.3f} | {c['mma@3']['diff']:+.3f} +- "
                     f"{c['mma@3']['se']:.3f} |")
             print(lines[-1], flush=True)
     rx.emit("\n".join(lines), a.out)

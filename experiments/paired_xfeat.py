@@ -58,7 +58,7 @@ def compare(a, b, thresholds=(3, 5)):
     if [(r["seq"], r["k"]) for r in a] != [(r["seq"], r["k"]) for r in b]:
         raise ValueError("the two evaluations are not on the same pairs; evaluate both "
                          "with the same --seqs-per-image and --max-keypoints")
-    metrics = [f"acc@{t}" for t in thresholds] + ["mma@3"]
+    metrics = [f"acc@{t}" for t in thresholds] + ["mma@3", "auc@5"]
     vals = {m: (evaluation.per_pair_values(a, m), evaluation.per_pair_values(b, m))
             for m in metrics}
     out = {m: evaluation.paired_difference(va, vb) for m, (va, vb) in vals.items()}

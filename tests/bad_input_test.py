@@ -356,16 +356,21 @@ def test_extract_warns_about_names_an_hloc_pairs_file_cannot_hold(tmp_path):
     assert hloc_io.list_names(str(tmp_path / "f.h5")) == ["my photo.png"]
 
 
+def _one_image_folder(tmp_path):
+    """A folder with one 96x128 noise PNG, and the features path beside it."""
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(imgs / "a.png"), rng.integers(0, 255, (96, 128)).astype(np.uint8))
+    return imgs, str(tmp_path / "f.h5")
+
+
 def test_extract_scales_are_checked_recorded_and_a_change_refused(tmp_path, capsys):
     import h5py
 
     from asymloc_jax.deploy import extract, hloc_io
 
-    imgs = tmp_path / "imgs"
-    imgs.mkdir()
-    rng = np.random.default_rng(0)
-    cv2.imwrite(str(imgs / "a.png"), rng.integers(0, 255, (96, 128)).astype(np.uint8))
-    out = str(tmp_path / "f.h5")
+    imgs, out = _one_image_folder(tmp_path)
     rc, err = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
                                   "--scales", "1,-0.5"], capsys)
     assert rc == 2 and "--scales" in err[0] and "-0.5" in err[0]
@@ -378,3 +383,23 @@ def test_extract_scales_are_checked_recorded_and_a_change_refused(tmp_path, caps
     rc, err = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
                                   "--max-keypoints", "64"], capsys)  # single scale now
     assert rc == 2 and "'scales': [1.0, 0.5]" in err[0]
+
+
+def test_extract_merge_and_subpixel_options_are_checked_and_recorded(tmp_path, capsys):
+    import h5py
+
+    from asymloc_jax.deploy import extract, hloc_io
+
+    imgs, out = _one_image_folder(tmp_path)
+    base = ["--model", MODEL, "--images", str(imgs), "--out", out, "--scales", "1,0.5"]
+    rc, err = _run(extract.main, base + ["--scale-nms", "-2"], capsys)
+    assert rc == 2 and "--scale-nms" in err[0] and "-2" in err[0]
+    assert not os.path.exists(out)
+    rc, _ = _run(extract.main, base + ["--scale-nms", "2", "--scale-budget", "equal",
+                                       "--subpixel", "on", "--max-keypoints", "64"], capsys)
+    assert rc == 0
+    with h5py.File(out) as f:
+        rec = json.loads(f.attrs[hloc_io.SETTINGS_ATTR])
+    assert (rec["scale_nms"], rec["scale_budget"], rec["subpixel"]) == (2.0, "equal", True)
+    rc, err = _run(extract.main, base + ["--max-keypoints", "64"], capsys)  # defaults now
+    assert rc == 2 and "'scale_nms': 2.0" in err[0]

@@ -61,8 +61,15 @@ def test_per_pair_values_and_paired_difference_hand_cases():
     np.testing.assert_array_equal(evaluation.per_pair_values(recs, "acc@3"), [1, 0, 0, 1])
     np.testing.assert_array_equal(evaluation.per_pair_values(recs, "acc@5"), [1, 1, 0, 1])
     np.testing.assert_allclose(evaluation.per_pair_values(recs, "mma@3"), [0.5, 0, 0.1, 1])
-    with pytest.raises(ValueError, match="unknown per-pair metric 'auc@3'"):
-        evaluation.per_pair_values(recs, "auc@3")
+    # AUC@5 shares: 1 - 0.5 / 5, 1 - 4 / 5, 0 (inf), 1 - 3 / 5
+    np.testing.assert_allclose(evaluation.per_pair_values(recs, "auc@5"), [0.9, 0.2, 0, 0.4])
+    with pytest.raises(ValueError, match="unknown per-pair metric 'pck@3'"):
+        evaluation.per_pair_values(recs, "pck@3")
+    # the mean share is the area under the step recall curve: within 1 / (2N) of the
+    # trapezoid AUC (error_auc) on random errors
+    e = np.random.default_rng(0).exponential(3.0, 200)
+    share = evaluation.per_pair_values([{"error": x} for x in e], "auc@5").mean()
+    assert abs(share - evaluation.error_auc(e, [5])[5]) <= 1 / (2 * len(e))
     # differences 1, 0, 0, 1: mean 0.5, sample sd sqrt(1 / 3), s.e. sqrt(1 / 3) / 2
     d = evaluation.paired_difference([1, 0, 1, 1], [0, 0, 1, 0])
     assert d["diff"] == 0.5 and d["se"] == pytest.approx((1 / 3) ** 0.5 / 2)

@@ -172,3 +172,70 @@ def test_multi_scale_map_is_the_union_of_scales_mapped_back_and_cut_by_score():
 def test_bad_scale_lists_are_refused_naming_the_value(scales, message):
     with pytest.raises(ValueError, match=message):
         asymloc_jax.load_extractor("xfeat", scales=scales)
+
+
+def _greedy_cross_scale_reference(xy, scores, sid, r):
+    """Brute force: all pairwise distances, kept list grown in score order."""
+    kept = []
+    for i in sorted(range(len(scores)), key=lambda i: (-scores[i], i)):
+        if all(sid[j] == sid[i] or np.hypot(*(xy[i] - xy[j])) > r for j in kept):
+            kept.append(i)
+    return kept
+
+
+def test_cross_scale_nms_hand_case_and_brute_force_reference():
+    from asymloc_jax.deploy import multiscale
+
+    # hand case, r = 2: B (scale 1) lies 1.5 px from A (scale 0, stronger) -> dropped;
+    # C (scale 0) is 1 px from A but of the same scale -> kept; D (scale 1) is 2.5 px
+    # from A and 1.5 px from C -> dropped by C; E (scale 1) is far -> kept
+    xy = np.array([[10, 10], [11.5, 10], [10, 11], [10, 12.5], [30, 30]], np.float32)
+    sc = np.array([0.9, 0.8, 0.7, 0.6, 0.5], np.float32)
+    sid = np.array([0, 1, 0, 1, 1])
+    assert multiscale.cross_scale_nms(xy, sc, sid, 2.0).tolist() == [0, 2, 4]
+    assert multiscale.cross_scale_nms(xy, sc, sid, 0.0).tolist() == [0, 1, 2, 3, 4]
+    rng = np.random.default_rng(0)
+    for r in (1.0, 3.0, 7.5):
+        xy = rng.uniform(0, 60, (400, 2))
+        sc = rng.random(400)
+        sid = rng.integers(0, 4, 400)
+        assert multiscale.cross_scale_nms(xy, sc, sid, r).tolist() == \
+            _greedy_cross_scale_reference(xy, sc, sid, r)
+
+
+def test_multi_scale_merge_options_equal_budget_and_suppression():
+    from asymloc_jax.deploy import multiscale
+
+    img = _boat_like(1)
+    single = asymloc_jax.load_extractor("xfeat", max_num_keypoints=150)
+    half = cv2.resize(img.astype(np.float32) / 255.0, (80, 60), interpolation=cv2.INTER_AREA)
+    # equal: 30 keypoints per scale, all kept (no suppression), whatever the scores
+    got = asymloc_jax.load_extractor("xfeat", max_num_keypoints=60, scales=(1.0, 0.5),
+                                     scale_budget="equal").extract(img)
+    f1, f2 = single.extract(img, 30), single.extract(half, 30)
+    assert len(f2["keypoints"]) == 30 and len(got["keypoints"]) == 60
+    np.testing.assert_allclose(np.sort(got["keypoint_scores"]), np.sort(np.concatenate(
+        [f1["keypoint_scores"], f2["keypoint_scores"]])), atol=1e-6)
+    assert multiscale.per_scale_budgets(10, 3, "equal") == [4, 3, 3]
+    assert multiscale.per_scale_budgets(10, 3, "score") == [10, 10, 10]
+    # suppression at 3 px: no two kept keypoints of different scales within 3 px, and the
+    # kept set is the brute-force greedy reference on the mapped-back union
+    ms = asymloc_jax.load_extractor("xfeat", max_num_keypoints=150, scales=(1.0, 0.5),
+                                    scale_nms=3.0)
+    got = ms.extract(img)
+    g1, g2 = single.extract(img), single.extract(half)
+    kp = np.concatenate([g1["keypoints"], (g2["keypoints"] + 0.5) * 2.0 - 0.5])
+    sc = np.concatenate([g1["keypoint_scores"], g2["keypoint_scores"]])
+    sid = np.repeat([0, 1], [len(g1["keypoints"]), len(g2["keypoints"])])
+    ref = _greedy_cross_scale_reference(kp, sc, sid, 3.0)[:150]
+    np.testing.assert_allclose(got["keypoints"], kp[ref], atol=1e-4)
+    assert len(ref) == 150 and len(_greedy_cross_scale_reference(kp, sc, sid, 3.0)) < len(kp)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"scale_budget": "quota"}, "scale_budget must be one of"),
+    ({"scale_nms": -1.0}, "scale_nms must be finite and >= 0"),
+    ({"scale_nms": "wide"}, "scale_nms must be a number")])
+def test_bad_merge_options_are_refused_naming_them(options, message):
+    with pytest.raises(ValueError, match=message):
+        asymloc_jax.load_extractor("xfeat", scales=(1.0, 0.5), **options)

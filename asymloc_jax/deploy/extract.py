@@ -29,13 +29,21 @@ from asymloc_jax.cli import BadInput
 from asymloc_jax.deploy import hloc_io
 
 
-def settings_record(model, max_keypoints, resize_max, scales=(1.0,)):
+def settings_record(model, max_keypoints, resize_max, scales=(1.0,), *,
+                    scale_budget="score", scale_nms=0.0, subpixel=None):
     """What the file's features depend on (stored in its `asymloc_settings` attribute;
-    `scales` only when it is not the single scale 1, so older files still match)."""
+    `scales`, `scale_budget`, `scale_nms` and `subpixel` only when they differ from the
+    defaults, so older files still match)."""
     rec = {"model": str(model), "max_keypoints": int(max_keypoints),
            "resize_max": None if resize_max is None else int(resize_max)}
     if tuple(scales) != (1.0,):
         rec["scales"] = [float(s) for s in scales]
+    if scale_budget != "score":
+        rec["scale_budget"] = str(scale_budget)
+    if float(scale_nms) != 0.0:
+        rec["scale_nms"] = float(scale_nms)
+    if subpixel is not None:
+        rec["subpixel"] = bool(subpixel)
     return rec
 
 
@@ -53,7 +61,7 @@ def _existing_settings(out):
 
 
 def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=False,
-         scales=(1.0,)):
+         scales=(1.0,), scale_budget="score", scale_nms=0.0, subpixel=None):
     """Everything checked before any image is read: (names, paths, done set, settings).
 
     Refuses a missing image folder, an empty one, an output that is a folder, and an
@@ -66,7 +74,9 @@ def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=F
     if not paths:
         raise BadInput(f"no images below {images!r} (looked for {', '.join(data.IMAGE_EXTS)})")
     names = [os.path.relpath(p, images).replace(os.sep, "/") for p in paths]
-    settings = settings_record(model, max_keypoints, resize_max, scales)
+    settings = settings_record(model, max_keypoints, resize_max, scales,
+                               scale_budget=scale_budget, scale_nms=scale_nms,
+                               subpixel=subpixel)
     done = set()
     if os.path.exists(out) and not overwrite:
         have = _existing_settings(out)
@@ -78,24 +88,36 @@ def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=F
 
 
 def run(model, images, out, *, resize_max=None, max_keypoints=4096, batch_size=8,
-        progress=True, strict=False, overwrite=False, scales=(1.0,)):
+        progress=True, strict=False, overwrite=False, scales=(1.0,), scale_budget="score",
+        scale_nms=0.0, subpixel=None):
     """Returns {"written": [names], "skipped": {name: reason}, "kept": n already done}.
-    scales: a multi-scale map (Extractor._multi_scale), e.g. (1, 0.7071, 0.5, 1.4142)."""
+    scales: a multi-scale map (Extractor._multi_scale), e.g. (1, 0.7071, 0.5, 1.4142),
+    merged by scale_budget / scale_nms (deploy/multiscale.py); subpixel: None for the
+    family's default, True / False to choose."""
     import asymloc_jax
+    from asymloc_jax.deploy import multiscale
     from asymloc_jax.deploy.extractor import check_scales
     from tqdm import tqdm
 
-    try:
-        scales = check_scales(scales)
-    except ValueError as e:
-        raise BadInput(f"--scales: {e}") from None
+    def checked(flag, fn, value):
+        try:
+            return fn(value)
+        except ValueError as e:
+            raise BadInput(f"{flag}: {e}") from None
+
+    scales = checked("--scales", check_scales, scales)
+    scale_budget = checked("--scale-budget", multiscale.check_budget, scale_budget)
+    scale_nms = checked("--scale-nms", multiscale.check_radius, scale_nms)
     names, paths, done, settings = plan(model, images, out, max_keypoints=max_keypoints,
                                         resize_max=resize_max, overwrite=overwrite,
-                                        scales=scales)
+                                        scales=scales, scale_budget=scale_budget,
+                                        scale_nms=scale_nms, subpixel=subpixel)
     if batch_size < 1:
         raise BadInput(f"--batch-size must be at least 1, got {batch_size}")
     ext = asymloc_jax.load_extractor(model, max_num_keypoints=max_keypoints,
-                                     resize_max=resize_max, scales=scales)
+                                     resize_max=resize_max, scales=scales,
+                                     scale_budget=scale_budget, scale_nms=scale_nms,
+                                     subpixel=subpixel)
     spaced = [n for n in names if any(c.isspace() for c in n)]
     if spaced:
         warnings.warn(f"{len(spaced)} image name(s) hold whitespace, which hloc's pairs "
@@ -149,8 +171,15 @@ def main(argv=None):
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--scales", default="1",
                     help="comma-separated image scales for a multi-scale map, e.g. "
-                         "1,0.7071,0.5,1.4142 (keypoints in input pixels, one budget "
-                         "shared by score)")
+                         "1,0.7071,0.5,1.4142 (keypoints in input pixels)")
+    ap.add_argument("--scale-budget", default="score", choices=("score", "equal"),
+                    help="multi-scale keypoint budget: 'score' (every scale competes for "
+                         "--max-keypoints by score) or 'equal' (each scale its share)")
+    ap.add_argument("--scale-nms", type=float, default=0.0,
+                    help="drop a keypoint within this many input pixels of a stronger one "
+                         "of another scale (0 keeps duplicates across scales)")
+    ap.add_argument("--subpixel", default="default", choices=("default", "on", "off"),
+                    help="sub-pixel keypoint refinement (default: the family's default)")
     ap.add_argument("--strict", action="store_true",
                     help="an unreadable or too-small image is an error, not a skip")
     ap.add_argument("--overwrite", action="store_true",
@@ -159,7 +188,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     r = run(a.model, a.images, a.out, resize_max=a.resize_max,
             max_keypoints=a.max_keypoints, batch_size=a.batch_size, strict=a.strict,
-            overwrite=a.overwrite, scales=a.scales)
+            overwrite=a.overwrite, scales=a.scales, scale_budget=a.scale_budget,
+            scale_nms=a.scale_nms,
+            subpixel={"default": None, "on": True, "off": False}[a.subpixel])
     sk = r["skipped"]
     print(f"written {len(r['written'])}, skipped {len(sk)}"
           + (": " + ", ".join(f"{n} ({why})" for n, why in sk.items()) if sk else "")

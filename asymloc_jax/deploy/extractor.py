@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asymloc_jax import extraction
+from asymloc_jax.deploy import multiscale
 from asymloc_jax.extraction import split_dense
 from asymloc_jax.models import presets as models
 from asymloc_jax.models import registry
@@ -65,9 +66,12 @@ class Extractor:
     def __init__(self, name, variables, *, max_num_keypoints=4096, resize=None,
                  resize_max=None,
                  nms_radius=None, border=None, threshold=_RAISE, subpixel=None,
-                 dense_fn=None, info=None, max_compiled_shapes=64, scales=(1.0,)):
+                 dense_fn=None, info=None, max_compiled_shapes=64, scales=(1.0,),
+                 scale_budget="score", scale_nms=0.0):
         self.name = name
         self.scales = check_scales(scales)
+        self.scale_budget = multiscale.check_budget(scale_budget)
+        self.scale_nms = multiscale.check_radius(scale_nms)
         self.preset = models.get_preset(name) if name in models.PRESETS else None
         self.net, self.family = models.build(info["preset"] if info else name)
         self.variables = variables
@@ -199,15 +203,17 @@ class Extractor:
 
     def _multi_scale(self, images, k):
         """Features from every scale s of self.scales: the image resized by s (area
-        interpolation down, bilinear up), extracted with budget k, its keypoints mapped
-        back to the input's pixels (pixel-centre convention: x_in = (x_s + 0.5) * w_in /
-        w_s - 0.5); the union is cut to the k highest scores (the budget is shared:
-        scales compete by score, none has a quota). Keypoints of different scales at the
-        same place are all kept: each carries its scale's descriptor, which is what a
-        query at another scale matches."""
+        interpolation down, bilinear up), extracted by the jitted single-scale path, its
+        keypoints mapped back to the input's pixels (pixel-centre convention: x_in =
+        (x_s + 0.5) * w_in / w_s - 0.5), then merged by deploy/multiscale.merge:
+        scale_budget "score" extracts every scale with budget k and keeps the k best
+        scores of the union, "equal" gives each scale k / S; scale_nms r > 0 drops a
+        keypoint within r input pixels of a stronger one of another scale (0 keeps
+        every duplicate, each with its scale's descriptor)."""
         grey = [_to_gray_float(im, f"image {i}") for i, im in enumerate(images)]
+        budgets = multiscale.per_scale_budgets(k, len(self.scales), self.scale_budget)
         per_scale = []
-        for s in self.scales:
+        for s, ks in zip(self.scales, budgets):
             scaled = []
             for x in grey:
                 h, w = x.shape
@@ -216,7 +222,7 @@ class Extractor:
                 interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
                 scaled.append(x if (hs, ws) == (h, w) else
                               cv2.resize(x, (ws, hs), interpolation=interp))
-            per_scale.append(self._single_scale(scaled, k, apply_resize=False))
+            per_scale.append(self._single_scale(scaled, ks, apply_resize=False))
         out = []
         for i, x in enumerate(grey):
             h, w = x.shape
@@ -228,11 +234,9 @@ class Extractor:
                            - 0.5)
                 scores.append(f["keypoint_scores"])
                 descs.append(f["descriptors"])
-            kp, sc, de = np.concatenate(kps), np.concatenate(scores), np.concatenate(descs)
-            order = np.argsort(-sc, kind="stable")[:k]
-            out.append({"keypoints": kp[order].astype(np.float32),
-                        "keypoint_scores": sc[order].astype(np.float32),
-                        "descriptors": de[order].astype(np.float32),
+            kp, sc, de = multiscale.merge(kps, scores, descs, k, budget=self.scale_budget,
+                                          nms_radius=self.scale_nms)
+            out.append({"keypoints": kp, "keypoint_scores": sc, "descriptors": de,
                         "image_size": np.array([w, h], np.int64)})
         return out
 
@@ -296,7 +300,8 @@ def load_extractor(name_or_workdir, weights=_RAISE, **options):
         only, never silent).
       **options: max_num_keypoints, resize, resize_max, nms_radius, border, threshold,
         subpixel, max_compiled_shapes, scales (e.g. (1, 0.7071, 0.5, 1.4142): a
-        multi-scale map, see Extractor._multi_scale).
+        multi-scale map, see Extractor._multi_scale), scale_budget ("score" or
+        "equal") and scale_nms (pixels; 0 keeps duplicates across scales).
     """
     preset, variables, info = registry.resolve(name_or_workdir, weights)
     return Extractor(preset, variables, info=info, **options)

@@ -118,13 +118,20 @@ def matching_summary(records):
 def per_pair_values(records, metric):
     """Per-pair {"error", "matches", "correct"} records -> [N] float64 values of `metric`:
     "acc@T" gives 1.0 where the corner error is <= T px (else 0.0), "mma@3" the pair's
-    correct / matches (0 without matches, what matching_summary averages)."""
+    correct / matches (0 without matches, what matching_summary averages), "auc@T" the
+    pair's share of the area under the recall curve, max(0, 1 - error / T): their mean
+    is the area under the empirical (step) recall curve, within 1 / (2N) of error_auc's
+    trapezoid."""
+    if metric.startswith("auc@"):
+        t = float(metric[4:])
+        e = np.array([r["error"] for r in records], np.float64)
+        return np.clip(1.0 - e / t, 0.0, 1.0)
     if metric.startswith("acc@"):
         t = float(metric[4:])
         return np.array([float(r["error"] <= t) for r in records], np.float64)
     if metric == "mma@3":
         return np.array([r["correct"] / max(r["matches"], 1) for r in records], np.float64)
-    raise ValueError(f"unknown per-pair metric {metric!r} (acc@T or mma@3)")
+    raise ValueError(f"unknown per-pair metric {metric!r} (acc@T, auc@T or mma@3)")
 
 
 def paired_difference(a, b):
