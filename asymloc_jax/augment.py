@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 
-def _correlate(x, kernel):
+def correlate(x, kernel):
     """x [h, w] correlated with kernel [2R+1, 2R+1], border reflected (REFLECT_101): a
     sum of shifted copies, a loop over the kernel's rows with its columns unrolled
     (vmapped over a batch with per-image kernels XLA keeps it one fused loop nest; a
@@ -77,7 +77,7 @@ def blur(x, r, R):
 
 
 def motion_blur(x, r, angle_deg, R):
-    return _correlate(x, motion_kernel(r, angle_deg, R))
+    return correlate(x, motion_kernel(r, angle_deg, R))
 
 
 def _radius(key, limits):

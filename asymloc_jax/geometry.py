@@ -159,7 +159,7 @@ def _rot(axis, angle):
 
 
 def sample_homography(key, image_size, *, scale=(0.6, 0.9), tilt=0.78, rotation=0.39,
-                      translation=0.0):
+                      translation=0.0, zoom=1.0):
     """Random H_0to1 mapping pixels of an image of `image_size` to its warped view.
 
     SiLK's virtual-crop model (docs/silk.md 4.1): the corners of the output view, in
@@ -167,7 +167,9 @@ def sample_homography(key, image_size, *, scale=(0.6, 0.9), tilt=0.78, rotation=
     U(-tilt, tilt) rad (a perspective rotation of the crop plane at unit focal length),
     rotated in-plane by U(-rotation, rotation) and, optionally, translated by
     U(-translation, translation) (normalised units). The result maps the view onto the
-    source image; H_0to1 is its inverse, in pixels of the (h, w) image.
+    source image; H_0to1 is its inverse, in pixels of the (h, w) image. `zoom` (a
+    scalar, may be traced) divides s: the view's content is magnified `zoom` times more
+    (zoom < 1 sees more of the source, smaller, beyond its borders).
 
     Args:
       key: PRNG key.
@@ -183,7 +185,7 @@ def sample_homography(key, image_size, *, scale=(0.6, 0.9), tilt=0.78, rotation=
     az = jax.random.uniform(ks[3], (), minval=-rotation, maxval=rotation)
     t = jax.random.uniform(ks[4], (2,), minval=-translation, maxval=translation)
     corners = jnp.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]])
-    c = corners * s
+    c = corners * (s / zoom)
     # Tilt: points on the plane z = 1 rotated about the origin of that plane, then projected.
     p3 = jnp.concatenate([c, jnp.zeros((4, 1))], axis=1)
     R = _rot("y", ay) @ _rot("x", ax)

@@ -92,3 +92,80 @@ def test_every_view_point_is_in_front_whatever_the_sign_of_h():
         # -H is the same homography: the same answer
         np.testing.assert_array_equal(np.asarray(front_fn(jnp.asarray(-H))), front)
     assert 0.03 < flipped / len(Hs) < 0.2  # the case exists in the sampler's range
+
+
+def _pyramid_cfg(pyramid, scale=(0.8, 0.8), tilt=0.0, rotation=0.0):
+    c = _cfg(False)
+    with c.unlocked():
+        c.homography.pyramid = pyramid
+        c.homography.scale = scale
+        c.homography.tilt = tilt
+        c.homography.rotation = rotation
+    return c
+
+
+def test_pyramid_renders_b_at_the_drawn_map_scale():
+    """No tilt or rotation: H is a scaling about the image centre by p / s (by hand: the
+    view's corners are the source's scaled by s / p, so B magnifies A p / s times)."""
+    crops = _crops(6)
+    got = jax.jit(lambda c: pairs.make_batch(jax.random.key(0), 3, c,
+                                             _pyramid_cfg((0.5, 1.4142))))(crops)
+    c = np.array([31.5, 31.5])
+    seen = set()
+    for i in range(6):
+        H = np.asarray(got["H_ab"][i], np.float64)
+        H = H / H[2, 2]
+        m = H[0, 0]
+        assert min(abs(m - 0.5 / 0.8), abs(m - 1.4142 / 0.8)) < 1e-4
+        seen.add(round(m, 3))
+        np.testing.assert_allclose(H[:2, :2], m * np.eye(2), atol=1e-5)
+        np.testing.assert_allclose(H[:2, 2], c - m * c, atol=1e-3)  # fixes the centre
+        np.testing.assert_allclose(float(pairs.magnification(jnp.asarray(H), (64, 64))), m,
+                                   rtol=1e-5)
+    assert len(seen) == 2  # both map scales drawn among six pairs (seed 0, step 3)
+
+
+def test_default_pyramid_leaves_the_pair_stream_unchanged():
+    crops = jnp.asarray(_crops(2))
+    key = pairs.pair_key(jax.random.key(1), 4, 0)
+    a = pairs.make_pair(key, crops[0], _cfg(True))
+    c = _cfg(True)
+    with c.unlocked():
+        del c.homography["pyramid"]  # a config from before the option
+    b = pairs.make_pair(key, crops[0], c)
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+
+
+def test_zoomed_out_views_are_low_passed_before_the_warp():
+    """The anti-aliasing kernel is OpenCV's sampled 9-tap Gaussian (a delta at sigma 0),
+    and a zoomed-out B is the warp of the blurred crop (cv2.GaussianBlur with sigma =
+    sqrt(1 / m^2 - 1) / sqrt(12), then cv2.warpPerspective)."""
+    np.testing.assert_array_equal(np.asarray(pairs.gaussian_kernel(jnp.float32(0.0)))[4],
+                                  np.eye(9)[4])
+    for sigma in (0.4, 0.9, 1.3):
+        k = np.asarray(pairs.gaussian_kernel(jnp.float32(sigma)))
+        g = cv2.getGaussianKernel(9, sigma)
+        np.testing.assert_allclose(k, g @ g.T, atol=1e-6)
+    crop = np.random.default_rng(0).integers(0, 256, (64, 64)).astype(np.uint8)  # sharp
+    cfg = _pyramid_cfg((0.35,), scale=(0.9, 0.9))
+    got = pairs.make_pair(pairs.pair_key(jax.random.key(0), 0, 0), jnp.asarray(crop), cfg)
+    m = 0.35 / 0.9
+    sigma = np.sqrt((1 / m ** 2 - 1) / 12)
+    a = crop.astype(np.float32) / 255.0
+    blurred = cv2.GaussianBlur(a, (9, 9), sigma, borderType=cv2.BORDER_REFLECT_101)
+    H = np.asarray(got["H_ab"], np.float64)
+    ref = cv2.warpPerspective(blurred, H, (64, 64), flags=cv2.INTER_LINEAR, borderValue=0)
+    inner = cv2.erode(np.asarray(got["valid_b"]).astype(np.uint8), np.ones((3, 3))) > 0
+    assert inner.sum() > 400
+    assert np.abs(np.asarray(got["image_b"][..., 0]) - ref)[inner].max() < 1.0 / 32
+    unblurred = cv2.warpPerspective(a, H, (64, 64), flags=cv2.INTER_LINEAR, borderValue=0)
+    assert np.abs(unblurred - ref)[inner].max() > 3.0 / 32  # the blur is not a no-op
+
+
+def test_bad_pyramid_is_refused_naming_it():
+    import pytest
+
+    for bad in ((1.0, 0.0), (1.0, float("inf"))):
+        with pytest.raises(ValueError, match="data.homography.pyramid must be positive"):
+            pairs.make_pair(jax.random.key(0), jnp.asarray(_crops(1)[0]), _pyramid_cfg(bad))

@@ -48,9 +48,13 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # data.folder: any tree of images; data.list: a file of paths relative to it (one a
     # line) or a TSV with a `file` column and optionally `split` (selected by
     # data.split); data.cache_mb bounds the decoded uint8 images kept per process.
+    # data.homography.pyramid: map scales (e.g. 1,0.7071,0.5,1.4142) for students of a
+    # multi-scale map: view B is rendered at a scale drawn from the list (pairs.py);
+    # (1.0,) is off.
     c.data = dict(
         folder="", list="", split="", cache_mb=512, builtin="skimage", crop=crop, batch_size=batch_size, workers=2,
-        homography=dict(scale=(0.6, 0.9), tilt=0.78, rotation=0.39, translation=0.0),
+        homography=dict(scale=(0.6, 0.9), tilt=0.78, rotation=0.39, translation=0.0,
+                        pyramid=(1.0,)),
         augment=dict(enabled=True, p_any=0.95, p_gamma=0.1, gamma=(0.15, 0.65), p_hsv=0.1,
                      value_shift=(-100.0, -40.0), p_blur=0.1, blur=(3, 9),
                      p_motion_blur=0.2, motion_blur=(3, 9), p_brightness_contrast=0.5,
