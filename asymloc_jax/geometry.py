@@ -48,7 +48,7 @@ def points_in_front(H, pts, target_size):
     about 10% of SiLK-style samples (tests/geometry_test.py)."""
     h, w = target_size
     centre = jnp.array([[(w - 1) / 2.0, (h - 1) / 2.0]], H.dtype)
-    ref = apply_homography(jnp.linalg.inv(H), centre)  # [1, 2], the source point
+    ref = apply_homography(inv3(H), centre)  # [1, 2], the source point
     w_ref = (to_homogeneous(ref) @ H.T)[0, 2]
     w_pts = (to_homogeneous(pts) @ H.T)[..., 2]
     return w_pts * jnp.sign(w_ref) > 1e-12
@@ -61,7 +61,7 @@ def compose(H_1to2, H_0to1):
 
 def invert(H):
     """Inverse homography, normalised."""
-    return normalize(jnp.linalg.inv(H))
+    return normalize(inv3(H))
 
 
 def normalize(H):
@@ -133,17 +133,42 @@ def _normalizer(width, height):
          [0.0, 0.0, 1.0]], jnp.float32)
 
 
+def inv3(H):
+    """[..., 3, 3] inverse by the adjugate (elementwise arithmetic only: the same
+    rounding for one matrix or a sharded batch of them, where a LAPACK call's result
+    depends on the batch it is solved in)."""
+    a, b, c = H[..., 0, 0], H[..., 0, 1], H[..., 0, 2]
+    d, e, f = H[..., 1, 0], H[..., 1, 1], H[..., 1, 2]
+    g, h, i = H[..., 2, 0], H[..., 2, 1], H[..., 2, 2]
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    adj = jnp.stack([jnp.stack([A, c * h - b * i, b * f - c * e], -1),
+                     jnp.stack([B, a * i - c * g, c * d - a * f], -1),
+                     jnp.stack([C, b * g - a * h, a * e - b * d], -1)], -2)
+    return adj / det[..., None, None]
+
+
+def _square_to_quad(q):
+    """The projective map of the unit square's corners (0,0), (1,0), (1,1), (0,1) onto
+    q [4, 2] in that order (Heckbert's closed form), [3, 3] with H33 = 1."""
+    x0, x1, x2, x3 = q[0, 0], q[1, 0], q[2, 0], q[3, 0]
+    y0, y1, y2, y3 = q[0, 1], q[1, 1], q[2, 1], q[3, 1]
+    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+    den = dx1 * dy2 - dx2 * dy1
+    g = (dx3 * dy2 - dx2 * dy3) / den
+    h = (dx1 * dy3 - dx3 * dy1) / den
+    one = jnp.ones_like(g)
+    return jnp.stack([jnp.stack([x1 - x0 + g * x1, x3 - x0 + h * x3, x0]),
+                      jnp.stack([y1 - y0 + g * y1, y3 - y0 + h * y3, y0]),
+                      jnp.stack([g, h, one])])
+
+
 def homography_from_corners(src, dst):
-    """DLT from 4 correspondences. src, dst: [4, 2] -> H [3, 3] with dst ~ H src, H33 = 1."""
-    x, y = src[:, 0], src[:, 1]
-    u, v = dst[:, 0], dst[:, 1]
-    z, o = jnp.zeros_like(x), jnp.ones_like(x)
-    rows_u = jnp.stack([x, y, o, z, z, z, -u * x, -u * y], axis=1)
-    rows_v = jnp.stack([z, z, z, x, y, o, -v * x, -v * y], axis=1)
-    A = jnp.concatenate([rows_u, rows_v], axis=0)
-    b = jnp.concatenate([u, v], axis=0)
-    h = jnp.linalg.solve(A, b)
-    return jnp.concatenate([h, jnp.ones((1,), h.dtype)]).reshape(3, 3)
+    """The homography of 4 correspondences (no three points collinear). src, dst:
+    [4, 2] -> H [3, 3] with dst ~ H src, H33 = 1. Closed form (unit square -> dst after
+    src -> unit square), elementwise like inv3."""
+    return normalize(_square_to_quad(dst) @ inv3(_square_to_quad(src))).at[2, 2].set(1.0)
 
 
 def _rot(axis, angle):
@@ -195,8 +220,8 @@ def sample_homography(key, image_size, *, scale=(0.6, 0.9), tilt=0.78, rotation=
     c = c @ _rot("z", az)[:2, :2].T + t
     Hn_view_to_src = homography_from_corners(corners, c)
     N = _normalizer(w, h)
-    H_1to0 = jnp.linalg.inv(N) @ Hn_view_to_src @ N
-    return normalize(jnp.linalg.inv(H_1to0))
+    H_1to0 = inv3(N) @ Hn_view_to_src @ N
+    return normalize(inv3(H_1to0))
 
 
 # ----------------------------------------------------------------------------- image warp
@@ -220,7 +245,7 @@ def warp_image(image, H_0to1, out_size):
     h1, w1 = out_size
     h0, w0 = image.shape[:2]
     grid = pixel_grid(h1, w1)
-    H_1to0 = jnp.linalg.inv(H_0to1)
+    H_1to0 = inv3(H_0to1)
     src = apply_homography(H_1to0, grid)
     front = points_in_front(H_0to1, src, (h1, w1))
     vals = sampling.bilinear(image, src)
@@ -238,7 +263,7 @@ def resize_homography(H_0to1, scale0, scale1):
     def S(s):
         sx, sy = s
         return jnp.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
-    return normalize(S(scale1) @ H_0to1 @ jnp.linalg.inv(S(scale0)))
+    return normalize(S(scale1) @ H_0to1 @ inv3(S(scale0)))
 
 
 # ----------------------------------------------------------------------------- errors
@@ -281,7 +306,7 @@ def reprojection_correspondences(kpts0, kpts1, H_0to1, threshold, mask0=None, ma
     mask0 = jnp.ones((n,), bool) if mask0 is None else mask0
     mask1 = jnp.ones((m,), bool) if mask1 is None else mask1
     p01 = apply_homography(H_0to1, kpts0)
-    p10 = apply_homography(jnp.linalg.inv(H_0to1), kpts1)
+    p10 = apply_homography(inv3(H_0to1), kpts1)
     d01 = jnp.sum((p01[:, None] - kpts1[None]) ** 2, -1)  # [N, M] distance in image 1
     d10 = jnp.sum((kpts0[:, None] - p10[None]) ** 2, -1)  # [N, M] distance in image 0
     big = jnp.inf
@@ -326,7 +351,7 @@ def dense_mutual_correspondences(shape0, shape1, H_0to1, *, stride=1.0, offset=0
         return jnp.where(inside, qi[:, 1] * wd + qi[:, 0], -1)
 
     fwd = one_way(H_0to1, shape0, shape1)
-    bwd = one_way(jnp.linalg.inv(H_0to1), shape1, shape0)
+    bwd = one_way(inv3(H_0to1), shape1, shape0)
     if valid1 is not None:
         bwd = jnp.where(valid1.ravel(), bwd, -1)
     n0 = fwd.shape[0]

@@ -58,12 +58,12 @@ def magnification(H, image_size):
     """How many times B = warp(A, H) magnifies A at B's centre: sqrt |det J| of H^-1's
     inverse at that point, i.e. 1 / sqrt |det d(H^-1)/dx| (a scalar)."""
     h, w = image_size
-    Hi = jnp.linalg.inv(H)
+    Hi = geometry.inv3(H)
     c = jnp.array([(w - 1) / 2.0, (h - 1) / 2.0, 1.0])
     q = Hi @ c
     # Jacobian of x -> (Hi x)_{0,1} / (Hi x)_2 at c
     J = (Hi[:2, :2] * q[2] - jnp.outer(q[:2], Hi[2, :2])) / q[2] ** 2
-    return 1.0 / jnp.sqrt(jnp.abs(jnp.linalg.det(J)))
+    return 1.0 / jnp.sqrt(jnp.abs(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]))
 
 
 def make_pair(key, crop, cfg):

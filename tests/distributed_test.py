@@ -83,11 +83,12 @@ def _losses(workdir):
         return [r for r in map(json.loads, f) if "loss" in r]
 
 
-def _assert_close(a, b, tol=5e-5):
-    """Every leaf within tol, absolute and relative. Measured 2026-12-18: at most 1.5e-5
-    (two first-layer weights; the rest below 1e-6) between the two layouts after three
-    SGD steps, since the pairs are made on the device (2.4e-7 with host-made pairs);
-    a wrong or repeated slice of the global batch moves weights by about 1e-3."""
+def _assert_close(a, b, tol=1e-5):
+    """Every leaf within tol, absolute and relative. Measured 2026-12-18: at most 2.1e-7
+    (BatchNorm variances) between the two layouts after three SGD steps; it was 1.5e-5
+    while the pairs' homographies went through batched LAPACK calls, whose rounding
+    depends on how the batch is split (geometry.inv3 replaced them). A wrong or
+    repeated slice of the global batch moves weights by about 1e-3."""
     import jax
 
     la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)

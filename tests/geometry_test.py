@@ -186,3 +186,20 @@ def test_every_hpatches_sample_homography_is_accepted():
             assert area > 0.05 * w * h
             n += 1
     assert n == 10
+
+
+def test_closed_form_inverse_and_four_point_homography_against_numpy_and_opencv():
+    rng = np.random.default_rng(0)
+    Hs = np.eye(3) + rng.normal(0, 0.3, (20, 3, 3))
+    np.testing.assert_allclose(np.asarray(geometry.inv3(jnp.asarray(Hs))),
+                               np.linalg.inv(Hs), rtol=1e-4, atol=1e-4)
+    for _ in range(10):
+        src = rng.uniform(0, 100, (4, 2)).astype(np.float32)
+        dst = (src + rng.normal(0, 8, (4, 2))).astype(np.float32)
+        ref = cv2.getPerspectiveTransform(src, dst)
+        got = np.asarray(geometry.homography_from_corners(jnp.asarray(src), jnp.asarray(dst)))
+        assert got[2, 2] == 1.0
+        pts = rng.uniform(0, 100, (16, 2))
+        np.testing.assert_allclose(cv2.perspectiveTransform(pts[None], got.astype(np.float64))[0],
+                                   cv2.perspectiveTransform(pts[None], ref)[0], rtol=1e-3,
+                                   atol=2e-2)

@@ -62,12 +62,12 @@ def test_pairs_depend_on_seed_step_and_index_only():
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
     c = f(jax.random.key(0), 8, crops)
     assert not np.array_equal(np.asarray(a["H_ab"]), np.asarray(c["H_ab"]))
-    # pair 2 alone (another process's row) is row 2 of the batch
-    one = pairs.make_pair(pairs.pair_key(jax.random.key(0), 7, 2), jnp.asarray(crops[2]),
-                          cfg)
+    # pair 2 alone (another process's or device's row) is row 2 of the batch, to the
+    # bit: no batched LAPACK call whose rounding depends on the batch (geometry.inv3)
+    one = jax.jit(lambda k, c: pairs.make_batch(k, 7, c, cfg))(jax.random.key(0),
+                                                               crops[:3])
     for k in a:
-        np.testing.assert_allclose(np.asarray(one[k]), np.asarray(a[k][2]), rtol=1e-5,
-                                   atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(one[k][2]), np.asarray(a[k][2]))
     assert a["image_b"].shape == (4, 64, 64, 1) and a["valid_b"].dtype == jnp.bool_
 
 
