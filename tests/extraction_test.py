@@ -126,9 +126,10 @@ def test_subpixel_is_honoured_for_the_xfeat_family_not_ignored():
 
     img = np.random.default_rng(5).uniform(0, 1, (96, 128)).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), 1.5)
-    exact = asymloc_jax.load_extractor("asymloc-xfeat-s50k", max_num_keypoints=64)
-    fine = asymloc_jax.load_extractor("asymloc-xfeat-s50k", max_num_keypoints=64,
-                                      subpixel=True)
+    exact = asymloc_jax.load_extractor("asymloc-xfeat-s50k", max_num_keypoints=64,
+                                       subpixel=False)
+    fine = asymloc_jax.load_extractor("asymloc-xfeat-s50k", max_num_keypoints=64)
+    assert fine.subpixel  # the XFeat family's default since 2026-12-18 (measured)
     k0 = exact.extract(img)["keypoints"]
     k1 = fine.extract(img)["keypoints"]
     np.testing.assert_array_equal(k0, np.round(k0))  # parity path: integer pixels

@@ -67,17 +67,26 @@ def test_superglue_pair_file_and_intrinsics_scaling(tmp_path):
 
 
 def test_rendered_scene_through_evaluate_pairs(tmp_path):
-    """Two views of a textured plane at depth 5 rendered with the plane-induced homography."""
+    """Two views of a textured step (the left half of the first view a plane at depth 5,
+    the right half one at depth 3), each half rendered with its plane-induced
+    homography. Two planes, because one plane alone is a degenerate scene for the
+    essential matrix: the more accurate the keypoints (sub-pixel), the more freely
+    RANSAC picks among its pose solutions (89 degrees off here with one plane)."""
     require_xfeat_weights()
     import asymloc_jax
 
     K = np.array([[400.0, 0, 319.5], [0, 400.0, 239.5], [0, 0, 1]])
     R, t = _rot(0.0, 0.12, 0.0), np.array([-0.6, 0.0, 0.05])
-    n, d = np.array([0, 0, 1.0]), 5.0
-    H = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
+    n = np.array([0, 0, 1.0])
     tex = data.to_gray(data.builtin_image("astronaut"))
     tex = cv2.resize(tex, (640, 480))
-    img1 = cv2.warpPerspective(tex, H, (640, 480))
+    right = np.zeros((480, 640), np.float32)
+    right[:, 320:] = 1.0
+    img1 = np.zeros_like(tex)
+    for d, part in ((5.0, 1.0 - right), (3.0, right)):
+        H = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
+        m = cv2.warpPerspective(part, H, (640, 480), flags=cv2.INTER_NEAREST) > 0.5
+        img1[m] = cv2.warpPerspective(tex, H, (640, 480))[m]
     cv2.imwrite(str(tmp_path / "0.png"), (tex * 255).astype(np.uint8))
     cv2.imwrite(str(tmp_path / "1.png"), (img1 * 255).astype(np.uint8))
     T = np.eye(4)

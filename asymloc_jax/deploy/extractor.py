@@ -82,7 +82,7 @@ class Extractor:
         self.nms_radius = fam.nms_radius if nms_radius is None else nms_radius
         self.border = fam.border if border is None else border
         self.threshold = fam.threshold if threshold is _RAISE else threshold
-        self.subpixel = (fam.name != "xfeat") if subpixel is None else subpixel
+        self.subpixel = fam.subpixel if subpixel is None else bool(subpixel)
         self.info = info or {}
         self._dense_fn = dense_fn
         self._fns = {}
