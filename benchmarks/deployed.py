@@ -1,0 +1,146 @@
+"""Query-side latency where a device runs it: the teacher and the shipped XFeat-family
+students through their ONNX exports (ONNX Runtime, 1 and 2 threads), beside the JAX
+forward and `extract` end to end (image in, keypoints out), at 480x640, batch 1.
+
+    python benchmarks/deployed.py [--models xfeat,asymloc-xfeat-s170k,...] [--rounds 30]
+                                  [--keypoints 2048] [--json-out FILE]
+
+Every model and runtime is loaded and warmed first; then each round times every
+(model, runtime) once, in turn, so a drift of this shared machine's speed hits all of
+them alike. Reported: medians with the 25th-75th percentile, each model's median share
+of the teacher's latency per runtime, and that share over its GMAC share (1.0: the
+latency follows the FLOPs). `extract` is the public API on a uint8 image (grey
+conversion, the jitted forward, NMS, top-k, descriptor sampling, host copies);
+`extract - forward` is what the sparse stage costs on top of the network. LiteRT is not
+measured here: its converter needs TensorFlow (the tflite extra's own ~2.4 GB
+environment, requirements-tflite.txt).
+"""
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import asymloc_jax  # noqa: E402
+from asymloc_jax import data  # noqa: E402
+from asymloc_jax.deploy import export  # noqa: E402
+from asymloc_jax.models import presets as models  # noqa: E402
+from benchmarks.common import header  # noqa: E402
+
+MODELS = "xfeat,asymloc-xfeat-s170k,asymloc-xfeat-s100k,asymloc-xfeat-s50k"
+H, W = 480, 640
+
+
+def _ort_session(path, threads):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+    name = sess.get_inputs()[0].name
+    return lambda x: sess.run(None, {name: x})
+
+
+def runners(name, tmp, image, k):
+    """{runtime: zero-argument callable} for one model."""
+    ext = asymloc_jax.load_extractor(name, max_num_keypoints=k)
+    x = image.astype(np.float32)[None, :, :, None] / 255.0
+    fam, net, v = ext.family, ext.net, ext.variables  # the extractor's own network
+    def forward(x):
+        d = fam.dense(net, net.apply(v, x))
+        return d["score"], d["desc"]
+
+    fwd = jax.jit(forward)
+    xj = jnp.asarray(x)
+    out = {"jax forward": lambda: jax.block_until_ready(fwd(xj)),
+           "jax extract": lambda: ext.extract(image)}
+    try:
+        path = os.path.join(tmp, name.replace("/", "_") + ".onnx")
+        export.export_onnx(ext, H, W, path)
+        for t in (1, 2):
+            run = _ort_session(path, t)
+            out[f"onnxruntime {t} thread{'s' if t > 1 else ''}"] = (
+                lambda run=run: run(x))
+    except ImportError as e:
+        print(f"# {name}: no ONNX runtime rows ({e})", file=sys.stderr)
+    return out
+
+
+def interleaved(fns, rounds):
+    for fn in fns.values():
+        for _ in range(2):
+            fn()
+    out = {n: [] for n in fns}
+    for _ in range(rounds):
+        for n, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            out[n].append(time.perf_counter() - t)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--models", default=MODELS, help="comma-separated; the first is the "
+                    "reference (the teacher)")
+    ap.add_argument("--rounds", type=int, default=30)
+    ap.add_argument("--keypoints", type=int, default=2048)
+    ap.add_argument("--json-out", default=None)
+    a = ap.parse_args()
+    names = a.models.split(",")
+    rng = np.random.default_rng(0)
+    crop = data.random_crop(rng, data.ImageSource(None, "train").get(0), (H, W))
+    image = (np.clip(crop, 0, 1) * 255).astype(np.uint8)
+    fns, gmacs = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in names:
+            ext_info = asymloc_jax.load_extractor(n).info
+            gmacs[n] = models.stats(ext_info["preset"])["gmacs_480x640"]
+            for rt, fn in runners(n, tmp, image, a.keypoints).items():
+                fns[(n, rt)] = fn
+        times = interleaved(fns, a.rounds)
+    runtimes = list(dict.fromkeys(rt for _, rt in fns))
+    ref = names[0]
+    print(header())
+    print(f"480x640, batch 1, {a.rounds} interleaved rounds, {a.keypoints} keypoints; "
+          f"ms median [25th-75th]; share = median over rounds of latency / {ref}'s\n")
+    print("| model | GMACs | GMAC share | runtime | ms | share | share / GMAC share |")
+    print("|---|---|---|---|---|---|---|")
+    record = {"rounds": a.rounds, "size": [H, W], "keypoints": a.keypoints, "models": {}}
+    for n in names:
+        rec = record["models"].setdefault(n, {"gmacs": gmacs[n], "runtimes": {}})
+        for rt in runtimes:
+            if (n, rt) not in times:
+                continue
+            ts = np.array(times[(n, rt)]) * 1e3
+            q1, med, q3 = np.percentile(ts, [25, 50, 75])
+            share = statistics.median(np.array(times[(n, rt)]) / np.array(times[(ref, rt)]))
+            gs = gmacs[n] / gmacs[ref]
+            rec["runtimes"][rt] = {"ms": float(med), "q1": float(q1), "q3": float(q3),
+                                   "share": float(share)}
+            print(f"| {n} | {gmacs[n]:.2f} | {gs:.2f} | {rt} | {med:.1f} [{q1:.1f}-{q3:.1f}] "
+                  f"| {share:.2f} | {share / gs:.2f} |")
+    print("\n| model | extract - forward, ms (JAX) |\n|---|---|")
+    for n in names:
+        if (n, "jax extract") in times:
+            d = np.median(np.array(times[(n, "jax extract")]) -
+                          np.array(times[(n, "jax forward")])) * 1e3
+            record["models"][n]["sparse_overhead_ms"] = float(d)
+            print(f"| {n} | {d:.1f} |")
+    if a.json_out:
+        with open(a.json_out, "w") as f:
+            json.dump(record, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
