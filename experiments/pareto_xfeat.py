@@ -15,6 +15,10 @@ and acc@3 per GMAC against online parameters, as the paper's Fig. 5 A-B; panels 
 the same for MMA@3, in place of the paper's IMC2022 panels, whose data is not here;
 error bars = one s.e. over pairs) and `pareto.md` (the numbers, with each student's
 share of the teacher's acc@3 and its boat-pair result when ../shared is there).
+`--latency FILE` (the JSON of `benchmarks/deployed.py --json-out`, measured with the
+same models) adds panels E, F: acc@3 and MMA@3 against the measured query latency of
+`--latency-runtime` (default the JAX forward), the paper's latency view; a student or
+the teacher missing from the file is refused by name.
 """
 
 import argparse
@@ -62,25 +66,46 @@ def short_label(name):
         os.path.normpath(name))
 
 
-def figure_row(curve, label, asym, preset, r):
+LATENCY_PANELS = (("E", "hpatches_acc@3", "latency", "acc@3 vs query latency"),
+                  ("F", "hpatches_mma@3", "latency", "MMA@3 vs query latency"))
+
+
+def figure_row(curve, label, asym, preset, r, latency_ms=None):
     """One point of the figure: a model's metrics `r` of one pairing, as the row
     report.pareto_figure plots (acc@3 and MMA@3 with their standard errors)."""
     s = models.stats(preset)
     return {"method": curve, "query": label, "asym": asym, "params_online": s["params"],
             "gmacs_480x640": s["gmacs_480x640"], "hpatches_acc@3": r["acc@3"],
             "hpatches_acc@3_se": rx.acc3_se(r), "hpatches_mma@3": r["mma@3"],
-            "hpatches_mma@3_se": r["mma@3_se"]}
+            "hpatches_mma@3_se": r["mma@3_se"], "latency_ms": latency_ms}
 
 
-def rows_for(curve, name, preset, evals, set_name):
+def rows_for(curve, name, preset, evals, set_name, latency_ms=None):
     """The figure's two rows (asymmetric = st, symmetric = ss) of one student from its
     {set: {pairing: metrics}} evaluation."""
-    return [figure_row(curve, short_label(name), asym, preset, evals[set_name][pairing])
+    return [figure_row(curve, short_label(name), asym, preset, evals[set_name][pairing],
+                       latency_ms)
             for asym, pairing in ((True, "st"), (False, "ss"))]
 
 
-def teacher_row(tt):
-    return figure_row("XFeat teacher", TEACHER, False, TEACHER, tt)
+def teacher_row(tt, latency_ms=None):
+    return figure_row("XFeat teacher", TEACHER, False, TEACHER, tt, latency_ms)
+
+
+def read_latency(path, runtime, names):
+    """{model name: median ms} of `runtime` from a benchmarks/deployed.py JSON; every
+    name in `names` must be in it."""
+    with open(path) as f:
+        rec = json.load(f)
+    out = {}
+    for n in names:
+        m = rec.get("models", {}).get(n)
+        if m is None or runtime not in m.get("runtimes", {}):
+            have = sorted(rec.get("models", {}))
+            raise ValueError(f"--latency {path}: no {runtime!r} latency for {n!r} (it "
+                             f"has {have}); rerun benchmarks/deployed.py --models with it")
+        out[n] = m["runtimes"][runtime]["ms"]
+    return out
 
 
 def markdown(entries, tt, set_name):
@@ -115,10 +140,17 @@ def main(argv=None):
     ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
                     help="heldout: the 180 built-in held-out pairs; val: one pair per val "
                          "photo of the shared corpus (328 pairs)")
+    ap.add_argument("--latency", default=None, help="benchmarks/deployed.py --json-out "
+                    "file: adds the latency panels E, F")
+    ap.add_argument("--latency-runtime", default="jax forward",
+                    help="which runtime's latency (e.g. 'onnxruntime 1 thread')")
     a = ap.parse_args(argv)
     try:
         curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
         folders = {n: tx.shipped_folder(n, a.cache) for _, names in curves for n in names}
+        lat = (read_latency(a.latency, a.latency_runtime,
+                            [TEACHER] + [n for _, ns in curves for n in ns])
+               if a.latency else {})
     except ValueError as e:
         ap.error(str(e))
     sets = rx.eval_sets(a.seqs_per_image if a.photos != "val" else 4, a.shared, a.photos)
@@ -127,7 +159,7 @@ def main(argv=None):
                           sets)
     teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER))
     tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints)
-    entries, rows = [], [teacher_row(tt)]
+    entries, rows = [], [teacher_row(tt, lat.get(TEACHER))]
     from tqdm import tqdm
 
     for curve, name in tqdm([(c, n) for c, ns in curves for n in ns], desc="students",
@@ -137,12 +169,13 @@ def main(argv=None):
             preset = json.load(f)["preset"]
         evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints)
         entries.append((curve, name, preset, evals))
-        rows += rows_for(curve, name, preset, evals, set_name)
+        rows += rows_for(curve, name, preset, evals, set_name, lat.get(name))
     os.makedirs(a.out, exist_ok=True)
     md = markdown(entries, tt, set_name)
     rx.emit(md, os.path.join(a.out, "pareto.md"))
     print("wrote", report.pareto_figure(rows, os.path.join(a.out, "pareto.png"),
-                                        panels=PANELS, annotate=False,
+                                        panels=PANELS + (LATENCY_PANELS if lat else ()),
+                                        annotate=False,
                                         legend="figure"))
     return 0
 

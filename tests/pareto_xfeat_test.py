@@ -118,3 +118,30 @@ def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypa
     assert matplotlib.image.imread(str(out / "pareto.png")).shape[:2] == (975, 1350)
     with pytest.raises(SystemExit):
         p.main(["--curve", "Tiny=no-such-student", "--out", str(out)])
+
+
+def test_latency_panels_plot_measured_latency_and_skip_rows_without_it(tmp_path):
+    rows = [{"method": "m", "query": "a", "asym": True, "params_online": 100,
+             "gmacs_480x640": 0.5, "acc": 0.4, "latency_ms": 12.5},
+            {"method": "m", "query": "b", "asym": True, "params_online": 300,
+             "gmacs_480x640": 2.0, "acc": 0.6, "latency_ms": None}]
+    assert report.panel_points(rows, "acc", "latency")[True] == [(12.5, 0.4, "a")]
+    panels = [("A", "acc", "gmacs", "t"), ("B", "acc", "per_gmac", "t"),
+              ("C", "acc", "gmacs", "t"), ("D", "acc", "per_gmac", "t"),
+              ("E", "acc", "latency", "t"), ("F", "acc", "latency", "t")]
+    png = report.pareto_figure(rows, str(tmp_path / "six.png"), panels=panels)
+    assert matplotlib.image.imread(png).shape[:2] == (975, 2025)  # 13.5 x 6.5 in, 150 dpi
+
+
+def test_latency_file_gives_each_model_s_median_and_refuses_a_missing_one(tmp_path):
+    p = load_experiment("pareto_xfeat")
+    f = tmp_path / "lat.json"
+    f.write_text(json.dumps({"models": {
+        "xfeat": {"runtimes": {"jax forward": {"ms": 40.0}}},
+        "s": {"runtimes": {"jax forward": {"ms": 20.0},
+                           "onnxruntime 1 thread": {"ms": 15.0}}}}}))
+    assert p.read_latency(str(f), "jax forward", ["xfeat", "s"]) == {"xfeat": 40.0, "s": 20.0}
+    with pytest.raises(ValueError, match="no 'onnxruntime 1 thread' latency for 'xfeat'"):
+        p.read_latency(str(f), "onnxruntime 1 thread", ["xfeat", "s"])
+    with pytest.raises(ValueError, match="'t'"):
+        p.read_latency(str(f), "jax forward", ["t"])

@@ -90,7 +90,9 @@ def panel_points(rows, metric, kind, with_se=False):
     """{asym (bool): [(x, y, query label)]} for one panel of Fig. 5, sorted by x.
 
     kind "gmacs": x = online GMACs at 480x640, y = metric (panels A, C);
-    kind "per_gmac": x = online parameters, y = metric / online GMACs (panels B, D).
+    kind "per_gmac": x = online parameters, y = metric / online GMACs (panels B, D);
+    kind "latency": x = the measured query latency in ms (rows' "latency_ms"; rows
+    without one are left out), y = metric.
     with_se: 4-tuples (x, y, label, s.e. of y) from the rows' f"{metric}_se" (0 where a
     row has none), scaled like y.
     """
@@ -100,8 +102,11 @@ def panel_points(rows, metric, kind, with_se=False):
         for r in rows:
             if r["asym"] != asym or metric not in r:
                 continue
-            scale = 1.0 if kind == "gmacs" else 1.0 / r["gmacs_480x640"]
-            x = r["gmacs_480x640"] if kind == "gmacs" else r["params_online"]
+            if kind == "latency" and r.get("latency_ms") is None:
+                continue
+            scale = 1.0 / r["gmacs_480x640"] if kind == "per_gmac" else 1.0
+            x = {"gmacs": r["gmacs_480x640"], "per_gmac": r["params_online"],
+                 "latency": r.get("latency_ms")}[kind]
             p = (x, r[metric] * scale, r["query"])
             pts.append(p + (r.get(f"{metric}_se", 0.0) * scale,) if with_se else p)
         out[asym] = sorted(pts)
@@ -112,7 +117,8 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
     """The paper's Fig. 5 A-D as one 2x2 PNG: accuracy vs GMACs and accuracy per GMAC vs
     parameters for HPatches (A, B) and IMC2022 (C, D); asymmetric (student query,
     teacher map) and symmetric models as two curves. Panels without results say so.
-    `panels`: four (letter, metric, kind, title) in PANELS' form, for other metrics;
+    `panels`: (letter, metric, kind, title) in PANELS' form, for other metrics (four,
+    or six with two "latency" panels: two rows of len(panels) / 2 columns);
     rows with f"{metric}_se" get error bars of one s.e. `annotate`: each point labelled
     with its query name; `legend`: "panel" (one per panel) or "figure" (one below the
     panels, for many curves)."""
@@ -124,7 +130,8 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
     import matplotlib.pyplot as plt
     import matplotlib.ticker as mticker
 
-    fig, axes = plt.subplots(2, 2, figsize=(9, 6.5))
+    cols = (len(panels) + 1) // 2
+    fig, axes = plt.subplots(2, cols, figsize=(4.5 * cols, 6.5))
     methods = sorted({r["method"] for r in rows})
     colors = {m: f"C{i}" for i, m in enumerate(methods)}
     for ax, (letter, metric, kind, title) in zip(axes.ravel(), panels):
@@ -154,11 +161,11 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
         ax.xaxis.set_major_locator(mticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
         ax.xaxis.set_minor_formatter(mticker.NullFormatter())
         ax.xaxis.set_major_formatter(mticker.FuncFormatter(
-            (lambda v, _: f"{v:g}") if kind == "gmacs" else (lambda v, _: f"{v / 1e6:g}M")))
-        ax.set_xlabel("online GMACs at 480x640" if kind == "gmacs" else
-                      "online parameters")
+            (lambda v, _: f"{v / 1e6:g}M") if kind == "per_gmac" else (lambda v, _: f"{v:g}")))
+        ax.set_xlabel({"gmacs": "online GMACs at 480x640", "per_gmac": "online parameters",
+                       "latency": "query latency, ms (480x640, this CPU)"}[kind])
         label = metric.split("_", 1)[-1]  # "hpatches_acc@3" -> "acc@3"
-        ax.set_ylabel(label if kind == "gmacs" else f"{label} / GMAC")
+        ax.set_ylabel(f"{label} / GMAC" if kind == "per_gmac" else label)
         ax.grid(alpha=0.3)
         if legend == "panel":
             ax.legend(fontsize=6)
