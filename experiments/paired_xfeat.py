@@ -160,7 +160,9 @@ def main(argv=None):
     ap.add_argument("--cache", default=tx.SHIPPED_CACHE,
                     help="where shipped students' evaluations are cached")
     ap.add_argument("--out", default=None)
+    tx.add_keypoints_arg(ap)
     a = ap.parse_args(argv)
+    sp = a.keypoints == "subpixel"
     students = {label: tx.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
                 for label, src in (s.split("=", 1) for s in a.students)}
     baseline, _, bpairing = (a.baseline or "").partition(":")
@@ -171,11 +173,12 @@ def main(argv=None):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
     name = main_set = rx.heldout_name(a.seqs_per_image, a.photos)
-    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets)
-    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
+    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp)
+    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
     tt_all = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)
     tt = tt_all["pairs"]
-    full = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, need_pairs=True)
+    full = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, need_pairs=True,
+                                  subpixel=sp)
             for label, wd in students.items()}
     evals = {label: e[name] for label, e in full.items()}
     records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
@@ -185,7 +188,7 @@ def main(argv=None):
         records = {k: only_photos(v, a.only_photos) for k, v in records.items()}
         own = {k: only_photos(v, a.only_photos) for k, v in own.items()}
         name += f", only the {len(tt)} pairs of {' '.join(a.only_photos)}"
-    md = f"{name}, {a.pairing} pairing, {a.max_keypoints} keypoints\n\n" + table(
+    md = f"{name}, {a.pairing} pairing, {a.max_keypoints} {a.keypoints} keypoints\n\n" + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
     tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
         teacher, teacher, root, a.max_keypoints)) for s, root in sets.items()}

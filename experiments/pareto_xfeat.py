@@ -108,9 +108,9 @@ def read_latency(path, runtime, names):
     return out
 
 
-def markdown(entries, tt, set_name):
+def markdown(entries, tt, set_name, title=None):
     """entries [(curve, name, preset, evals)] -> the table of pareto.md."""
-    lines = [f"{set_name}; teacher-teacher acc@3 {tt['acc@3']:.2f} +- {rx.acc3_se(tt):.2f}, "
+    lines = [f"{title or set_name}; teacher-teacher acc@3 {tt['acc@3']:.2f} +- {rx.acc3_se(tt):.2f}, "
              f"MMA@3 {tt['mma@3']:.3f}", "",
              "| curve | student | params | GMACs 480x640 | st acc@3 (+- s.e.) | st / tt acc@3 "
              "| st MMA@3 (+- s.e.) | ss acc@3 | ss MMA@3 | boat st / ss acc@3 |",
@@ -144,7 +144,9 @@ def main(argv=None):
                     "file: adds the latency panels E, F")
     ap.add_argument("--latency-runtime", default="jax forward",
                     help="which runtime's latency (e.g. 'onnxruntime 1 thread')")
+    tx.add_keypoints_arg(ap)
     a = ap.parse_args(argv)
+    sp = a.keypoints == "subpixel"
     try:
         curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
         folders = {n: tx.shipped_folder(n, a.cache) for _, names in curves for n in names}
@@ -156,8 +158,8 @@ def main(argv=None):
     sets = rx.eval_sets(a.seqs_per_image if a.photos != "val" else 4, a.shared, a.photos)
     set_name = rx.heldout_name(a.seqs_per_image, a.photos)
     key = tx.protocol_key(a.seqs_per_image if a.photos != "val" else 4, a.max_keypoints,
-                          sets)
-    teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER))
+                          sets, sp)
+    teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER, subpixel=sp))
     tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints)
     entries, rows = [], [teacher_row(tt, lat.get(TEACHER))]
     from tqdm import tqdm
@@ -167,11 +169,11 @@ def main(argv=None):
         wd = folders[name]
         with open(os.path.join(wd, "export", "student.json")) as f:
             preset = json.load(f)["preset"]
-        evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints)
+        evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, subpixel=sp)
         entries.append((curve, name, preset, evals))
         rows += rows_for(curve, name, preset, evals, set_name, lat.get(name))
     os.makedirs(a.out, exist_ok=True)
-    md = markdown(entries, tt, set_name)
+    md = markdown(entries, tt, set_name, f"{set_name}, {a.keypoints} keypoints")
     rx.emit(md, os.path.join(a.out, "pareto.md"))
     print("wrote", report.pareto_figure(rows, os.path.join(a.out, "pareto.png"),
                                         panels=PANELS + (LATENCY_PANELS if lat else ()),

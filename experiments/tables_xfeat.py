@@ -118,10 +118,20 @@ def finished(wd, steps):
     return True
 
 
-def protocol_key(seqs_per_image, max_keypoints, sets):
-    """The `heldout_eval.json` key of one evaluation protocol."""
+def protocol_key(seqs_per_image, max_keypoints, sets, subpixel=False):
+    """The `heldout_eval.json` key of one evaluation protocol (integer keypoints keep
+    the key they had before sub-pixel keypoints were the default, so those entries stay
+    valid; sub-pixel ones are another protocol)."""
     return f"seqs_per_image={seqs_per_image},max_keypoints={max_keypoints}," \
-           f"sets={'+'.join(sets)}"
+           f"sets={'+'.join(sets)}" + (",keypoints=subpixel" if subpixel else "")
+
+
+def add_keypoints_arg(ap):
+    """--keypoints subpixel|integer (default: sub-pixel, the XFeat family's default;
+    integer: XFeat's exact-parity keypoints, the protocol of rows before 2026-12-18)."""
+    ap.add_argument("--keypoints", choices=("subpixel", "integer"), default="subpixel",
+                    help="keypoint mode of every model (integer: the protocol of the "
+                         "rows recorded before 2026-12-18)")
 
 
 # where shipped students' evaluations are cached (experiments/pareto_xfeat.py and
@@ -156,15 +166,16 @@ def shipped_folder(name, cache=SHIPPED_CACHE):
     return wd
 
 
-def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):
+def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False, subpixel=True):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
     this protocol's `key` (entries written before MMA had a standard error, or before
     per-pair records were kept when `need_pairs`, are redone). A shipped student's
     name (no folder) is evaluated without a cache; pass it through shipped_folder
-    first to cache it (paired_xfeat.py and pareto_xfeat.py do)."""
+    first to cache it (paired_xfeat.py and pareto_xfeat.py do). `subpixel`: the
+    student's keypoint mode, which `key` must name (protocol_key)."""
     if not os.path.isdir(wd):
-        out = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
-                                  max_keypoints)
+        out = rx.evaluate_student(asymloc_jax.load_extractor(wd, subpixel=subpixel),
+                                  teacher, sets, max_keypoints)
         rx.release_compiled()
         return out
     path = os.path.join(wd, "heldout_eval.json")
@@ -173,8 +184,8 @@ def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False):
     stale = key in cache and any(n not in r for rows in cache[key].values()
                                  for r in rows.values() for n in needed)
     if key not in cache or stale:
-        cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd), teacher, sets,
-                                         max_keypoints)
+        cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd, subpixel=subpixel),
+                                         teacher, sets, max_keypoints)
         rx.release_compiled()
         write_cache_entry(path, key, cache[key])
     return cache[key]
@@ -272,6 +283,7 @@ def main(argv=None):
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
+    add_keypoints_arg(ap)
     a = ap.parse_args(argv)
     from asymloc_jax.train import sweep
 
@@ -281,8 +293,9 @@ def main(argv=None):
     if not a.eval_only:
         sweep.run(spec, settings, a.workdir, overrides=a.set)
     sets = rx.eval_sets(a.seqs_per_image, a.shared)
-    key = protocol_key(a.seqs_per_image, a.max_keypoints, sets)
-    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
+    sp = a.keypoints == "subpixel"
+    key = protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp)
+    teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
     tt = {n: rx.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for n, root in sets.items()}
     res, missing = {}, []
@@ -292,7 +305,7 @@ def main(argv=None):
             missing.append(wd)
             continue
         res[json.dumps(s, sort_keys=True)] = cached_eval(wd, teacher, sets, key,
-                                                         a.max_keypoints)
+                                                         a.max_keypoints, subpixel=sp)
     overrides = "".join(", " + o for o in a.set)
     budget = (f"0.17M XFeat-family students, {a.steps} steps each at 128x128, batch 4, "
               f"seed 0{overrides}; teacher-teacher acc@3 on {list(sets)[0]}: "

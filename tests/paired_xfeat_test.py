@@ -53,7 +53,7 @@ def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, m
     calls = []
     fresh = {"H": {"st": {"acc@3": 0.5, "mma@3": 0.4, "mma@3_se": 0.1,
                           "pairs": [_rec("v_x-0", 2, 1.0, 2, 1)]}}}
-    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w: "student")
+    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
     monkeypatch.setattr(tx.rx, "evaluate_student", lambda *a: calls.append(a) or fresh)
     monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
     # the tables do not need per-pair records: the old entry is used as it is
@@ -86,7 +86,7 @@ def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkey
         path.write_text(json.dumps({"TRAIN": theirs}))
         return mine
 
-    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w: "student")
+    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
     monkeypatch.setattr(tx.rx, "evaluate_student", evaluate)
     monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
     assert tx.cached_eval(str(wd), "t", {}, "HELDOUT", 2048) == mine
@@ -194,7 +194,7 @@ def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, mon
     m = {"num_pairs": 1, "acc@1": 1.0, "acc@3": 1.0, "acc@5": 1.0, "auc@5": 0.8,
          "mma@3": 0.75, "mma@3_se": 0.0}
     monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, r, k: {"pairs": pairs, **m})
-    monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n: "teacher")
+    monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
     monkeypatch.setattr(p.tx, "cached_eval", lambda wd, *a, **k: seen.append(wd) or {
         name: {"st": {"pairs": pairs, **m}, "ss": {"pairs": pairs, **m}}})
     run = tmp_path / "run"
@@ -207,3 +207,12 @@ def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, mon
     md = (tmp_path / "t.md").read_text()
     assert f"| {name} | teacher | tt | 1 | 1.000 | 1.000 | 1.000 | 0.800 | 0.750 +- 0.000 |" in md
     assert f"| {name} | a | ss | 1 |" in md
+
+
+def test_the_keypoint_mode_is_part_of_the_cache_key():
+    """Integer-keypoint entries (the protocol before 2026-12-18) keep their old key;
+    sub-pixel evaluations never read them."""
+    p = load_experiment("paired_xfeat")
+    old = p.tx.protocol_key(4, 2048, {"val": 0}, subpixel=False)
+    assert old == "seqs_per_image=4,max_keypoints=2048,sets=val"
+    assert p.tx.protocol_key(4, 2048, {"val": 0}, subpixel=True) == old + ",keypoints=subpixel"

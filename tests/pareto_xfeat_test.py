@@ -104,14 +104,14 @@ def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypa
     seen = []
     monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos="heldout": {SET: "root"})
     monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, root, k: _metrics(0.42, 0.6))
-    monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n: "teacher")
+    monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
     monkeypatch.setattr(p.tx, "cached_eval",
-                        lambda wd, t, sets, key, k: seen.append((wd, key)) or ev)
+                        lambda wd, t, sets, key, k, **kw: seen.append((wd, key)) or ev)
     out = tmp_path / "fig"
     assert p.main(["--curve", f"Tiny={name}", "--cache", str(tmp_path / "c"),
                    "--out", str(out)]) == 0
     assert seen == [(str(tmp_path / "c" / name),
-                     f"seqs_per_image=12,max_keypoints=2048,sets={SET}")]
+                     f"seqs_per_image=12,max_keypoints=2048,sets={SET},keypoints=subpixel")]
     md = (out / "pareto.md").read_text()
     assert "teacher-teacher acc@3 0.42" in md and f"| Tiny | `{name}` | 48,054 |" in md
     assert "| 71% |" in md  # 0.30 / 0.42
