@@ -1,9 +1,9 @@
 r"""Multi-scale maps: a single-scale query against the teacher's map extracted at several
 scales, against the paper's single-scale teacher pipeline.
 
-    python experiments/multiscale_xfeat.py [--student asymloc-xfeat-s170k] \
+    python experiments/multiscale_xfeat.py [--student [LABEL=]NAME,...] [--baseline LABEL] \
         [--scales 1,0.7071,0.5,1.4142] [--max-keypoints 2048] [--out FILE] \
-        [--subpixel] [--merge score:2,equal:0] [--sets val,zoom,hpatches,boat]
+        [--subpixel | --subpixel-only] [--merge score:2,equal:0] [--sets val,zoom,...]
 
 Sets: the 328 `val` photos of ../shared/data/photos (one 240x320 pair each) under the
 validation homographies (scale 0.7-1.0, tilt and rotation +-0.3 rad) and under strong
@@ -50,6 +50,18 @@ def parse_merge(token):
         raise SystemExit(f"--merge {token!r}: {e}") from None
 
 
+def parse_student(token):
+    """'m=runs/ms_14k' -> ('m', 'runs/ms_14k'); a bare name is its own label."""
+    label, _, name = token.rpartition("=")
+    return (label or name), name
+
+
+def diffs(c):
+    """The three paired differences of px.compare's result as table cells."""
+    return " | ".join(f"{c[m]['diff']:+.3f} +- {c[m]['se']:.3f}"
+                      for m in ("acc@3", "auc@5", "mma@3"))
+
+
 def sets(shared, tmp, which=SETS):
     bad = [w for w in which if w not in SETS]
     if bad:
@@ -75,7 +87,12 @@ def sets(shared, tmp, which=SETS):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--student", default="asymloc-xfeat-s170k")
+    ap.add_argument("--student", default="asymloc-xfeat-s170k",
+                    help="query model(s): NAME or LABEL=NAME, comma-separated")
+    ap.add_argument("--baseline", default=None,
+                    help="a --student label every other student is compared with")
+    ap.add_argument("--subpixel-only", action="store_true",
+                    help="only the sub-pixel rows (and the integer tt reference)")
     ap.add_argument("--scales", default="1,0.7071,0.5,1.4142")
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
@@ -87,42 +104,60 @@ def main(argv=None):
     scales = check_scales(a.scales)
     merges = [parse_merge(t) for t in a.merge.split(",") if t]
     k = a.max_keypoints
-    rows = {}
-    for sp in ((False, True) if a.subpixel else (False,)):
+    students = dict(parse_student(t) for t in a.student.split(",") if t)
+    if a.baseline is not None and a.baseline not in students:
+        raise SystemExit(f"--baseline {a.baseline!r} is not one of the --student labels "
+                         f"{sorted(students)}")
+    modes = (True,) if a.subpixel_only else (False, True) if a.subpixel else (False,)
+    ref = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=False))
+    rows = {"tt": (ref, ref)}  # the paper's teacher pipeline: every difference is to it
+    for sp in modes:
         tag = ", sub-pixel" if sp else ""
-        teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
+        teacher = ref if not sp else CachedExtractor(
+            asymloc_jax.load_extractor("xfeat", subpixel=True))
         ms_map = CachedExtractor(asymloc_jax.load_extractor("xfeat", scales=scales,
                                                             subpixel=sp))
-        student = CachedExtractor(asymloc_jax.load_extractor(a.student, subpixel=sp))
         rows.update({f"tt{tag}": (teacher, teacher),
-                     f"tt{tag}, map at {a.scales}": (teacher, ms_map),
-                     f"st{tag}": (student, teacher),
-                     f"st{tag}, map at {a.scales}": (student, ms_map)})
+                     f"tt{tag}, map at {a.scales}": (teacher, ms_map)})
+        for label, name in students.items():
+            q = CachedExtractor(asymloc_jax.load_extractor(name, subpixel=sp))
+            who = f"st[{label}]" if len(students) > 1 else "st"
+            rows.update({f"{who}{tag}": (q, teacher),
+                         f"{who}{tag}, map at {a.scales}": (q, ms_map)})
         if not sp:
             for budget, r in merges:
                 m = CachedExtractor(asymloc_jax.load_extractor(
                     "xfeat", scales=scales, scale_budget=budget, scale_nms=r))
                 rows[f"tt, map at {a.scales} ({budget} budget, nms {r:g} px)"] = (
                     teacher, m)
-    lines = [f"query {a.student} (st) or xfeat (tt); map xfeat; {k} keypoints; "
-             f"differences against tt\n",
+    who = ", ".join(f"{lab}={n}" for lab, n in students.items())
+    lines = [f"query {who} (st) or xfeat (tt); map xfeat; {k} keypoints; "
+             f"differences against tt (integer keypoints, single scale)\n",
              "| set | pairing | pairs | acc@1 | acc@3 | acc@5 | AUC@5 | MMA@3 | "
              "d acc@3 vs tt (+- s.e.) | d AUC@5 vs tt (+- s.e.) | d MMA@3 vs tt (+- s.e.) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    paired = []
     with tempfile.TemporaryDirectory() as tmp:
         for set_name, root in sets(a.shared, tmp, a.sets.split(",")).items():
             res = {label: rx.evaluate_pairing(q, d, root, k) for label, (q, d) in
                    rows.items()}
             for label, m in res.items():
-                c = px.compare(m["pairs"], res["tt"]["pairs"])
-                lines.append(
-                    f"| {set_name} | {label} | {m['num_pairs']} | {m['acc@1']:.3f} | "
-                    f"{m['acc@3']:.3f} | {m['acc@5']:.3f} | {m['auc@5']:.3f} | "
-                    f"{m['mma@3']:.3f} | {c['acc@3']['diff']:+.3f} +- "
-                    f"{c['acc@3']['se']:.3f} | {c['auc@5']['diff']:+.3f} +- "
-                    f"{c['auc@5']['se']:.3f} | {c['mma@3']['diff']:+.3f} +- "
-                    f"{c['mma@3']['se']:.3f} |")
+                lines.append(f"| {set_name} | {label} | {m['num_pairs']} | "
+                             f"{m['acc@1']:.3f} | {m['acc@3']:.3f} | {m['acc@5']:.3f} | "
+                             f"{m['auc@5']:.3f} | {m['mma@3']:.3f} | "
+                             + diffs(px.compare(m["pairs"], res["tt"]["pairs"])) + " |")
             print(lines[-1], flush=True)
+            if a.baseline is not None:
+                b = f"st[{a.baseline}]"
+                for label in res:
+                    if label.startswith("st[") and not label.startswith(b):
+                        same = b + label[label.index("]") + 1:]
+                        c = px.compare(res[label]["pairs"], res[same]["pairs"])
+                        paired.append(f"| {set_name} | {label} - {same} | {diffs(c)} |")
+    if paired:
+        lines += ["", f"Paired, each student against {a.baseline} in the same pairing:", "",
+                  "| set | difference | d acc@3 (+- s.e.) | d AUC@5 (+- s.e.) | "
+                  "d MMA@3 (+- s.e.) |", "|---|---|---|---|---|"] + paired
     rx.emit("\n".join(lines), a.out)
     return 0
 
