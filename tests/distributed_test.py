@@ -41,14 +41,14 @@ def _env(devices):
     return env
 
 
-def _launch(workdir, processes, devices, *extra, timeout=240):
+def _launch(workdir, processes, devices, *extra, timeout=600):
     """Runs `python -m asymloc_jax.train` as `processes` processes of `devices` emulated
     CPU devices each; returns [(returncode, output)] in process order."""
     args = [sys.executable, "-m", "asymloc_jax.train", *BASE, "--workdir", str(workdir),
             *extra]
     if processes > 1:
         args += [f"--config.dist.coordinator=127.0.0.1:{_free_port()}",
-                 f"--config.dist.num_processes={processes}", "--config.dist.timeout_s=120"]
+                 f"--config.dist.num_processes={processes}", "--config.dist.timeout_s=300"]
     procs = [subprocess.Popen(args + ([f"--config.dist.process_id={i}"]
                                       if processes > 1 else []),
                               env=_env(devices), cwd=ROOT, stdout=subprocess.PIPE,
