@@ -22,7 +22,6 @@ import os
 import statistics
 import sys
 import tempfile
-import time
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +33,7 @@ from asymloc_jax import data  # noqa: E402
 from asymloc_jax.deploy import export  # noqa: E402
 from asymloc_jax.models import presets as models  # noqa: E402
 from benchmarks.common import header  # noqa: E402
+from benchmarks.models import interleaved  # noqa: E402
 
 MODELS = "xfeat,asymloc-xfeat-s170k,asymloc-xfeat-s100k,asymloc-xfeat-s50k"
 H, W = 480, 640
@@ -76,19 +76,6 @@ def runners(name, tmp, image, k):
     return out
 
 
-def interleaved(fns, rounds):
-    for fn in fns.values():
-        for _ in range(2):
-            fn()
-    out = {n: [] for n in fns}
-    for _ in range(rounds):
-        for n, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            out[n].append(time.perf_counter() - t)
-    return out
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", default=MODELS, help="comma-separated; the first is the "
@@ -107,7 +94,7 @@ def main():
             ext_info = asymloc_jax.load_extractor(n).info
             gmacs[n] = models.stats(ext_info["preset"])["gmacs_480x640"]
             for rt, fn in runners(n, tmp, image, a.keypoints).items():
-                fns[(n, rt)] = fn
+                fns[(n, rt)] = (fn, ())
         times = interleaved(fns, a.rounds)
     runtimes = list(dict.fromkeys(rt for _, rt in fns))
     ref = names[0]
