@@ -73,7 +73,8 @@ def test_stablehlo_file_roundtrip_for_students(model, tmp_path):
     _roundtrip("stablehlo", model, tmp_path, [])
 
 
-@pytest.mark.parametrize("model", ["xfeat-s50k", "superpoint-s60k", "silk-s20k"])
+@pytest.mark.parametrize("model", ["xfeat-s50k", "xfeat-s50k-s2d", "superpoint-s60k",
+                                   "silk-s20k"])
 def test_onnx_export_matches_jax_forward_with_symbolic_batch(model, tmp_path):
     _roundtrip("onnx", model, tmp_path, ["jax2onnx", "onnx", "onnxruntime"])
 

@@ -33,7 +33,8 @@ def test_student_size_within_5_percent_and_teacher_dim(name):
 
 @pytest.mark.parametrize("name,shape", [("silk-s40k", (1, 48, 56, 1)),
                                         ("superpoint-s60k", (1, 64, 72, 1)),
-                                        ("xfeat", (1, 256, 256, 1))])
+                                        ("xfeat", (1, 256, 256, 1)),
+                                        ("xfeat-s170k-s2d", (1, 256, 256, 1))])
 def test_analytic_macs_agree_with_xla_cost_analysis(name, shape):
     net, _ = models.build(name)
     v = models.init_variables(name)

@@ -419,3 +419,25 @@ def test_train_stop_after_ends_an_invocation_at_a_checkpoint(tmp_path):
         c.train.stop_after = -1
     with pytest.raises(ValueError, match="train.stop_after must be >= 0"):
         _run(c, tmp_path)
+
+
+def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh():
+    from flax.traverse_util import flatten_dict
+
+    like = models.init_variables("xfeat-s170k-s2d", seed=3)
+    src = api.load_extractor("asymloc-xfeat-s170k").variables
+    got = train.init_from("asymloc-xfeat-s170k", "xfeat-s170k-s2d", like, partial=True)
+    f_got, f_like, f_src = (flatten_dict({k: t[k] for k in like}) for t in (got, like, src))
+    # the new stem and the skip's kernel (16 inputs, was 1) are fresh; the skip's bias
+    # (16,) and everything after the stem fit and are copied
+    fresh = {k for k in f_like if k[1] in ("stem_0", "stem_1")} | {
+        ("params", "skip1", "kernel")}
+    assert set(f_got) == set(f_like) and ("params", "skip1", "bias") in f_src
+    for k, a in f_got.items():
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(f_like[k] if k in fresh
+                                                                 else f_src[k]))
+    with pytest.raises(ValueError, match="not of the silk family"):
+        train.init_from("asymloc-xfeat-s170k", "silk-s20k",
+                        models.init_variables("silk-s20k"), partial=True)
+    with pytest.raises(ValueError, match="init_partial=True"):
+        train.init_from("asymloc-xfeat-s170k", "xfeat-s170k-s2d", like)

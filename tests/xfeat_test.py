@@ -119,3 +119,50 @@ def test_shifted_conv_equals_lax_conv(cin, k, stride, pad):
         x, w, *args, dimension_numbers=("NHWC", "HWIO", "NHWC")) ** 2))(w)
     g = jax.grad(lambda w: jnp.sum(shifted_conv(x, w, *args) ** 2))(w)
     np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-3)
+
+
+def test_s2d_stem_is_local_to_4x4_blocks_and_counts_its_macs():
+    from asymloc_jax.models import presets
+    from asymloc_jax.nets.layers import count_macs
+    from asymloc_jax.nets.xfeat import XFeatNet
+
+    # hand count at 480x640: the official stem of xfeat-s170k (block1 4, 8, 8, 16 at
+    # H, H/2, H/2, H/4 + the 1x1 skip of one channel) vs two 3x3 16->16 layers and a
+    # 1x1 16->16 skip at H/4
+    h, w = 480, 640
+    old = (h * w * 1 * 4 * 9 + h * w // 4 * 4 * 8 * 9 + h * w // 4 * 8 * 8 * 9
+           + h * w // 16 * (8 * 16 * 9 + 16))
+    new = h * w // 16 * (2 * 16 * 16 * 9 + 16 * 16)
+    v_old = presets.init_variables("xfeat-s170k")
+    v_new = presets.init_variables("xfeat-s170k-s2d")
+    d = (count_macs(presets.build("xfeat-s170k")[0], v_old, (1, h, w, 1))
+         - count_macs(presets.build("xfeat-s170k-s2d")[0], v_new, (1, h, w, 1)))
+    assert d == old - new
+    # receptive field: one 3x3 layer on 4x4 blocks reaches the 3x3 neighbouring blocks
+    net = XFeatNet(block1=(8,), stem="s2d", stem_convs=1)
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (1, 64, 64, 1)), jnp.float32)
+    v = net.init(jax.random.key(0), x)
+
+    def stem_out(img):
+        out = {}
+
+        def grab(next_fun, args, kwargs, ctx):
+            y = next_fun(*args, **kwargs)
+            if ctx.module.name == "skip1" and ctx.method_name == "__call__":
+                out["skip"] = y
+            return y
+
+        import flax.linen as nn
+        with nn.intercept_methods(grab):
+            net.apply(v, img)
+        return out["skip"]
+
+    base = stem_out(x)
+    # a pixel inside block (5, 9) changes the linear skip at that block only
+    y = x.at[0, 5 * 4 + 2, 9 * 4 + 1, 0].add(1.0)
+    changed = np.argwhere(np.abs(np.asarray(stem_out(y) - base))[0].max(-1) > 0)
+    # instance norm makes every value move a little; the skip sees the block itself most
+    diff = np.abs(np.asarray(stem_out(y) - base))[0].max(-1)
+    assert changed.size and tuple(np.unravel_index(diff.argmax(), diff.shape)) == (5, 9)
+    with pytest.raises(ValueError, match="unknown XFeat stem 'bogus'"):
+        XFeatNet(stem="bogus").init(jax.random.key(0), x)

@@ -74,6 +74,17 @@ PRESETS = {p.name: p for p in [
        block3=32, block5=32, fusion=32, head=16, kpt_head=24),
     _p("xfeat-s50k", "xfeat", "student", "xfeat", block1=(4, 8, 8, 16), block2=16,
        block3=20, block5=20, fusion=20, head=16, kpt_head=16),
+    # latency stem (nets/xfeat.py `stem="s2d"`): nothing at H or H/2, so the latency
+    # follows the MACs on a CPU (benchmarks/models.py); otherwise the presets above
+    _p("xfeat-s170k-s2d", "xfeat", "student", "xfeat", "xfeat-s170k, latency stem",
+       block1=(16,), stem="s2d", block2=16, block3=40, block5=48, fusion=40, head=32,
+       kpt_head=32),
+    _p("xfeat-s100k-s2d", "xfeat", "student", "xfeat", "xfeat-s100k, latency stem",
+       block1=(16,), stem="s2d", stem_convs=1, block2=16, block3=32, block5=32, fusion=32, head=16,
+       kpt_head=24),
+    _p("xfeat-s50k-s2d", "xfeat", "student", "xfeat", "xfeat-s50k, latency stem",
+       block1=(16,), stem="s2d", stem_convs=1, block2=16, block3=20, block5=20, fusion=20,
+       head=16, kpt_head=16),
     _p("xfeat-s500k", "xfeat", "student", "xfeat", block1=(4, 8, 8, 24), block2=24,
        block3=64, block5=96, fusion=64, head=48, kpt_head=48),
 ]}

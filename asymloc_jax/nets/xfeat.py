@@ -54,6 +54,13 @@ class BasicLayer(nn.Module):
     kernel: int = 3
     stride: int = 1
     shifted_small_convs: bool = True
+    # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
+    # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
+    # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
+    # channels there, plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
+    # runs at H or H/2, where small-channel convolutions are memory-bound on a CPU.
+    stem: str = "xfeat"
+    stem_convs: int = 2
 
     @nn.compact
     def __call__(self, x, train=False):
@@ -85,16 +92,31 @@ class XFeatNet(nn.Module):
     # shifted-slice sums for the 1-4 channel convolutions (faster on CPU; export turns
     # this off so edge runtimes see plain Conv ops)
     shifted_small_convs: bool = True
+    # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
+    # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
+    # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
+    # channels there, plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
+    # runs at H or H/2, where small-channel convolutions are memory-bound on a CPU.
+    stem: str = "xfeat"
+    stem_convs: int = 2
 
     @nn.compact
     def __call__(self, images, train: bool = False):
         x = jnp.mean(images, axis=-1, keepdims=True)
         x = jax.lax.stop_gradient(instance_norm(x))
         b1 = self.block1
-        y = x
-        for i, (ch, st) in enumerate(zip(b1, (1, 2, 1, 2))):
-            y = BasicLayer(ch, 3, st, self.shifted_small_convs, name=f"block1_{i}")(y, train)
-        s = nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4))
+        if self.stem == "xfeat":
+            y = x
+            for i, (ch, st) in enumerate(zip(b1, (1, 2, 1, 2))):
+                y = BasicLayer(ch, 3, st, self.shifted_small_convs,
+                               name=f"block1_{i}")(y, train)
+            s = nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4))
+        elif self.stem == "s2d":
+            y = s = space_to_depth(x, 4)
+            for i in range(self.stem_convs):
+                y = BasicLayer(b1[-1], 3, 1, name=f"stem_{i}")(y, train)
+        else:
+            raise ValueError(f"unknown XFeat stem {self.stem!r}; known: xfeat, s2d")
         s = conv(b1[-1], 1, name="skip1")(s)
         x2 = y + s
         for i in range(2):

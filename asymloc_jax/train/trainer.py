@@ -174,7 +174,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     lr_at = ts.make_schedule(opt_cfg, scfg.steps)
     variables = models.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
     if not is_teacher and cfg.student.init:
-        variables = init_from(cfg.student.init, preset, variables)
+        variables = init_from(cfg.student.init, preset, variables,
+                              partial=cfg.student.init_partial)
     # replicated over every device of every process before the restore, so that Orbax
     # restores into that layout whatever the process count of the run that saved it
     state = sharding.replicate(ts.create_train_state(variables, tx, cfg.seed), mesh)
@@ -259,14 +260,37 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     return final
 
 
-def init_from(source, preset, like):
-    """Student variables from a workdir or shipped student of the same preset."""
+def init_from(source, preset, like, partial=False):
+    """Student variables from a workdir or shipped student of the same preset.
+
+    partial=True (`student.init_partial`): the source may be another preset of the same
+    family (e.g. a new stem on a trained network); every variable whose path and shape
+    match is copied, the others keep their fresh values of `like` and are logged.
+    """
     from asymloc_jax.deploy.extractor import load_extractor
+    from flax.traverse_util import flatten_dict, unflatten_dict
 
     ext = load_extractor(source)
     got = ext.info.get("preset", ext.name)
+    if partial:
+        fam = models.get_preset(preset).family
+        src_fam = models.get_preset(got).family if got in models.PRESETS else None
+        if src_fam != fam:
+            raise ValueError(f"student.init {source!r} is a {got} model, not of the "
+                             f"{fam} family of {preset}")
+        src = flatten_dict({k: ext.variables.get(k, {}) for k in like})
+        flat = flatten_dict(like)
+        fresh = [k for k, a in flat.items()
+                 if k not in src or tuple(src[k].shape) != tuple(a.shape)]
+        if len(fresh) == len(flat):
+            raise ValueError(f"student.init {source!r}: no variable of {got} fits {preset}")
+        v = unflatten_dict({k: (a if k in fresh else src[k]) for k, a in flat.items()})
+        log.warning("student initialised from %s (%s); fresh: %s", source, got,
+                    ", ".join("/".join(k) for k in fresh) or "none")
+        return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), v, like)
     if got != preset:
-        raise ValueError(f"student.init {source!r} is a {got} model, not {preset}")
+        raise ValueError(f"student.init {source!r} is a {got} model, not {preset} "
+                         f"(student.init_partial=True copies the variables that fit)")
     v = {k: ext.variables[k] for k in like}
     if jax.tree.structure(v) != jax.tree.structure(like):
         raise ValueError(f"student.init {source!r}: variables do not fit {preset}")
