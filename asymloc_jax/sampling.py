@@ -21,14 +21,6 @@ def map_to_image(uv, stride, offset):
     return uv * stride + offset
 
 
-def _gather(fmap, xi, yi):
-    """fmap [h, w, C]; integer xi, yi [N, T] -> values [N, T, C], zero outside."""
-    h, w = fmap.shape[:2]
-    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    v = fmap[jnp.clip(yi, 0, h - 1), jnp.clip(xi, 0, w - 1)]
-    return jnp.where(inside[..., None], v, 0.0)
-
-
 def _tap(flat, w, h, xi, yi):
     """flat [h*w, C] (row-major map); integer xi, yi [N] -> [N, C], zero outside."""
     inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
@@ -65,22 +57,30 @@ def _cubic_weights(t, A=-0.75):
 
 def bicubic(fmap, uv, A=-0.75):
     """Bicubic (PyTorch's A = -0.75 convolution) sampling, zero padding. [N, C]."""
+    h, w = fmap.shape[:2]
     u, v = uv[:, 0], uv[:, 1]
     x0, y0 = jnp.floor(u), jnp.floor(v)
     wx, wy = _cubic_weights(u - x0, A), _cubic_weights(v - y0, A)  # [N, 4]
     x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    offs = jnp.arange(-1, 3)
-    xi = (x0[:, None] + offs)[:, None, :].repeat(4, axis=1).reshape(-1, 16)
-    yi = (y0[:, None] + offs)[:, :, None].repeat(4, axis=2).reshape(-1, 16)
-    w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
-    return jnp.sum(_gather(fmap, xi, yi) * w[..., None], axis=1)
+    # sixteen gathers of whole rows of the flattened map, as in `bilinear`: one gather of
+    # [N, 16] (row, column) pairs costs the same alone and ~15x more under jax.vmap
+    # (XLA's CPU gather with a batch dimension), which every batched extract pays
+    flat = fmap.reshape(h * w, fmap.shape[2])
+    out = 0.0
+    for j in range(4):
+        row = 0.0
+        for i in range(4):
+            row = row + wx[:, i:i + 1] * _tap(flat, w, h, x0 + (i - 1), y0 + (j - 1))
+        out = out + wy[:, j:j + 1] * row
+    return out
 
 
 def nearest(fmap, uv):
     """Nearest-cell sampling (round half to even, as torch's nearbyint). [N, C]."""
-    xi = jnp.round(uv[:, 0]).astype(jnp.int32)[:, None]
-    yi = jnp.round(uv[:, 1]).astype(jnp.int32)[:, None]
-    return _gather(fmap, xi, yi)[:, 0]
+    h, w = fmap.shape[:2]
+    xi = jnp.round(uv[:, 0]).astype(jnp.int32)
+    yi = jnp.round(uv[:, 1]).astype(jnp.int32)
+    return _tap(fmap.reshape(h * w, fmap.shape[2]), w, h, xi, yi)
 
 
 SAMPLERS = {"bilinear": bilinear, "bicubic": bicubic, "nearest": nearest}
