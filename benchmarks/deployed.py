@@ -11,9 +11,11 @@ them alike. Reported: medians with the 25th-75th percentile, each model's median
 of the teacher's latency per runtime, and that share over its GMAC share (1.0: the
 latency follows the FLOPs). `extract` is the public API on a uint8 image (grey
 conversion, the jitted forward, NMS, top-k, descriptor sampling, host copies);
-`extract - forward` is what the sparse stage costs on top of the network. LiteRT is not
-measured here: its converter needs TensorFlow (the tflite extra's own ~2.4 GB
-environment, requirements-tflite.txt).
+`extract - forward` is what the sparse stage costs on top of the network. LiteRT rows
+(the TFLite export through `ai_edge_litert`'s interpreter, XNNPACK, 1 and 2 threads)
+appear when the tflite extra is installed (its own ~2.4 GB environment,
+requirements-tflite.txt, since its converter needs TensorFlow); ONNX Runtime rows when
+the onnx extra is. A model may also be a training workdir.
 """
 
 import argparse
@@ -51,6 +53,23 @@ def _ort_session(path, threads):
     return lambda x: sess.run(None, {name: x})
 
 
+def _litert_interpreter(path, threads, x):
+    from ai_edge_litert.interpreter import Interpreter
+
+    it = Interpreter(model_path=path, num_threads=threads)  # XNNPACK: LiteRT's default
+    inp = it.get_input_details()[0]
+    it.resize_tensor_input(inp["index"], x.shape)
+    it.allocate_tensors()
+    outs = [o["index"] for o in it.get_output_details()]
+
+    def run():
+        it.set_tensor(inp["index"], x)
+        it.invoke()
+        return [it.get_tensor(o) for o in outs]
+
+    return run
+
+
 def runners(name, tmp, image, k):
     """{runtime: zero-argument callable} for one model."""
     ext = asymloc_jax.load_extractor(name, max_num_keypoints=k)
@@ -73,27 +92,35 @@ def runners(name, tmp, image, k):
                 lambda run=run: run(x))
     except ImportError as e:
         print(f"# {name}: no ONNX runtime rows ({e})", file=sys.stderr)
+    try:
+        path = os.path.join(tmp, name.replace("/", "_") + ".tflite")
+        export.export_tflite(ext, H, W, path)
+        for t in (1, 2):
+            out[f"litert {t} thread{'s' if t > 1 else ''}"] = _litert_interpreter(path, t, x)
+    except ImportError as e:
+        print(f"# {name}: no LiteRT rows ({e})", file=sys.stderr)
     return out
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--models", default=MODELS, help="comma-separated; the first is the "
-                    "reference (the teacher)")
+    ap.add_argument("--models", default=MODELS, help="comma-separated names, workdirs or "
+                    "label=workdir; the first is the reference (the teacher)")
     ap.add_argument("--rounds", type=int, default=30)
     ap.add_argument("--keypoints", type=int, default=2048)
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
-    names = a.models.split(",")
+    src = dict(m.split("=", 1) if "=" in m else (m, m) for m in a.models.split(","))
+    names = list(src)
     rng = np.random.default_rng(0)
     crop = data.random_crop(rng, data.ImageSource(None, "train").get(0), (H, W))
     image = (np.clip(crop, 0, 1) * 255).astype(np.uint8)
     fns, gmacs = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for n in names:
-            ext_info = asymloc_jax.load_extractor(n).info
+            ext_info = asymloc_jax.load_extractor(src[n]).info
             gmacs[n] = models.stats(ext_info["preset"])["gmacs_480x640"]
-            for rt, fn in runners(n, tmp, image, a.keypoints).items():
+            for rt, fn in runners(src[n], tmp, image, a.keypoints).items():
                 fns[(n, rt)] = (fn, ())
         times = interleaved(fns, a.rounds)
     runtimes = list(dict.fromkeys(rt for _, rt in fns))
