@@ -12,7 +12,8 @@ of the teacher's latency per runtime, and that share over its GMAC share (1.0: t
 latency follows the FLOPs). `extract` is the public API on a uint8 image (grey
 conversion, the jitted forward, NMS, top-k, descriptor sampling, host copies);
 `extract - forward` is what the sparse stage costs on top of the network. LiteRT rows
-(the TFLite export through `ai_edge_litert`'s interpreter, XNNPACK, 1 and 2 threads)
+(the TFLite export at a fixed batch of 1 through `ai_edge_litert`'s interpreter,
+XNNPACK, 1 and 2 threads)
 appear when the tflite extra is installed (its own ~2.4 GB environment,
 requirements-tflite.txt, since its converter needs TensorFlow); ONNX Runtime rows when
 the onnx extra is. A model may also be a training workdir.
@@ -94,7 +95,7 @@ def runners(name, tmp, image, k):
         print(f"# {name}: no ONNX runtime rows ({e})", file=sys.stderr)
     try:
         path = os.path.join(tmp, name.replace("/", "_") + ".tflite")
-        export.export_tflite(ext, H, W, path)
+        export.export_tflite(ext, H, W, path, batch=1)  # static: XNNPACK takes it all
         for t in (1, 2):
             out[f"litert {t} thread{'s' if t > 1 else ''}"] = _litert_interpreter(path, t, x)
     except ImportError as e:

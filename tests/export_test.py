@@ -98,3 +98,18 @@ def test_export_cli_names_the_missing_extra(tmp_path, monkeypatch):
     ext = api.load_extractor("xfeat-s50k", weights=None)
     with pytest.raises(ImportError, match="requirements-onnx.txt"):
         export.export_onnx(ext, 64, 96, str(tmp_path / "m.onnx"))
+
+
+def test_fixed_batch_export_has_static_shapes_and_matches_jax(tmp_path):
+    ext = api.load_extractor("xfeat-s50k-s2d", weights=None)
+    exp = export.export_stablehlo(ext, 64, 96, batch=1)
+    assert exp.in_avals[0].shape == (1, 64, 96, 1)  # no symbolic dimension left
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (1, 64, 96, 1)), jnp.float32)
+    for g, rr in zip(exp.call(x), export.dense_fn(ext)(x)):
+        np.testing.assert_allclose(g, rr, atol=1e-4)
+    with pytest.raises(Exception):
+        exp.call(jnp.concatenate([x, x]))  # a batch of 2 does not fit a batch-1 export
+    r = subprocess.run([sys.executable, "-m", "asymloc_jax.export", "--model", "xfeat-s50k",
+                        "--size", "64x96", "--batch", "0", "--out", str(tmp_path / "m")],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "--batch must be a positive integer" in r.stderr

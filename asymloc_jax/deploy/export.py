@@ -3,8 +3,12 @@ r"""Export the dense network (score map + descriptor map) for edge runtimes.
     python -m asymloc_jax.export --model runs/xfeat --format stablehlo --size 480x640 \
         --out student.stablehlo
 
-The exported function maps images [B, H, W, 1] float32 in [0, 1] (symbolic batch B) to
-(score [B, Hs, Ws], descriptors [B, Hd, Wd, D]); weights are baked in as constants.
+The exported function maps images [B, H, W, 1] float32 in [0, 1] (symbolic batch B, or
+a fixed one with `--batch N`) to (score [B, Hs, Ws], descriptors [B, Hd, Wd, D]); weights
+are baked in as constants. A fixed batch is what a device running one query at a time
+wants for LiteRT: with a symbolic batch the converter emits shape arithmetic
+(BROADCAST_TO, segment products) that XNNPACK does not take, and the teacher runs 6x
+slower (benchmarks/README.md).
 `postprocess_numpy` turns that dense output into the same keypoints the JAX extractor
 gives (NMS, border, top-K, descriptor sampling) with NumPy only.
 Formats:
@@ -46,10 +50,10 @@ def dense_fn(extractor):
     return f
 
 
-def export_stablehlo(extractor, height, width):
+def export_stablehlo(extractor, height, width, batch=None):
     from jax import export
 
-    b = export.symbolic_shape("b")[0]
+    b = export.symbolic_shape("b")[0] if batch is None else batch
     spec = jax.ShapeDtypeStruct((b, height, width, 1), jnp.float32)
     return export.export(jax.jit(dense_fn(extractor)))(spec)
 
@@ -67,14 +71,15 @@ TFLITE_HINT = ("TFLite export needs the optional extra (its own environment, ~2.
                "pip install -r requirements-tflite.txt")
 
 
-def export_onnx(extractor, height, width, path):
-    """Writes the dense network as ONNX (input "images" [B, H, W, 1], symbolic B)."""
+def export_onnx(extractor, height, width, path, batch=None):
+    """Writes the dense network as ONNX (input "images" [B, H, W, 1], symbolic B unless
+    `batch` fixes it)."""
     try:
         import onnx
         from jax2onnx import to_onnx
     except ImportError as e:
         raise ImportError(f"{ONNX_HINT} ({e})") from e
-    model = to_onnx(dense_fn(extractor), [("B", height, width, 1)],
+    model = to_onnx(dense_fn(extractor), [("B" if batch is None else batch, height, width, 1)],
                     model_name="asymloc_dense", input_names=["images"],
                     output_names=["score", "descriptors"])
     onnx.save(model, path)
@@ -90,17 +95,18 @@ def run_onnx(path, images):
     return tuple(sess.run(None, {sess.get_inputs()[0].name: np.asarray(images, np.float32)}))
 
 
-def export_tflite(extractor, height, width, path):
-    """Writes the dense network as a TFLite flatbuffer (symbolic batch, built-in ops)."""
+def export_tflite(extractor, height, width, path, batch=None):
+    """Writes the dense network as a TFLite flatbuffer (built-in ops; symbolic batch
+    unless `batch` fixes it, which lets XNNPACK take the whole graph)."""
     try:
         import tensorflow as tf
         from jax.experimental import jax2tf
     except ImportError as e:
         raise ImportError(f"{TFLITE_HINT} ({e})") from e
-    f = jax2tf.convert(dense_fn(extractor), polymorphic_shapes=[f"(b, {height}, {width}, 1)"],
-                       with_gradient=False)
+    poly = None if batch is not None else [f"(b, {height}, {width}, 1)"]
+    f = jax2tf.convert(dense_fn(extractor), polymorphic_shapes=poly, with_gradient=False)
     tf_fn = tf.function(f, autograph=False, input_signature=[
-        tf.TensorSpec([None, height, width, 1], tf.float32, name="images")])
+        tf.TensorSpec([batch, height, width, 1], tf.float32, name="images")])
     conv = tf.lite.TFLiteConverter.from_concrete_functions(
         [tf_fn.get_concrete_function()], tf_fn)
     conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
@@ -127,16 +133,16 @@ def run_tflite(path, images):
     return tuple(outs)
 
 
-def write_stablehlo(extractor, height, width, path):
+def write_stablehlo(extractor, height, width, path, batch=None):
     with open(path, "wb") as f:
-        f.write(export_stablehlo(extractor, height, width).serialize())
+        f.write(export_stablehlo(extractor, height, width, batch).serialize())
 
 
 def run_stablehlo(path, images):
     return load_stablehlo(path).call(jnp.asarray(images, jnp.float32))
 
 
-# format -> (write(extractor, H, W, path), run(path, images [B, H, W, 1]) -> outputs)
+# format -> (write(extractor, H, W, path, batch=None), run(path, images [B, H, W, 1]))
 EXPORTERS = {"stablehlo": (write_stablehlo, run_stablehlo),
              "onnx": (export_onnx, run_onnx), "tflite": (export_tflite, run_tflite)}
 
@@ -210,7 +216,12 @@ def main(argv=None):
     ap.add_argument("--format", choices=sorted(EXPORTERS), default="stablehlo")
     ap.add_argument("--size", default="480x640", help="HxW")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--batch", type=int, default=None,
+                    help="fixed batch size (default: symbolic); 1 for a device that runs "
+                         "one query at a time (LiteRT's XNNPACK needs static shapes)")
     a = ap.parse_args(argv)
+    if a.batch is not None and a.batch < 1:
+        raise BadInput(f"--batch must be a positive integer, got {a.batch}")
     import asymloc_jax
 
     parse_size(a.size)  # malformed sizes before the model loads
@@ -218,13 +229,14 @@ def main(argv=None):
         raise BadInput(f"--out {a.out} is a folder; give a file path")
     ext = asymloc_jax.load_extractor(a.model)
     h, w = parse_size(a.size, ext.family.input_multiple)
-    x = np.random.default_rng(0).uniform(0, 1, (2, h, w, 1)).astype(np.float32)
+    nb = 2 if a.batch is None else a.batch
+    x = np.random.default_rng(0).uniform(0, 1, (nb, h, w, 1)).astype(np.float32)
     write, run = EXPORTERS[a.format]
     # written beside --out and renamed only once complete and checked against JAX: an
     # existing export at --out survives any failure
     try:
         with outputs.atomic_path(a.out) as tmp:
-            write(ext, h, w, tmp)
+            write(ext, h, w, tmp, a.batch)
             got = run(tmp, x)
             ref = dense_fn(ext)(jnp.asarray(x))
             diff = max(float(np.max(np.abs(np.asarray(r) - np.asarray(g))))
@@ -237,8 +249,9 @@ def main(argv=None):
         print(f"not written: the {a.format} export differs from the JAX forward by "
               f"{e.args[0]:.2e} (> 1e-4)", file=sys.stderr)
         return 1
-    print(f"wrote {a.out}: {a.model} at {h}x{w} as {a.format}, symbolic batch; max |diff| "
-          f"vs JAX forward on a batch of 2: {diff:.2e}")
+    kind = "symbolic batch" if a.batch is None else f"batch {a.batch}"
+    print(f"wrote {a.out}: {a.model} at {h}x{w} as {a.format}, {kind}; max |diff| "
+          f"vs JAX forward on a batch of {nb}: {diff:.2e}")
     return 0
 
 
