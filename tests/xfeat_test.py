@@ -166,3 +166,8 @@ def test_s2d_stem_is_local_to_4x4_blocks_and_counts_its_macs():
     assert changed.size and tuple(np.unravel_index(diff.argmax(), diff.shape)) == (5, 9)
     with pytest.raises(ValueError, match="unknown XFeat stem 'bogus'"):
         XFeatNet(stem="bogus").init(jax.random.key(0), x)
+    with pytest.raises(ValueError, match="stem_convs must be >= 0"):
+        XFeatNet(stem="s2d", stem_convs=-1).init(jax.random.key(0), x)
+    # no 3x3 layer: the stem is the linear skip of the 4x4 blocks alone
+    assert XFeatNet(block1=(8,), stem="s2d", stem_convs=0).init(
+        jax.random.key(0), x)["params"].keys().isdisjoint({"stem_0"})

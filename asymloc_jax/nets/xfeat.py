@@ -57,7 +57,7 @@ class BasicLayer(nn.Module):
     # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
     # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
     # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
-    # channels there, plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
+    # channels there (0: none), plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
     # runs at H or H/2, where small-channel convolutions are memory-bound on a CPU.
     stem: str = "xfeat"
     stem_convs: int = 2
@@ -95,7 +95,7 @@ class XFeatNet(nn.Module):
     # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
     # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
     # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
-    # channels there, plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
+    # channels there (0: none), plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
     # runs at H or H/2, where small-channel convolutions are memory-bound on a CPU.
     stem: str = "xfeat"
     stem_convs: int = 2
@@ -112,9 +112,12 @@ class XFeatNet(nn.Module):
                                name=f"block1_{i}")(y, train)
             s = nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4))
         elif self.stem == "s2d":
+            if self.stem_convs < 0:
+                raise ValueError(f"stem_convs must be >= 0, got {self.stem_convs}")
             y = s = space_to_depth(x, 4)
             for i in range(self.stem_convs):
                 y = BasicLayer(b1[-1], 3, 1, name=f"stem_{i}")(y, train)
+            y = y if self.stem_convs else 0.0  # 0 layers: the linear skip alone
         else:
             raise ValueError(f"unknown XFeat stem {self.stem!r}; known: xfeat, s2d")
         s = conv(b1[-1], 1, name="skip1")(s)
