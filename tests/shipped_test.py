@@ -73,6 +73,19 @@ def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):
     assert c["training_chain"][1]["config_changes"][0]["changes"] == {
         "opt.lr": [1e-3, 5e-4]}
     assert c["evaluation"] == {"acc@3": 0.5}
+    # fine-tuned from the shipped student (whose source workdirs are gone): its whole
+    # recorded chain comes first
+    import shutil
+    shutil.rmtree(first)
+    third = tmp_path / "third"
+    shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
+                                "steps": 5, "method": "asymloc", "metrics": {},
+                                "config": {"student": {"init": "sp-ft"}}},
+                 directory=str(third / "export"))
+    shipped.ship_workdir(str(third), "sp-ft2")
+    c2 = shipped.card("sp-ft2")
+    assert [r["steps"] for r in c2["training_chain"]] == [10, 2, 5]
+    assert c2["total_steps"] == 17
 
 
 def test_cards_hold_no_paths_of_the_training_machine():

@@ -96,8 +96,9 @@ def table_rows():
 
 def training_chain(run_card):
     """[{steps, method, config}] of the runs a student came from, first run first:
-    follows config.student.init back through the workdirs (or shipped models) that
-    still exist, so a fine-tuned student records its whole recipe."""
+    follows config.student.init back through the workdirs that still exist; a shipped
+    model met on the way contributes the chain its card recorded, so a student
+    fine-tuned from a shipped one records the whole recipe."""
     chain, seen, c = [], set(), run_card
     while c is not None:
         cfg = c.get("config", {})
@@ -114,6 +115,9 @@ def training_chain(run_card):
                     c = json.load(f)
             elif has_weights(src):
                 c = card(src)
+                if c.get("training_chain"):  # a shipped student recorded its own chain
+                    chain.extend(c["training_chain"][::-1])
+                    c = None
     return chain[::-1]
 
 
