@@ -63,8 +63,8 @@ def bicubic(fmap, uv, A=-0.75):
     wx, wy = _cubic_weights(u - x0, A), _cubic_weights(v - y0, A)  # [N, 4]
     x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
     # sixteen gathers of whole rows of the flattened map, as in `bilinear`: one gather of
-    # [N, 16] (row, column) pairs costs the same alone and ~15x more under jax.vmap
-    # (XLA's CPU gather with a batch dimension), which every batched extract pays
+    # [N, 16] (row, column) pairs was 8x slower alone and ~130x under jax.vmap (XLA's
+    # CPU gather with a batch dimension), which every batched extract pays
     flat = fmap.reshape(h * w, fmap.shape[2])
     out = 0.0
     for j in range(4):

@@ -54,13 +54,6 @@ class BasicLayer(nn.Module):
     kernel: int = 3
     stride: int = 1
     shifted_small_convs: bool = True
-    # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
-    # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
-    # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
-    # channels there (0: none), plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
-    # runs at H or H/2, where small-channel convolutions are memory-bound on a CPU.
-    stem: str = "xfeat"
-    stem_convs: int = 2
 
     @nn.compact
     def __call__(self, x, train=False):
@@ -95,8 +88,9 @@ class XFeatNet(nn.Module):
     # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
     # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
     # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
-    # channels there (0: none), plus the same linear skip (a 1x1 conv of the 16 channels). Nothing
-    # runs at H or H/2, where small-channel convolutions are memory-bound on a CPU.
+    # channels there (0: none), plus the same linear skip (a 1x1 conv of the 16
+    # channels). Nothing runs at H or H/2, where small-channel convolutions are
+    # memory-bound on a CPU.
     stem: str = "xfeat"
     stem_convs: int = 2
 

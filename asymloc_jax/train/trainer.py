@@ -280,13 +280,13 @@ def init_from(source, preset, like, partial=False):
                              f"{fam} family of {preset}")
         src = flatten_dict({k: ext.variables.get(k, {}) for k in like})
         flat = flatten_dict(like)
-        fresh = [k for k, a in flat.items()
-                 if k not in src or tuple(src[k].shape) != tuple(a.shape)]
+        fresh = {k for k, a in flat.items()
+                 if k not in src or tuple(src[k].shape) != tuple(a.shape)}
         if len(fresh) == len(flat):
             raise ValueError(f"student.init {source!r}: no variable of {got} fits {preset}")
         v = unflatten_dict({k: (a if k in fresh else src[k]) for k, a in flat.items()})
         log.warning("student initialised from %s (%s); fresh: %s", source, got,
-                    ", ".join("/".join(k) for k in fresh) or "none")
+                    ", ".join(sorted("/".join(k) for k in fresh)) or "none")
         return jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), v, like)
     if got != preset:
         raise ValueError(f"student.init {source!r} is a {got} model, not {preset} "
