@@ -22,7 +22,12 @@ pairs of the 23 training photos instead (other crops and
 homographies than training drew), for choices that must not look at the held-out
 photos; `--photos val` on one pair per `val` photo of ../shared/data/photos (328 pairs,
 240x320; plus the two real HPatches sequences and the boat pair): the corpus students'
-protocol. Writes the table, then every set's overall metrics, to stdout (and `--out`).
+protocol. `--groups asymloc=a0,a1 csd=c0,c1 --group-baseline csd` adds a table of methods
+over seeds (students named by their labels, one per seed, in the same seed order in
+every group): each group's seed-mean acc@3 / AUC@5 / MMA@3 with the seeds' spread, and
+its difference from the baseline group pair by pair (evaluation.seed_group_difference:
+paired s.e. over the pairs, the same-seed differences, whether they agree in sign).
+Writes the table, then every set's overall metrics, to stdout (and `--out`).
 """
 
 import argparse
@@ -122,6 +127,61 @@ def table(records, tt, baseline, pairing, own=None, baseline_pairing=None):
     return "\n".join(lines)
 
 
+GROUP_METRICS = ("acc@3", "auc@5", "mma@3")
+
+
+def check_groups(labels, groups, baseline):
+    """Refuses groups naming unknown student labels, a baseline that is no group, or a
+    group with another number of seeds than the baseline's."""
+    for name, members in groups.items():
+        missing = [lb for lb in members if lb not in labels]
+        if missing:
+            raise ValueError(f"--groups {name}: {missing} are not --students labels "
+                             f"{sorted(labels)}")
+    if baseline is not None and baseline not in groups:
+        raise ValueError(f"--group-baseline {baseline!r} is not one of the groups {sorted(groups)}")
+    for name, members in groups.items():
+        if baseline is not None and len(members) != len(groups[baseline]):
+            raise ValueError(f"--groups {name} has {len(members)} seeds, the baseline "
+                             f"{baseline} {len(groups[baseline])}: same-seed differences "
+                             "need the same number")
+
+
+def group_table(records, groups, baseline):
+    """records {label: per-pair records}, groups {name: [labels, one per seed]}, baseline:
+    a group name or None -> markdown: each group's seed-mean metrics (+- the spread over
+    its seeds) and, against the baseline group, the seed-mean difference (+- paired
+    s.e.), the same-seed differences and whether they agree in sign."""
+    check_groups(records, groups, baseline)
+
+    def values(name, m):
+        recs = [records[lb] for lb in groups[name]]
+        for r in recs[1:]:
+            if [(x["seq"], x["k"]) for x in r] != [(x["seq"], x["k"]) for x in recs[0]]:
+                raise ValueError(f"--groups {name}: its students were not evaluated on "
+                                 "the same pairs")
+        return np.stack([evaluation.per_pair_values(r, m) for r in recs])
+    head = " | ".join(f"{m} (+- seeds)" for m in GROUP_METRICS)
+    dhead = " | ".join(f"d {m} (+- paired s.e.; per seed)" for m in GROUP_METRICS)
+    lines = [f"| method | seeds | {head} | compared with | {dhead} |",
+             "|---|---|" + "---|" * len(GROUP_METRICS) + "---|" + "---|" * len(GROUP_METRICS)]
+    for name, labels in groups.items():
+        cells, dcells = [], []
+        for m in GROUP_METRICS:
+            v = values(name, m)
+            ref = values(baseline, m) if baseline and name != baseline else v
+            g = evaluation.seed_group_difference(v, ref)
+            cells.append(f"{v.mean():.3f} +- {g['a_spread']:.3f}")
+            if baseline and name != baseline:
+                per = ", ".join(f"{p:+.3f}" for p in g["per_seed"])
+                agree = "agree" if g["consistent"] else "disagree"
+                dcells.append(f"{g['diff']:+.3f} +- {g['se']:.3f} ({per}; {agree})")
+        other = baseline if baseline and name != baseline else "-"
+        lines.append(f"| {name} | {len(labels)} | " + " | ".join(cells) + f" | {other} | "
+                     + " | ".join(dcells or ["-"] * len(GROUP_METRICS)) + " |")
+    return "\n".join(lines)
+
+
 def summary(evals, tt):
     """Markdown: every set's overall acc@1/3/5, AUC@5 and MMA@3 (+- s.e.) for the
     teacher (tt) and each student's st and ss. evals {label: {set: {pairing: metrics}}},
@@ -159,6 +219,11 @@ def main(argv=None):
                          "saw)")
     ap.add_argument("--cache", default=tx.SHIPPED_CACHE,
                     help="where shipped students' evaluations are cached")
+    ap.add_argument("--groups", nargs="+", default=None, metavar="NAME=LABEL,LABEL",
+                    help="methods over seeds: each group's students, one per seed, in the "
+                         "same seed order in every group")
+    ap.add_argument("--group-baseline", default=None, metavar="NAME",
+                    help="the group every other group is compared with")
     ap.add_argument("--out", default=None)
     tx.add_keypoints_arg(ap)
     a = ap.parse_args(argv)
@@ -169,6 +234,18 @@ def main(argv=None):
     if a.baseline is not None and baseline not in students:
         ap.error(f"--baseline {baseline!r} is not one of the --students labels "
                  f"{sorted(students)}")
+    groups = {}
+    for g in a.groups or []:
+        gname, eq, labels = g.partition("=")
+        if not eq or not gname or not labels:
+            ap.error(f"--groups {g!r}: expected NAME=LABEL[,LABEL...]")
+        groups[gname] = labels.split(",")
+    try:
+        check_groups(students, groups, a.group_baseline)
+    except ValueError as e:
+        ap.error(str(e))
+    if a.group_baseline is not None and not groups:
+        ap.error("--group-baseline needs --groups")
     if bpairing not in ("", "st", "ss"):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
@@ -190,6 +267,9 @@ def main(argv=None):
         name += f", only the {len(tt)} pairs of {' '.join(a.only_photos)}"
     md = f"{name}, {a.pairing} pairing, {a.max_keypoints} {a.keypoints} keypoints\n\n" + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
+    if groups:
+        md += (f"\n\nMethods over seeds ({a.pairing}; seed means pair by pair)\n\n"
+               + group_table(records, groups, a.group_baseline))
     tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
         teacher, teacher, root, a.max_keypoints)) for s, root in sets.items()}
     md += "\n\n" + summary(full, tts)

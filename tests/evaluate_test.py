@@ -119,3 +119,19 @@ def test_boat_pair_in_hpatches_layout(tmp_path):
     x = asymloc_jax.load_extractor("xfeat")
     r = hpatches_eval(x, x, str(tmp_path / "hp"), resize="none", progress=False)
     assert r["pairs"][0]["error"] < 1.0
+
+
+def test_seed_group_difference_hand_case():
+    # a's seeds [1 0 1] and [1 1 1] -> per-pair means [1 .5 1]; b's [0 0 1], [1 0 0] ->
+    # [.5 0 .5]: differences .5 everywhere (s.e. 0); seed 0: [1 0 0] -> 1/3, seed 1:
+    # [0 1 1] -> 2/3; a's overall means 2/3 and 1 -> sd sqrt(1/18), spread 1/6
+    g = evaluation.seed_group_difference([[1, 0, 1], [1, 1, 1]], [[0, 0, 1], [1, 0, 0]])
+    assert g["diff"] == pytest.approx(0.5) and g["se"] == pytest.approx(0.0, abs=1e-12)
+    assert g["per_seed"] == pytest.approx([1 / 3, 2 / 3]) and g["consistent"]
+    assert g["a_spread"] == pytest.approx(1 / 6) and g["b_spread"] == 0.0 and g["n"] == 3
+    # a seed that goes the other way makes the groups' order inconsistent
+    g = evaluation.seed_group_difference([[1, 1, 1], [0, 0, 0]], [[0, 0, 0], [0, 1, 0]])
+    assert g["per_seed"] == pytest.approx([1.0, -1 / 3]) and not g["consistent"]
+    assert not evaluation.seed_group_difference([[1, 0]], [[1, 0]])["consistent"]  # a tie
+    with pytest.raises(ValueError, match="same pairs"):
+        evaluation.seed_group_difference([[1, 0]], [[1, 0, 1]])

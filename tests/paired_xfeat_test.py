@@ -216,3 +216,31 @@ def test_the_keypoint_mode_is_part_of_the_cache_key():
     old = p.tx.protocol_key(4, 2048, {"val": 0}, subpixel=False)
     assert old == "seqs_per_image=4,max_keypoints=2048,sets=val"
     assert p.tx.protocol_key(4, 2048, {"val": 0}, subpixel=True) == old + ",keypoints=subpixel"
+
+
+def test_group_table_compares_seed_means_pair_by_pair():
+    p = load_experiment("paired_xfeat")
+    seqs = ["v_a-0", "v_b-0"]
+
+    def recs(errors, correct):  # 10 matches per pair
+        return [_rec(s, 2, e, 10, c) for s, e, c in zip(seqs, errors, correct)]
+    records = {"a0": recs([1.0, 9.0], [8, 4]), "a1": recs([2.0, 2.0], [6, 6]),
+               "c0": recs([4.0, 9.0], [5, 3]), "c1": recs([1.0, 9.0], [7, 5])}
+    md = p.group_table(records, {"asym": ["a0", "a1"], "csd": ["c0", "c1"]}, "csd")
+    line = next(x for x in md.splitlines() if x.startswith("| asym |"))
+    # acc@3: a0 [1 0], a1 [1 1] -> mean .75, seed means .5 / 1 -> spread .25; c: 0 and .5
+    # -> d +.50 (pairs [1 .5] - [.5 0] = [.5 .5], s.e. 0), per seed .5 / .5
+    assert "| asym | 2 | 0.750 +- 0.250 |" in line
+    assert "+0.500 +- 0.000 (+0.500, +0.500; agree)" in line
+    # MMA@3: a [.8 .4], [.6 .6] -> .6; c [.5 .3], [.7 .5] -> .5; per seed +.2 / 0: a tie
+    # in seed 1 is no agreement
+    assert "+0.100 +- 0.000 (+0.200, +0.000; disagree)" in line
+    assert "| csd | 2 |" in md and md.count("agree") == 3  # asym's three cells only
+    with pytest.raises(ValueError, match="not --students labels"):
+        p.group_table(records, {"asym": ["a0", "x"]}, None)
+    with pytest.raises(ValueError, match="is not one of the groups"):
+        p.group_table(records, {"asym": ["a0"]}, "csd")
+    with pytest.raises(ValueError, match="1 seeds, the baseline csd 2"):
+        p.group_table(records, {"asym": ["a0"], "csd": ["c0", "c1"]}, "csd")
+    with pytest.raises(SystemExit):
+        p.main(["--students", "a=runs/none", "--groups", "bad"])

@@ -148,3 +148,29 @@ def paired_difference(a, b):
     return {"diff": float(np.mean(d)) if n else 0.0,
             "se": float(np.std(d, ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
             "a_better": int(np.sum(d > 0)), "b_better": int(np.sum(d < 0)), "n": int(n)}
+
+
+def seed_group_difference(a_seeds, b_seeds):
+    """Per-pair values of two methods, each trained with several seeds, on the same N
+    pairs: a_seeds [S_a, N], b_seeds [S_b, N] (one row per seed) -> {"diff": the mean
+    over pairs of (a's seed mean - b's seed mean), "se": its paired standard error over
+    the pairs, "per_seed": [the mean difference of seed i of a and seed i of b, for the
+    first min(S_a, S_b) seeds], "consistent": True when every per-seed difference has
+    the sign of "diff" (and is non-zero), "a_spread" / "b_spread": the standard error of
+    each method's overall mean across its seeds (sample std / sqrt(S), 0 for one seed),
+    "n": N}. The paired s.e. counts the pairs' noise, the spread the seeds'; a method is
+    ahead only where both agree (see RESULTS.md's decision rules)."""
+    a, b = np.atleast_2d(np.asarray(a_seeds, np.float64)), np.atleast_2d(np.asarray(b_seeds, np.float64))
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or not (a.size and b.size):
+        raise ValueError(f"seed groups need [seeds, pairs] values on the same pairs: shapes "
+                         f"{a.shape} and {b.shape}")
+    d = paired_difference(a.mean(0), b.mean(0))
+    per_seed = [float(np.mean(a[i] - b[i])) for i in range(min(len(a), len(b)))]
+
+    def spread(x):
+        m = x.mean(1)
+        return float(np.std(m, ddof=1) / np.sqrt(len(m))) if len(m) > 1 else 0.0
+    sign = np.sign(d["diff"])
+    return {"diff": d["diff"], "se": d["se"], "per_seed": per_seed,
+            "consistent": bool(sign != 0 and all(np.sign(p) == sign for p in per_seed)),
+            "a_spread": spread(a), "b_spread": spread(b), "n": d["n"]}
