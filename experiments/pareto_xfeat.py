@@ -41,6 +41,8 @@ CURVES = (
     ("AsymLoc tau_desc=0, 23 photos", ("asymloc-xfeat-s50k", "asymloc-xfeat-s100k")),
     ("AsymLoc tau_desc=0, corpus", ("asymloc-xfeat-s170k",)),
     ("AsymLoc tau_desc=0, corpus, latency stem", ("asymloc-xfeat-s170k-s2d",)),
+    ("AsymLoc tau_desc=0, 23 photos + 5k corpus steps, latency stem",
+     ("asymloc-xfeat-s100k-s2d",)),
     ("AsymLoc (paper's loss), 16 photos", ("asymloc-xfeat-s500k",)),
     ("CSD", ("csd-xfeat-s170k",)),
     ("Standard", ("standard-xfeat-s170k",)),
