@@ -3,7 +3,8 @@ students through their ONNX exports (ONNX Runtime, 1 and 2 threads), beside the 
 forward and `extract` end to end (image in, keypoints out), at 480x640, batch 1.
 
     python benchmarks/deployed.py [--models xfeat,asymloc-xfeat-s170k,...] [--rounds 30]
-                                  [--keypoints 2048] [--json-out FILE]
+                                  [--keypoints 2048] [--runtimes jax,onnxruntime,litert]
+                                  [--json-out FILE]
 
 Every model and runtime is loaded and warmed first; then each round times every
 (model, runtime) once, in turn, so a drift of this shared machine's speed hits all of
@@ -16,7 +17,10 @@ conversion, the jitted forward, NMS, top-k, descriptor sampling, host copies);
 XNNPACK, 1 and 2 threads)
 appear when the tflite extra is installed (its own ~2.4 GB environment,
 requirements-tflite.txt, since its converter needs TensorFlow); ONNX Runtime rows when
-the onnx extra is. A model may also be a training workdir.
+the onnx extra is. A model may also be a training workdir. `--runtimes jax` times the
+JAX rows alone (no other runtime's thread pool in the process); ONNX Runtime's worker
+threads are told not to spin between runs (`session.intra_op.allow_spinning = 0`), so
+they do not eat into the next row's time in the interleaved rounds.
 """
 
 import argparse
@@ -49,6 +53,8 @@ def _ort_session(path, threads):
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    # an idle worker spinning for work would compete with the next row of the round
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
     name = sess.get_inputs()[0].name
     return lambda x: sess.run(None, {name: x})
@@ -71,8 +77,12 @@ def _litert_interpreter(path, threads, x):
     return run
 
 
-def runners(name, tmp, image, k):
-    """{runtime: zero-argument callable} for one model."""
+RUNTIMES = ("jax", "onnxruntime", "litert")
+
+
+def runners(name, tmp, image, k, runtimes=RUNTIMES):
+    """{runtime: zero-argument callable} for one model, for the runtime families in
+    `runtimes` (jax: forward and extract; onnxruntime, litert: 1 and 2 threads)."""
     ext = asymloc_jax.load_extractor(name, max_num_keypoints=k)
     x = image.astype(np.float32)[None, :, :, None] / 255.0
     fam, net, v = ext.family, ext.net, ext.variables  # the extractor's own network
@@ -83,7 +93,15 @@ def runners(name, tmp, image, k):
     fwd = jax.jit(forward)
     xj = jnp.asarray(x)
     out = {"jax forward": lambda: jax.block_until_ready(fwd(xj)),
-           "jax extract": lambda: ext.extract(image)}
+           "jax extract": lambda: ext.extract(image)} if "jax" in runtimes else {}
+    if "onnxruntime" in runtimes:
+        _onnx_rows(out, ext, name, tmp, x)
+    if "litert" in runtimes:
+        _litert_rows(out, ext, name, tmp, x)
+    return out
+
+
+def _onnx_rows(out, ext, name, tmp, x):
     try:
         path = os.path.join(tmp, name.replace("/", "_") + ".onnx")
         export.export_onnx(ext, H, W, path)
@@ -93,6 +111,9 @@ def runners(name, tmp, image, k):
                 lambda run=run: run(x))
     except ImportError as e:
         print(f"# {name}: no ONNX runtime rows ({e})", file=sys.stderr)
+
+
+def _litert_rows(out, ext, name, tmp, x):
     try:
         path = os.path.join(tmp, name.replace("/", "_") + ".tflite")
         export.export_tflite(ext, H, W, path, batch=1)  # static: XNNPACK takes it all
@@ -100,7 +121,6 @@ def runners(name, tmp, image, k):
             out[f"litert {t} thread{'s' if t > 1 else ''}"] = _litert_interpreter(path, t, x)
     except ImportError as e:
         print(f"# {name}: no LiteRT rows ({e})", file=sys.stderr)
-    return out
 
 
 def main():
@@ -109,8 +129,14 @@ def main():
                     "label=workdir; the first is the reference (the teacher)")
     ap.add_argument("--rounds", type=int, default=30)
     ap.add_argument("--keypoints", type=int, default=2048)
+    ap.add_argument("--runtimes", default=",".join(RUNTIMES),
+                    help=f"comma-separated runtime families to time, of {', '.join(RUNTIMES)}")
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
+    runtimes = a.runtimes.split(",")
+    bad = sorted(set(runtimes) - set(RUNTIMES))
+    if bad or not runtimes:
+        ap.error(f"--runtimes: unknown {bad}; known: {', '.join(RUNTIMES)}")
     src = dict(m.split("=", 1) if "=" in m else (m, m) for m in a.models.split(","))
     names = list(src)
     rng = np.random.default_rng(0)
@@ -121,7 +147,7 @@ def main():
         for n in names:
             ext_info = asymloc_jax.load_extractor(src[n]).info
             gmacs[n] = models.stats(ext_info["preset"])["gmacs_480x640"]
-            for rt, fn in runners(src[n], tmp, image, a.keypoints).items():
+            for rt, fn in runners(src[n], tmp, image, a.keypoints, runtimes).items():
                 fns[(n, rt)] = (fn, ())
         times = interleaved(fns, a.rounds)
     runtimes = list(dict.fromkeys(rt for _, rt in fns))
