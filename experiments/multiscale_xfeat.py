@@ -3,7 +3,8 @@ scales, against the paper's single-scale teacher pipeline.
 
     python experiments/multiscale_xfeat.py [--student [LABEL=]NAME,...] [--baseline LABEL] \
         [--scales 1,0.7071,0.5,1.4142] [--max-keypoints 2048] [--out FILE] \
-        [--subpixel | --subpixel-only] [--merge score:2,equal:0] [--sets val,zoom,...]
+        [--subpixel | --subpixel-only] [--merge score:2,equal:0] [--sets val,zoom,...] \
+        [--map-keypoints 8192]
 
 Sets: the 328 `val` photos of ../shared/data/photos (one 240x320 pair each) under the
 validation homographies (scale 0.7-1.0, tilt and rotation +-0.3 rad) and under strong
@@ -18,6 +19,9 @@ discordant pairs, MMA@3 with its paired standard error.
 quadratic refinement, models/xfeat.sparse); --merge adds tt rows whose map merges the
 scales otherwise (BUDGET:RADIUS, deploy/multiscale.py: budget "score" or "equal",
 cross-scale suppression radius in input pixels; the default map is score:0).
+--map-keypoints N gives the multi-scale map rows a map of N keypoints (the map is built
+offline and may keep more; the query keeps --max-keypoints, and the single-scale rows,
+tt above all, keep --max-keypoints on both sides).
 """
 
 import argparse
@@ -100,7 +104,13 @@ def main(argv=None):
     ap.add_argument("--subpixel", action="store_true")
     ap.add_argument("--merge", default="", help="extra map merges, e.g. score:2,equal:0")
     ap.add_argument("--sets", default="val,zoom,hpatches,boat")
+    ap.add_argument("--map-keypoints", type=int, default=None,
+                    help="keypoints of the multi-scale map (default --max-keypoints)")
     a = ap.parse_args(argv)
+    if a.map_keypoints is not None and a.map_keypoints < 1:
+        raise SystemExit(f"--map-keypoints must be positive, got {a.map_keypoints}")
+    kmap = a.map_keypoints or a.max_keypoints
+    map_tag = f", {kmap} map keypoints" if kmap != a.max_keypoints else ""
     scales = check_scales(a.scales)
     merges = [parse_merge(t) for t in a.merge.split(",") if t]
     k = a.max_keypoints
@@ -118,17 +128,17 @@ def main(argv=None):
         ms_map = CachedExtractor(asymloc_jax.load_extractor("xfeat", scales=scales,
                                                             subpixel=sp))
         rows.update({f"tt{tag}": (teacher, teacher),
-                     f"tt{tag}, map at {a.scales}": (teacher, ms_map)})
+                     f"tt{tag}, map at {a.scales}{map_tag}": (teacher, ms_map)})
         for label, name in students.items():
             q = CachedExtractor(asymloc_jax.load_extractor(name, subpixel=sp))
             who = f"st[{label}]" if len(students) > 1 else "st"
             rows.update({f"{who}{tag}": (q, teacher),
-                         f"{who}{tag}, map at {a.scales}": (q, ms_map)})
+                         f"{who}{tag}, map at {a.scales}{map_tag}": (q, ms_map)})
         if not sp:
             for budget, r in merges:
                 m = CachedExtractor(asymloc_jax.load_extractor(
                     "xfeat", scales=scales, scale_budget=budget, scale_nms=r))
-                rows[f"tt, map at {a.scales} ({budget} budget, nms {r:g} px)"] = (
+                rows[f"tt, map at {a.scales}{map_tag} ({budget} budget, nms {r:g} px)"] = (
                     teacher, m)
     who = ", ".join(f"{lab}={n}" for lab, n in students.items())
     lines = [f"query {who} (st) or xfeat (tt); map xfeat; {k} keypoints; "
@@ -139,8 +149,9 @@ def main(argv=None):
     paired = []
     with tempfile.TemporaryDirectory() as tmp:
         for set_name, root in sets(a.shared, tmp, a.sets.split(",")).items():
-            res = {label: rx.evaluate_pairing(q, d, root, k) for label, (q, d) in
-                   rows.items()}
+            res = {label: rx.evaluate_pairing(q, d, root, k, db_keypoints=kmap if
+                                              ", map at " in label else None)
+                   for label, (q, d) in rows.items()}
             for label, m in res.items():
                 lines.append(f"| {set_name} | {label} | {m['num_pairs']} | "
                              f"{m['acc@1']:.3f} | {m['acc@3']:.3f} | {m['acc@5']:.3f} | "

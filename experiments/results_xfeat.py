@@ -101,11 +101,13 @@ def eval_sets(seqs_per_image, shared, photos="heldout"):
     return sets
 
 
-def evaluate_pairing(query, db, root, max_keypoints, assign="random"):
+def evaluate_pairing(query, db, root, max_keypoints, assign="random", db_keypoints=None):
     """Overall metrics of one pairing, with its per-pair records under "pairs" ({"seq",
-    "k", "error", "matches", "correct"}: what experiments/paired_xfeat.py compares)."""
+    "k", "error", "matches", "correct"}: what experiments/paired_xfeat.py compares). The
+    map side extracts `db_keypoints` (default `max_keypoints`)."""
     out = hpatches_eval(query, db, root, assign=assign, resize="none",
-                        max_keypoints=max_keypoints, progress=False)
+                        max_keypoints=max_keypoints, progress=False,
+                        db_keypoints=db_keypoints)
     keep = ("seq", "k", "error", "matches", "correct")
     return {**out["overall"], "pairs": [{n: r[n] for n in keep} for r in out["pairs"]]}
 

@@ -135,3 +135,37 @@ def test_seed_group_difference_hand_case():
     assert not evaluation.seed_group_difference([[1, 0]], [[1, 0]])["consistent"]  # a tie
     with pytest.raises(ValueError, match="same pairs"):
         evaluation.seed_group_difference([[1, 0]], [[1, 0, 1]])
+
+
+class _Recorder:
+    """A stand-in extractor: k random unit descriptors at random pixels, recording each
+    call's keypoint budget."""
+
+    def __init__(self):
+        self.budgets = []
+
+    def extract(self, image, k):
+        self.budgets.append(k)
+        rng = np.random.default_rng(len(self.budgets))
+        h, w = image.shape[:2]
+        d = rng.normal(size=(k, 8)).astype(np.float32)
+        return {"keypoints": rng.uniform(0, [w - 1, h - 1], (k, 2)).astype(np.float32),
+                "descriptors": d / np.linalg.norm(d, axis=1, keepdims=True)}
+
+
+def test_hpatches_eval_gives_the_map_side_its_own_keypoint_budget(tmp_path):
+    from asymloc_jax.evaluation.cli import hpatches_eval
+
+    imgs, names = data.builtin_images("heldout")
+    root = hpatches.write_synthetic(str(tmp_path / "hp"), imgs[:1], names[:1],
+                                    pairs_per_seq=3, size=(96, 128))
+    q, d = _Recorder(), _Recorder()
+    r = hpatches_eval(q, d, root, resize="none", max_keypoints=64, db_keypoints=256,
+                      progress=False)
+    # every pair: one query image at 64, one map image at 256, whichever side is which
+    assert len(r["pairs"]) == 3 and q.budgets == [64] * 3 and d.budgets == [256] * 3
+    q, d = _Recorder(), _Recorder()
+    hpatches_eval(q, d, root, resize="none", max_keypoints=64, progress=False)
+    assert q.budgets == d.budgets == [64] * 3  # the default: the same budget
+    with pytest.raises(ValueError, match="db_keypoints must be a positive integer"):
+        hpatches_eval(q, d, root, resize="none", db_keypoints=0, progress=False)

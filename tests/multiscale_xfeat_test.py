@@ -15,6 +15,8 @@ def test_students_merges_and_sets_are_parsed_or_refused_by_name():
         m.parse_merge("quota:1")
     with pytest.raises(SystemExit, match="unknown set 'imc'"):
         m.sets("/nowhere", "/tmp", ["imc"])
+    with pytest.raises(SystemExit, match="--map-keypoints must be positive, got 0"):
+        m.main(["--map-keypoints", "0"])
 
 
 def test_difference_cells_hand_case():

@@ -33,14 +33,23 @@ from asymloc_jax.cli import BadInput
 
 
 def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480",
-                  max_keypoints=4096, ransac_threshold=3.0, progress=True):
+                  max_keypoints=4096, ransac_threshold=3.0, progress=True,
+                  db_keypoints=None):
     """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...], "failures": [...]}.
+
+    The query side extracts `max_keypoints`, the map (db) side `db_keypoints` (default
+    the same): a map built offline may keep more keypoints than a query can afford.
 
     Every ground-truth file is read and checked before the first pair is matched (a bad
     one is refused naming it). A pair that fails later (e.g. an image that cannot be
     decoded) is recorded in "failures" with its error and the other pairs go on."""
     from tqdm import tqdm
 
+    kq = max_keypoints
+    kd = max_keypoints if db_keypoints is None else db_keypoints
+    for name, k in (("max_keypoints", kq), ("db_keypoints", kd)):
+        if int(k) != k or k < 1:
+            raise BadInput(f"{name} must be a positive integer, got {k!r}")
     pairs = hpatches.list_pairs(root)
     hpatches.check_pairs(pairs)
     rng = np.random.default_rng(seed)
@@ -50,9 +59,9 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
         try:
             i1, ik, H, size = hpatches.load_pair(p1, pk, hp, resize)
             if db_first:  # image 1 -> db model, image k -> query model
-                f1, fk = db.extract(i1, max_keypoints), query.extract(ik, max_keypoints)
+                f1, fk = db.extract(i1, kd), query.extract(ik, kq)
             else:
-                f1, fk = query.extract(i1, max_keypoints), db.extract(ik, max_keypoints)
+                f1, fk = query.extract(i1, kq), db.extract(ik, kd)
             r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold)
         except (ValueError, OSError) as e:
             failures.append({"seq": seq, "k": k, "error": f"{type(e).__name__}: {e}"})
@@ -102,6 +111,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
     ap.add_argument("--max-keypoints", type=int, default=4096)
+    ap.add_argument("--db-keypoints", type=int, default=None,
+                    help="hpatches: the map side's keypoint budget (default "
+                         "--max-keypoints; the query keeps --max-keypoints)")
     ap.add_argument("--ransac-threshold", type=float, default=3.0)
     ap.add_argument("--db-scales", default="1",
                     help="the map side's image scales, e.g. 1,0.7071,0.5,1.4142 (a "
@@ -162,9 +174,11 @@ def main(argv=None):
         return 1 if res["failures"] else 0
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
                         resize=args.resize, max_keypoints=args.max_keypoints,
-                        ransac_threshold=args.ransac_threshold)
+                        ransac_threshold=args.ransac_threshold,
+                        db_keypoints=args.db_keypoints)
     res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
     res["db_scales"] = list(db_scales)
+    res["db_keypoints"] = args.db_keypoints or args.max_keypoints
     for split in ("overall", "i", "v"):
         if split in res:
             s = res[split]
