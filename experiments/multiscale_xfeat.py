@@ -4,7 +4,7 @@ scales, against the paper's single-scale teacher pipeline.
     python experiments/multiscale_xfeat.py [--student [LABEL=]NAME,...] [--baseline LABEL] \
         [--scales 1,0.7071,0.5,1.4142] [--max-keypoints 2048] [--out FILE] \
         [--subpixel | --subpixel-only] [--merge score:2,equal:0] [--sets val,zoom,...] \
-        [--map-keypoints 8192]
+        [--map-keypoints 2048,4096,8192]
 
 Sets: the 328 `val` photos of ../shared/data/photos (one 240x320 pair each) under the
 validation homographies (scale 0.7-1.0, tilt and rotation +-0.3 rad) and under strong
@@ -19,9 +19,10 @@ discordant pairs, MMA@3 with its paired standard error.
 quadratic refinement, models/xfeat.sparse); --merge adds tt rows whose map merges the
 scales otherwise (BUDGET:RADIUS, deploy/multiscale.py: budget "score" or "equal",
 cross-scale suppression radius in input pixels; the default map is score:0).
---map-keypoints N gives the multi-scale map rows a map of N keypoints (the map is built
-offline and may keep more; the query keeps --max-keypoints, and the single-scale rows,
-tt above all, keep --max-keypoints on both sides).
+--map-keypoints N[,N...] gives the multi-scale map rows a map of N keypoints, one set
+of rows per N (the map is built offline and may keep more; the query keeps
+--max-keypoints, and the single-scale rows, tt above all, keep --max-keypoints on both
+sides).
 """
 
 import argparse
@@ -52,6 +53,20 @@ def parse_merge(token):
         return multiscale.check_budget(budget), multiscale.check_radius(r or 0)
     except ValueError as e:
         raise SystemExit(f"--merge {token!r}: {e}") from None
+
+
+def parse_map_keypoints(text, default):
+    """'2048,4096' -> (2048, 4096); None -> (default,); refused naming a bad value."""
+    if text is None:
+        return (default,)
+    try:
+        ks = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise SystemExit(f"--map-keypoints {text!r}: comma-separated positive integers "
+                         "expected") from None
+    if not ks or min(ks) < 1:
+        raise SystemExit(f"--map-keypoints must be positive, got {text}")
+    return ks
 
 
 def parse_student(token):
@@ -104,13 +119,11 @@ def main(argv=None):
     ap.add_argument("--subpixel", action="store_true")
     ap.add_argument("--merge", default="", help="extra map merges, e.g. score:2,equal:0")
     ap.add_argument("--sets", default="val,zoom,hpatches,boat")
-    ap.add_argument("--map-keypoints", type=int, default=None,
-                    help="keypoints of the multi-scale map (default --max-keypoints)")
+    ap.add_argument("--map-keypoints", default=None,
+                    help="keypoints of the multi-scale map, comma-separated for several "
+                         "(default --max-keypoints)")
     a = ap.parse_args(argv)
-    if a.map_keypoints is not None and a.map_keypoints < 1:
-        raise SystemExit(f"--map-keypoints must be positive, got {a.map_keypoints}")
-    kmap = a.map_keypoints or a.max_keypoints
-    map_tag = f", {kmap} map keypoints" if kmap != a.max_keypoints else ""
+    kmaps = parse_map_keypoints(a.map_keypoints, a.max_keypoints)
     scales = check_scales(a.scales)
     merges = [parse_merge(t) for t in a.merge.split(",") if t]
     k = a.max_keypoints
@@ -121,24 +134,30 @@ def main(argv=None):
     modes = (True,) if a.subpixel_only else (False, True) if a.subpixel else (False,)
     ref = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=False))
     rows = {"tt": (ref, ref)}  # the paper's teacher pipeline: every difference is to it
+    map_k = {}  # row label -> the multi-scale map's keypoint budget
+    map_tag = (lambda km: f", {km} map keypoints") if kmaps != (k,) else (lambda km: "")
     for sp in modes:
         tag = ", sub-pixel" if sp else ""
         teacher = ref if not sp else CachedExtractor(
             asymloc_jax.load_extractor("xfeat", subpixel=True))
         ms_map = CachedExtractor(asymloc_jax.load_extractor("xfeat", scales=scales,
                                                             subpixel=sp))
-        rows.update({f"tt{tag}": (teacher, teacher),
-                     f"tt{tag}, map at {a.scales}{map_tag}": (teacher, ms_map)})
+        rows[f"tt{tag}"] = (teacher, teacher)
+        for km in kmaps:
+            rows[f"tt{tag}, map at {a.scales}{map_tag(km)}"] = (teacher, ms_map)
+            map_k[f"tt{tag}, map at {a.scales}{map_tag(km)}"] = km
         for label, name in students.items():
             q = CachedExtractor(asymloc_jax.load_extractor(name, subpixel=sp))
             who = f"st[{label}]" if len(students) > 1 else "st"
-            rows.update({f"{who}{tag}": (q, teacher),
-                         f"{who}{tag}, map at {a.scales}{map_tag}": (q, ms_map)})
+            rows[f"{who}{tag}"] = (q, teacher)
+            for km in kmaps:
+                rows[f"{who}{tag}, map at {a.scales}{map_tag(km)}"] = (q, ms_map)
+                map_k[f"{who}{tag}, map at {a.scales}{map_tag(km)}"] = km
         if not sp:
             for budget, r in merges:
                 m = CachedExtractor(asymloc_jax.load_extractor(
                     "xfeat", scales=scales, scale_budget=budget, scale_nms=r))
-                rows[f"tt, map at {a.scales}{map_tag} ({budget} budget, nms {r:g} px)"] = (
+                rows[f"tt, map at {a.scales} ({budget} budget, nms {r:g} px)"] = (
                     teacher, m)
     who = ", ".join(f"{lab}={n}" for lab, n in students.items())
     lines = [f"query {who} (st) or xfeat (tt); map xfeat; {k} keypoints; "
@@ -149,8 +168,7 @@ def main(argv=None):
     paired = []
     with tempfile.TemporaryDirectory() as tmp:
         for set_name, root in sets(a.shared, tmp, a.sets.split(",")).items():
-            res = {label: rx.evaluate_pairing(q, d, root, k, db_keypoints=kmap if
-                                              ", map at " in label else None)
+            res = {label: rx.evaluate_pairing(q, d, root, k, db_keypoints=map_k.get(label))
                    for label, (q, d) in rows.items()}
             for label, m in res.items():
                 lines.append(f"| {set_name} | {label} | {m['num_pairs']} | "
@@ -165,8 +183,16 @@ def main(argv=None):
                         same = b + label[label.index("]") + 1:]
                         c = px.compare(res[label]["pairs"], res[same]["pairs"])
                         paired.append(f"| {set_name} | {label} - {same} | {diffs(c)} |")
+            for label, km in map_k.items():  # each larger map against the first budget
+                if km != kmaps[0]:
+                    same = label.replace(map_tag(km), map_tag(kmaps[0]))
+                    c = px.compare(res[label]["pairs"], res[same]["pairs"])
+                    paired.append(f"| {set_name} | {label} - {same} | {diffs(c)} |")
     if paired:
-        lines += ["", f"Paired, each student against {a.baseline} in the same pairing:", "",
+        against = " and ".join(
+            ([f"each student against {a.baseline}"] if a.baseline is not None else [])
+            + ([f"each map against the {kmaps[0]}-keypoint one"] if len(kmaps) > 1 else []))
+        lines += ["", f"Paired, {against}, in the same pairing:", "",
                   "| set | difference | d acc@3 (+- s.e.) | d AUC@5 (+- s.e.) | "
                   "d MMA@3 (+- s.e.) |", "|---|---|---|---|---|"] + paired
     rx.emit("\n".join(lines), a.out)

@@ -15,8 +15,12 @@ def test_students_merges_and_sets_are_parsed_or_refused_by_name():
         m.parse_merge("quota:1")
     with pytest.raises(SystemExit, match="unknown set 'imc'"):
         m.sets("/nowhere", "/tmp", ["imc"])
-    with pytest.raises(SystemExit, match="--map-keypoints must be positive, got 0"):
-        m.main(["--map-keypoints", "0"])
+    assert m.parse_map_keypoints(None, 2048) == (2048,)
+    assert m.parse_map_keypoints("2048,8192", 2048) == (2048, 8192)
+    with pytest.raises(SystemExit, match="--map-keypoints must be positive, got 2048,0"):
+        m.main(["--map-keypoints", "2048,0"])
+    with pytest.raises(SystemExit, match="'4k': comma-separated positive integers"):
+        m.parse_map_keypoints("4k", 2048)
 
 
 def test_difference_cells_hand_case():
