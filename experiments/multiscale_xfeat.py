@@ -183,7 +183,7 @@ def main(argv=None):
                         same = b + label[label.index("]") + 1:]
                         c = px.compare(res[label]["pairs"], res[same]["pairs"])
                         paired.append(f"| {set_name} | {label} - {same} | {diffs(c)} |")
-            for label, km in map_k.items():  # each larger map against the first budget
+            for label, km in map_k.items():  # each other map budget against the first
                 if km != kmaps[0]:
                     same = label.replace(map_tag(km), map_tag(kmaps[0]))
                     c = px.compare(res[label]["pairs"], res[same]["pairs"])
