@@ -133,9 +133,9 @@ def main():
                     help=f"comma-separated runtime families to time, of {', '.join(RUNTIMES)}")
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
-    runtimes = a.runtimes.split(",")
-    bad = sorted(set(runtimes) - set(RUNTIMES))
-    if bad or not runtimes:
+    families = a.runtimes.split(",")
+    bad = sorted(set(families) - set(RUNTIMES))
+    if bad:
         ap.error(f"--runtimes: unknown {bad}; known: {', '.join(RUNTIMES)}")
     src = dict(m.split("=", 1) if "=" in m else (m, m) for m in a.models.split(","))
     names = list(src)
@@ -147,7 +147,7 @@ def main():
         for n in names:
             ext_info = asymloc_jax.load_extractor(src[n]).info
             gmacs[n] = models.stats(ext_info["preset"])["gmacs_480x640"]
-            for rt, fn in runners(src[n], tmp, image, a.keypoints, runtimes).items():
+            for rt, fn in runners(src[n], tmp, image, a.keypoints, families).items():
                 fns[(n, rt)] = (fn, ())
         times = interleaved(fns, a.rounds)
     runtimes = list(dict.fromkeys(rt for _, rt in fns))
