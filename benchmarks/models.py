@@ -2,7 +2,7 @@
 their GMACs; and, for the XFeat family, a per-layer breakdown of where the time goes.
 
     python benchmarks/models.py [--presets xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k]
-                                [--rounds 40] [--breakdown] [--json-out FILE]
+                                [--rounds 40] [--breakdown] [--floor] [--json-out FILE]
 
 Every preset is compiled first; then each round times every preset once, in turn, so a
 drift of this shared machine's speed hits all of them alike. Reported: the median and
@@ -13,7 +13,12 @@ XFeat-family preset timed alone (jitted, the same interleaving) beside its MACs,
 the remainder (pooling, upsampling, heads' glue). A layer timed alone also pays one
 call's dispatch and its own memory traffic, which the fused forward partly saves, so
 the remainder can come out negative: read the per-layer column for where the time goes
-relative to the MACs (ms per GMAC), not as an exact partition.
+relative to the MACs (ms per GMAC), not as an exact partition. `--floor` adds a row for
+the XFeat-family floor (FLOOR below): every layer count at its least and 4 channels, so
+it keeps only what every student of the XFeat teacher must compute (the normalised
+full-resolution input, 64-dim descriptors at H/8 from the fused pyramid, the reliability
+map and 65 cell logits read from the image's 8x8 blocks). Its latency share is a lower
+bound no XFeat-family student's share can go under on this machine.
 """
 
 import argparse
@@ -33,6 +38,9 @@ from asymloc_jax.nets.layers import count_macs  # noqa: E402
 from benchmarks.common import header  # noqa: E402
 
 XFEAT = "xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k"
+FLOOR = dict(block1=(4,), stem="s2d", stem_convs=0, block2_layers=0, block3=4, block5=4,
+             block4_layers=1, block5_layers=1, fusion=4, fusion_layers=0, head=4,
+             head_layers=0, kpt_head=4, kpt_layers=0)
 
 
 def _once(fn, *args):
@@ -100,6 +108,8 @@ def main():
     ap.add_argument("--size", default="480x640")
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--breakdown", action="store_true")
+    ap.add_argument("--floor", action="store_true",
+                    help="add the XFeat-family floor network (FLOOR) as a row")
     ap.add_argument("--json-out", default=None,
                     help="write {preset: median latency_ms} (python -m asymloc_jax.report "
                          "--latency)")
@@ -108,12 +118,21 @@ def main():
     names = a.presets.split(",")
     print(header())
     x = jnp.zeros((1, h, w, 1), jnp.float32)
-    fns, macs, vs = {}, {}, {}
+    fns, macs, vs, params = {}, {}, {}, {}
     for n in names:
         net, _ = models.build(n)
         vs[n] = models.init_variables(n)
         fns[n] = (jax.jit(net.apply), (vs[n], x))
         macs[n] = count_macs(net, vs[n], x.shape)
+        params[n] = models.stats(n)["params"]
+    if a.floor:
+        from asymloc_jax.nets.layers import param_count
+        from asymloc_jax.nets.xfeat import XFeatNet
+
+        net = XFeatNet(**FLOOR)
+        v = net.init(jax.random.key(0), jnp.zeros((1, 64, 64, 1), jnp.float32))
+        fns["floor"] = (jax.jit(net.apply), (v, x))
+        macs["floor"], params["floor"] = count_macs(net, v, x.shape), param_count(v["params"])
     t = interleaved(fns, a.rounds)
     ref = names[0]
     print(f"{a.rounds} interleaved rounds, batch 1, {h}x{w}; shares are of {ref}'s")
@@ -121,12 +140,12 @@ def main():
           "| latency / GMAC share |")
     print("|---|---|---|---|---|---|---|---|")
     lat = {}
-    for n in names:
+    for n in fns:
         ts = np.array(t[n]) * 1e3
         share = float(np.median(np.array(t[n]) / np.array(t[ref])))
         gshare = macs[n] / macs[ref]
         lat[n] = round(float(np.median(ts)), 2)
-        print(f"| {n} | {models.stats(n)['params']:,} | {macs[n] / 1e9:.3f} | "
+        print(f"| {n} | {params[n]:,} | {macs[n] / 1e9:.3f} | "
               f"{np.median(ts):.1f} | {np.percentile(ts, 25):.1f}-{np.percentile(ts, 75):.1f}"
               f" | {share:.2f} | {gshare:.2f} | {share / gshare:.2f} |")
     if a.breakdown:

@@ -171,3 +171,29 @@ def test_s2d_stem_is_local_to_4x4_blocks_and_counts_its_macs():
     # no 3x3 layer: the stem is the linear skip of the 4x4 blocks alone
     assert XFeatNet(block1=(8,), stem="s2d", stem_convs=0).init(
         jax.random.key(0), x)["params"].keys().isdisjoint({"stem_0"})
+
+
+def test_layer_counts_build_the_stated_layers_with_hand_counted_parameters():
+    from asymloc_jax.nets.layers import count_macs, param_count
+    from asymloc_jax.nets.xfeat import XFeatNet
+    from benchmarks.models import FLOOR
+
+    net = XFeatNet(**FLOOR)
+    v = net.init(jax.random.key(0), jnp.zeros((1, 64, 64, 1), jnp.float32))
+    assert set(v["params"]) == {"skip1", "block3_0", "block3_1", "block3_2", "block4_0",
+                                "block5_0", "block5_3", "fusion_2", "heatmap_2", "keypoint_3"}
+    # biased 1x1 skip 16->4; bias-free 3x3 4->4 (x4) and 1x1 4->4 (x2); biased 1x1
+    # projections 4->64 (descriptors), 64->1 (reliability), 64->65 (cell logits)
+    assert param_count(v["params"]) == (16 * 4 + 4) + 4 * 144 + 2 * 16 + (4 * 64 + 64) + 65 + (
+        64 * 65 + 65)
+    # the interface every XFeat student keeps: the keypoint head reads the image's 8x8
+    # blocks, the reliability head the 64-dim descriptors, at 480x640
+    h, w = 480, 640
+    macs = count_macs(net, v, (1, h, w, 1))
+    c8, c16, c32 = h * w // 64, h * w // 256, h * w // 1024
+    assert macs == (h * w // 16 * 64 + c8 * (2 * 144 + 16 + 4 * 64 + 64 + 64 * 65)
+                    + c16 * 144 + c32 * (144 + 16))
+    x = jnp.zeros((1, 64, 64, 1), jnp.float32)
+    for key, bad in [("block4_layers", 0), ("kpt_layers", -1), ("fusion_layers", 1.5)]:
+        with pytest.raises(ValueError, match=key):
+            XFeatNet(**{key: bad}).init(jax.random.key(0), x)

@@ -93,9 +93,26 @@ class XFeatNet(nn.Module):
     # memory-bound on a CPU.
     stem: str = "xfeat"
     stem_convs: int = 2
+    # Layer counts (XFeat's: 2, 3, 3, 2, 2, 3). Fewer layers make a student designed
+    # for latency: each layer has a cost that does not shrink with its channels on a
+    # CPU (benchmarks/README.md), and the small-channel H/4 layers are the slowest per
+    # MAC. block4_layers / block5_layers count the 3x3 layers (block5_3, the 1x1
+    # projection, always follows); the head counts are the hidden 1x1 layers.
+    block2_layers: int = 2
+    block4_layers: int = 3
+    block5_layers: int = 3
+    fusion_layers: int = 2
+    head_layers: int = 2
+    kpt_layers: int = 3
 
     @nn.compact
     def __call__(self, images, train: bool = False):
+        counts = {"block2_layers": (self.block2_layers, 0), "block4_layers": (self.block4_layers, 1),
+                  "block5_layers": (self.block5_layers, 1), "fusion_layers": (self.fusion_layers, 0),
+                  "head_layers": (self.head_layers, 0), "kpt_layers": (self.kpt_layers, 0)}
+        for key, (n, least) in counts.items():
+            if not isinstance(n, int) or n < least:
+                raise ValueError(f"{key} must be an integer >= {least}, got {n!r}")
         x = jnp.mean(images, axis=-1, keepdims=True)
         x = jax.lax.stop_gradient(instance_norm(x))
         b1 = self.block1
@@ -116,30 +133,30 @@ class XFeatNet(nn.Module):
             raise ValueError(f"unknown XFeat stem {self.stem!r}; known: xfeat, s2d")
         s = conv(b1[-1], 1, name="skip1")(s)
         x2 = y + s
-        for i in range(2):
+        for i in range(self.block2_layers):
             x2 = BasicLayer(self.block2, 3, 1, name=f"block2_{i}")(x2, train)
         x3 = BasicLayer(self.block3, 3, 2, name="block3_0")(x2, train)
         x3 = BasicLayer(self.block3, 3, 1, name="block3_1")(x3, train)
         x3 = BasicLayer(self.block3, 1, 1, name="block3_2")(x3, train)
         x4 = BasicLayer(self.block3, 3, 2, name="block4_0")(x3, train)
-        for i in (1, 2):
+        for i in range(1, self.block4_layers):
             x4 = BasicLayer(self.block3, 3, 1, name=f"block4_{i}")(x4, train)
         x5 = BasicLayer(self.block5, 3, 2, name="block5_0")(x4, train)
-        for i in (1, 2):
+        for i in range(1, self.block5_layers):
             x5 = BasicLayer(self.block5, 3, 1, name=f"block5_{i}")(x5, train)
         x5 = BasicLayer(self.block3, 1, 1, name="block5_3")(x5, train)
         size = x3.shape[1:3]
         f = x3 + upsample_bilinear(x4, size) + upsample_bilinear(x5, size)
-        for i in range(2):
+        for i in range(self.fusion_layers):
             f = BasicLayer(self.fusion, 3, 1, name=f"fusion_{i}")(f, train)
         feats = conv(self.desc_dim, 1, name="fusion_2")(f)
         h = feats
-        for i in range(2):
+        for i in range(self.head_layers):
             h = BasicLayer(self.head, 1, 1, name=f"heatmap_{i}")(h, train)
         reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2")(h))
         reliability = jax.lax.index_in_dim(reliability, 0, -1, keepdims=False)
         k = space_to_depth(x, 8)
-        for i in range(3):
+        for i in range(self.kpt_layers):
             k = BasicLayer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
         cell_logits = conv(65, 1, name="keypoint_3")(k)
         desc = l2_normalize(feats)
