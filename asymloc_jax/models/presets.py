@@ -85,6 +85,12 @@ PRESETS = {p.name: p for p in [
     _p("xfeat-s50k-s2d", "xfeat", "student", "xfeat", "xfeat-s50k, latency stem",
        block1=(16,), stem="s2d", stem_convs=1, block2=16, block3=20, block5=20, fusion=20,
        head=16, kpt_head=16),
+    # designed for latency (benchmarks/README.md, the floor): the s2d stem, one 32-channel
+    # layer at H/4 and fewer, wider layers at H/8 (the efficient ones per MAC on a CPU)
+    _p("xfeat-s100k-lat", "xfeat", "student", "xfeat", "0.1M, designed for latency",
+       block1=(32,), stem="s2d", stem_convs=0, block2=32, block2_layers=1, block3=40,
+       block4_layers=2, block5=40, block5_layers=1, fusion=40, fusion_layers=1, head=32,
+       head_layers=1, kpt_head=28, kpt_layers=1),
     _p("xfeat-s500k", "xfeat", "student", "xfeat", block1=(4, 8, 8, 24), block2=24,
        block3=64, block5=96, fusion=64, head=48, kpt_head=48),
 ]}
