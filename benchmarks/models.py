@@ -17,8 +17,8 @@ relative to the MACs (ms per GMAC), not as an exact partition. `--floor` adds a 
 the XFeat-family floor (FLOOR below): every layer count at its least and 4 channels, so
 it keeps only what every student of the XFeat teacher must compute (the normalised
 full-resolution input, 64-dim descriptors at H/8 from the fused pyramid, the reliability
-map and 65 cell logits read from the image's 8x8 blocks). Its latency share is a lower
-bound no XFeat-family student's share can go under on this machine.
+map and 65 cell logits read from the image's 8x8 blocks). Its latency share is a
+practical floor for an XFeat-family student's share on the machine it runs on.
 """
 
 import argparse
