@@ -12,9 +12,12 @@ applied.
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
+import tempfile
+import time
 
 import numpy as np
 import pytest
@@ -43,32 +46,51 @@ def _env(devices):
 
 def _launch(workdir, processes, devices, *extra, timeout=600):
     """Runs `python -m asymloc_jax.train` as `processes` processes of `devices` emulated
-    CPU devices each; returns [(returncode, output)] in process order."""
+    CPU devices each; returns [(returncode, output)] in process order. When one process
+    has failed, the others get 60 s to end too and are then sent SIGABRT, so the faulthandler
+    (PYTHONFAULTHANDLER) prints where each of them is stuck."""
     args = [sys.executable, "-m", "asymloc_jax.train", *BASE, "--workdir", str(workdir),
             *extra]
     if processes > 1:
         args += [f"--config.dist.coordinator=127.0.0.1:{_free_port()}",
                  f"--config.dist.num_processes={processes}", "--config.dist.timeout_s=300"]
+    env = dict(_env(devices), PYTHONFAULTHANDLER="1")
+    logs = [tempfile.TemporaryFile("w+") for _ in range(processes)]
     procs = [subprocess.Popen(args + ([f"--config.dist.process_id={i}"]
                                       if processes > 1 else []),
-                              env=_env(devices), cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+                              env=env, cwd=ROOT, stdout=logs[i], stderr=subprocess.STDOUT,
+                              text=True)
              for i in range(processes)]
+    start, failed_at = time.monotonic(), None
+    while any(p.poll() is None for p in procs):
+        now = time.monotonic()
+        if failed_at is None and any(p.returncode not in (None, 0) for p in procs):
+            failed_at = now
+        if now - start > timeout or (failed_at is not None and now - failed_at > 60):
+            for p in procs:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGABRT)
+            for p in procs:
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+            break
+        time.sleep(0.2)
     out = []
-    for p in procs:
-        try:
-            text, _ = p.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            for q in procs:
-                q.kill()
-            raise
-        out.append((p.returncode, text))
+    for p, f in zip(procs, logs):
+        f.seek(0)
+        out.append((p.returncode, f.read()))
+        f.close()
     return out
 
 
 def _ok(results):
-    for rc, text in results:
-        assert rc == 0, text[-3000:]
+    """Every process exited 0; else the tail of every process's output."""
+    if any(rc != 0 for rc, _ in results):
+        pytest.fail("\n".join(f"--- process {i}: exit {rc}\n{text[-2500:]}"
+                               for i, (rc, text) in enumerate(results)), pytrace=False)
 
 
 def _params(workdir):

@@ -417,8 +417,22 @@ def test_train_stop_after_ends_an_invocation_at_a_checkpoint(tmp_path):
     assert not (tmp_path / "export").exists()
     with c.unlocked():
         c.train.stop_after = -1
-    with pytest.raises(ValueError, match="train.stop_after must be >= 0"):
+    with pytest.raises(ValueError, match=r"train\.stop_after must be an integer >= 0"):
         _run(c, tmp_path)
+
+
+@pytest.mark.parametrize("key, value", [("train.steps", 0), ("train.steps", -1),
+                                        ("train.ckpt_every", 0), ("train.log_every", 0),
+                                        ("teacher_train.keep", 0),
+                                        ("train.eval_every", -5)])
+def test_loop_counts_that_cannot_run_are_refused_naming_the_key(key, value, tmp_path):
+    c = _std_cfg()
+    stage, field = key.split(".")
+    with c.unlocked():
+        c[stage][field] = value
+    with pytest.raises(ValueError, match=rf"{key.replace('.', '[.]')} must be an integer"):
+        _run(c, tmp_path / "w")
+    assert not (tmp_path / "w").exists()  # refused before the workdir was made
 
 
 def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh():

@@ -112,6 +112,29 @@ def initialize(dist):
     return jax.process_count()
 
 
+def finish(dist):
+    """The orderly end of a multi-process run (a no-op for one process): every process
+    meets at an end-of-run barrier and leaves JAX's runtime explicitly, while its
+    backend is still alive, rather than in the interpreter's exit handlers (where JAX
+    tears the backend down first and then waits up to 5 minutes at its shutdown
+    barrier, ending a peer that never arrives with SIGABRT and a C++ stack trace).
+    Either step not done within dist.timeout_s ends this process with one line naming
+    the process and the step, and exit code 2."""
+    if jax.process_count() == 1:
+        return
+    t = int(dist.timeout_s)
+    me, n = jax.process_index(), jax.process_count()
+    done = _watchdog(t, f"process {me} of {n}: the processes did not all reach the end "
+                        f"of the run within dist.timeout_s={t} s (its outputs were "
+                        f"written; a peer stopped or hangs: see its log)")
+    barrier("end of run")
+    done.set()
+    done = _watchdog(t, f"process {me} of {n}: leaving JAX's distributed runtime took "
+                        f"more than dist.timeout_s={t} s (its outputs were written)")
+    jax.distributed.shutdown()
+    done.set()
+
+
 def is_main():
     return jax.process_index() == 0
 

@@ -191,9 +191,6 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
         teacher_vars = sharding.replicate(teacher_vars, mesh)
     source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
-    if scfg.get("stop_after", 0) < 0:
-        raise ValueError(f"{'teacher_train' if is_teacher else 'train'}.stop_after must be "
-                         f">= 0 (0: run to the end), got {scfg.stop_after}")
     if stop_after is None and scfg.get("stop_after", 0):
         stop_after = start + scfg.stop_after
     stop = total if stop_after is None else min(total, stop_after)
@@ -368,7 +365,21 @@ def config_record(cfg, files):
     return {**_to_dict(cfg), "data_files": files}
 
 
+def check_loop(cfg):
+    """Raises naming the key when a stage's loop counts (config.train and
+    config.teacher_train) cannot run: steps, log_every, ckpt_every and keep >= 1,
+    eval_every and stop_after >= 0."""
+    for name in ("train", "teacher_train"):
+        scfg = cfg[name]
+        for key, least in (("steps", 1), ("log_every", 1), ("ckpt_every", 1), ("keep", 1),
+                           ("eval_every", 0), ("stop_after", 0)):
+            v = scfg.get(key, least)
+            if not isinstance(v, int) or isinstance(v, bool) or v < least:
+                raise ValueError(f"{name}.{key} must be an integer >= {least}, got {v!r}")
+
+
 def train_and_evaluate(cfg, workdir, *, stop_after=None):
+    check_loop(cfg)
     sources = data_sources(cfg)  # bad data keys fail here, before the workdir exists
     record = config_record(cfg, sources[2])
     distributed.check_agreement(record)
@@ -451,6 +462,7 @@ def main(argv):
     except NonFiniteLoss as e:
         print(f"ERROR: {e}", file=sys.stderr)
         return 3
+    distributed.finish(cfg.dist)
     if not main_process:
         return 0
     if res is None:
