@@ -91,6 +91,12 @@ PRESETS = {p.name: p for p in [
        block1=(32,), stem="s2d", stem_convs=0, block2=32, block2_layers=1, block3=40,
        block4_layers=2, block5=40, block5_layers=1, fusion=40, fusion_layers=1, head=32,
        head_layers=1, kpt_head=28, kpt_layers=1),
+    # 0.05M the same way: two 32-channel layers at H/4, 24 channels below, one hidden
+    # layer per head; more MACs than xfeat-s50k-s2d, all of them in efficient layers
+    _p("xfeat-s50k-lat", "xfeat", "student", "xfeat", "0.05M, designed for latency",
+       block1=(32,), stem="s2d", stem_convs=0, block2=32, block2_layers=2, block3=24,
+       block4_layers=1, block5=24, block5_layers=1, fusion=24, fusion_layers=0, head=16,
+       head_layers=1, kpt_head=20, kpt_layers=1),
     _p("xfeat-s500k", "xfeat", "student", "xfeat", block1=(4, 8, 8, 24), block2=24,
        block3=64, block5=96, fusion=64, head=48, kpt_head=48),
 ]}
