@@ -53,7 +53,7 @@ def _launch(workdir, processes, devices, *extra, timeout=600):
             *extra]
     if processes > 1:
         args += [f"--config.dist.coordinator=127.0.0.1:{_free_port()}",
-                 f"--config.dist.num_processes={processes}", "--config.dist.timeout_s=300"]
+                 f"--config.dist.num_processes={processes}", "--config.dist.timeout_s=120"]
     env = dict(_env(devices), PYTHONFAULTHANDLER="1")
     logs = [tempfile.TemporaryFile("w+") for _ in range(processes)]
     procs = [subprocess.Popen(args + ([f"--config.dist.process_id={i}"]

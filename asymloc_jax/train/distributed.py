@@ -7,7 +7,8 @@
     auto = True                        jax.distributed.initialize() with JAX's own
                                        cluster detection (SLURM, Open MPI, Kubernetes,
                                        TPU pods)
-    timeout_s                          how long start-up may wait for every process
+    timeout_s                          how long start-up, and the end of the run
+                                       (finish), may wait for every process
 
 After start-up every process holds the same mesh over all devices of all processes
 (sharding.make_mesh), makes only its rows of each global batch (sharding.local_rows)
@@ -97,7 +98,8 @@ def initialize(dist):
         what = (f"dist.auto: the processes of this job did not all start within "
                 f"dist.timeout_s={t} s")
         done = _watchdog(t, what)
-        jax.distributed.initialize(initialization_timeout=t + 30)
+        jax.distributed.initialize(initialization_timeout=t + 30,
+                                   shutdown_timeout_seconds=t + 30)
     else:
         what = (f"process {dist.process_id} of {n}: not every process reached the "
                 f"coordinator {dist.coordinator} within dist.timeout_s={t} s (is process "
@@ -105,7 +107,8 @@ def initialize(dist):
                 f"dist.num_processes?)")
         done = _watchdog(t, what)
         jax.distributed.initialize(dist.coordinator, n, dist.process_id,
-                                   initialization_timeout=t + 30)
+                                   initialization_timeout=t + 30,
+                                   shutdown_timeout_seconds=t + 30)
     done.set()
     log.info("process %d of %d; %d local / %d global devices", jax.process_index(),
              jax.process_count(), jax.local_device_count(), jax.device_count())
@@ -116,8 +119,8 @@ def finish(dist):
     """The orderly end of a multi-process run (a no-op for one process): every process
     meets at an end-of-run barrier and leaves JAX's runtime explicitly, while its
     backend is still alive, rather than in the interpreter's exit handlers (where JAX
-    tears the backend down first and then waits up to 5 minutes at its shutdown
-    barrier, ending a peer that never arrives with SIGABRT and a C++ stack trace).
+    tears the backend down first and then waits at its shutdown barrier, ending a
+    process whose peer never arrives with SIGABRT and a C++ stack trace).
     Either step not done within dist.timeout_s ends this process with one line naming
     the process and the step, and exit code 2."""
     if jax.process_count() == 1:
