@@ -19,8 +19,11 @@ from asymloc_jax.nets.layers import batch_norm, conv, shifted_conv, space_to_dep
 def instance_norm(x, eps=1e-5):
     """Per-image, per-channel normalisation over (H, W), biased variance, no affine."""
     mean = jnp.mean(x, axis=(1, 2), keepdims=True)
-    var = jnp.mean((x - mean) ** 2, axis=(1, 2), keepdims=True)
-    return (x - mean) / jnp.sqrt(var + eps)
+    d = x - mean
+    # d * d, not d ** 2: the same in XLA, but exported to ONNX a Pow node, which ONNX
+    # Runtime runs as a generic power at about 6 ms over a 480x640 image
+    var = jnp.mean(d * d, axis=(1, 2), keepdims=True)
+    return d / jnp.sqrt(var + eps)
 
 
 def interp_matrix(n_out, n_in):
@@ -113,7 +116,9 @@ class XFeatNet(nn.Module):
         for key, (n, least) in counts.items():
             if not isinstance(n, int) or n < least:
                 raise ValueError(f"{key} must be an integer >= {least}, got {n!r}")
-        x = jnp.mean(images, axis=-1, keepdims=True)
+        # grey images pass as they are (a mean over one channel is an exported no-op
+        # that ONNX Runtime still runs over the whole image)
+        x = images if images.shape[-1] == 1 else jnp.mean(images, axis=-1, keepdims=True)
         x = jax.lax.stop_gradient(instance_norm(x))
         b1 = self.block1
         if self.stem == "xfeat":
