@@ -87,8 +87,8 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # Several processes (hosts): dist.coordinator="HOST:PORT" (process 0's address),
     # dist.num_processes=N, dist.process_id=I on each; or dist.auto=True for JAX's
     # cluster detection (SLURM, Open MPI, Kubernetes, TPU). dist.timeout_s: how long
-    # start-up and the end of the run wait for every process. The run is the same for any process count
-    # (train/distributed.py).
+    # start-up and the end of the run wait for every process. The run is the same for
+    # any process count (train/distributed.py).
     c.dist = dict(coordinator="", num_processes=1, process_id=0, auto=False,
                   timeout_s=300)
     # Validation pairs under milder, HPatches-like viewpoint changes, from the held-out
