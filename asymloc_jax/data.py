@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures as cf
+import functools
 import hashlib
 import logging
 import os
@@ -136,7 +137,16 @@ def builtin_images(split, builtin="skimage"):
         names = BUILTIN_SETS[builtin]
     else:
         raise ValueError(f"unknown split {split!r} (train or heldout)")
-    return [to_gray(builtin_image(n)) for n in names], list(names)
+    return [_builtin_gray(n) for n in names], list(names)
+
+
+@functools.lru_cache(maxsize=None)
+def _builtin_gray(name):
+    """A built-in photo in grey, decoded once per process (every run in a process reads
+    the same few photos), read-only since every caller shares it."""
+    g = to_gray(builtin_image(name))
+    g.setflags(write=False)
+    return g
 
 
 def to_gray(img):

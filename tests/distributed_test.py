@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-BASE = ["--config", os.path.join(ROOT, "experiments", "xfeat.py:smoke"),
+# the smallest XFeat student: the layouts are compared, not the model; half the compile
+BASE = ["--config",
+        os.path.join(ROOT, "experiments", "xfeat.py:smoke,student=xfeat-s50k-lat"),
         "--config.train.steps=3", "--config.eval.num_pairs=0", "--config.opt.name=sgd",
         "--config.data.workers=1"]
 
@@ -36,9 +38,11 @@ def _free_port():
 
 def _env(devices):
     env = dict(os.environ)
-    # the optimised build (not the suite's -O0): at -O0 the two layouts' float32
-    # rounding drifts apart by ~1e-5 within three steps, at -O2 by ~2e-7
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    # the suite's LLVM -O0 (conftest), which also shares its compilation cache: the two
+    # layouts' float32 rounding then differs by at most 1e-7 after three steps, as at -O2
+    # (measured 2026-12-18)
+    env["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={devices} "
+                        "--xla_backend_optimization_level=0")
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env.pop("JAX_PLATFORMS", None)
     return env
@@ -107,7 +111,8 @@ def _losses(workdir):
 
 def _assert_close(a, b, tol=1e-5):
     """Every leaf within tol, absolute and relative. Measured 2026-12-18: at most 2.1e-7
-    (BatchNorm variances) between the two layouts after three SGD steps; it was 1.5e-5
+    (BatchNorm variances) between the two layouts after three SGD steps (1e-7 with the
+    0.05M student at -O0); it was 1.5e-5
     while the pairs' homographies went through batched LAPACK calls, whose rounding
     depends on how the batch is split (geometry.inv3 replaced them). A wrong or
     repeated slice of the global batch moves weights by about 1e-3."""

@@ -1,3 +1,4 @@
+import json
 import os
 
 import pytest
@@ -21,26 +22,30 @@ def test_grid_settings_and_overrides():
 
 def test_sweep_runs_each_setting_and_writes_tables(tmp_path):
     require_xfeat_weights()
+    # a grid over the seed: one compiled train step serves both settings (a loss
+    # setting is a constant of the program); the loss keys' parsing is tested above
     rows = sweep.run("experiments/xfeat.py:smoke,student=xfeat-s50k",
-                     [{"loss.lambda_kd": "0"}, {"loss.lambda_kd": "1"}], str(tmp_path),
+                     [{"seed": "0"}, {"seed": "1"}], str(tmp_path),
                      overrides=["eval.num_pairs=1", "train.steps=1"])
     assert len(rows) == 2 and all("val_st_acc@3" in r for r in rows)
     md = open(tmp_path / "sweep.md").read()
-    assert "loss.lambda_kd" in md and md.count("\n") == 4
+    assert "| seed |" in md and md.count("\n") == 4
     assert os.path.exists(tmp_path / "sweep.csv")
-    assert os.path.exists(tmp_path / "lambda_kd=1" / "export" / "student.json")
+    for seed in (0, 1):  # each run got its own setting
+        card = json.load(open(tmp_path / f"seed={seed}" / "export" / "student.json"))
+        assert card["config"]["seed"] == seed
 
 
 def test_sweep_list_index_and_collect_for_job_arrays(tmp_path, capsys, monkeypatch):
     from asymloc_jax import cli
 
     grid = ["--config", "experiments/xfeat.py:smoke,student=xfeat-s50k", "--grid",
-            "loss.lambda_kd=0,1,2", "--workdir", str(tmp_path), "--set",
+            "seed=0,1,2", "--workdir", str(tmp_path), "--set",
             "eval.num_pairs=1", "train.steps=1"]
     assert sweep.main(grid + ["--list"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert [ln.split("\t")[:2] for ln in lines] == [["0", "lambda_kd=0"], ["1", "lambda_kd=1"],
-                                                   ["2", "lambda_kd=2"]]
+    assert [ln.split("\t")[:2] for ln in lines] == [["0", "seed=0"], ["1", "seed=1"],
+                                                   ["2", "seed=2"]]
     assert cli.run(sweep.main, grid + ["--index", "3"]) == 2
     assert "out of range" in capsys.readouterr().err
     bad = grid[:4] + ["loss.lambda_kdd=0,1"] + grid[5:]
@@ -49,10 +54,10 @@ def test_sweep_list_index_and_collect_for_job_arrays(tmp_path, capsys, monkeypat
     require_xfeat_weights()
     monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "1")
     assert sweep.main(grid) == 0  # trains setting 1 only
-    assert sorted(os.listdir(tmp_path)) == ["lambda_kd=1"]
+    assert sorted(os.listdir(tmp_path)) == ["seed=1"]
     capsys.readouterr()
     assert sweep.main(grid + ["--collect"]) == 0
     out = capsys.readouterr().out
-    assert "unfinished (2 of 3): lambda_kd=0, lambda_kd=2" in out
+    assert "unfinished (2 of 3): seed=0, seed=2" in out
     md = open(tmp_path / "sweep.md").read()
     assert md.count("| 1 |") == 1 and "unfinished, not in the table" in md

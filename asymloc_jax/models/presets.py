@@ -121,7 +121,9 @@ def init_variables(name, seed=0, size=(64, 64)):
     m = fam.input_multiple
     h = max(size[0], 32 if m < 32 else 64)
     w = max(size[1], 32 if m < 32 else 64)
-    return net.init(jax.random.key(seed), jnp.zeros((1, h, w, 1), jnp.float32))
+    # one compiled program rather than op by op (op by op took 5-15 s for an XFeat
+    # student: a compile per operation); the values are the same bit for bit
+    return jax.jit(net.init)(jax.random.key(seed), jnp.zeros((1, h, w, 1), jnp.float32))
 
 
 @functools.lru_cache(maxsize=None)
