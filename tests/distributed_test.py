@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# the smallest XFeat student: the layouts are compared, not the model; half the compile
+# the 0.05M XFeat student: the layouts are compared, not the model (a third less time)
 BASE = ["--config",
         os.path.join(ROOT, "experiments", "xfeat.py:smoke,student=xfeat-s50k-lat"),
         "--config.train.steps=3", "--config.eval.num_pairs=0", "--config.opt.name=sgd",
