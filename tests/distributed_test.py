@@ -22,6 +22,8 @@ import time
 import numpy as np
 import pytest
 
+from conftest import FAST_COMPILE
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the 0.05M XFeat student: the layouts are compared, not the model (a third less time)
 BASE = ["--config",
@@ -41,8 +43,7 @@ def _env(devices):
     # the suite's LLVM -O0 (conftest), which also shares its compilation cache: the two
     # layouts' float32 rounding then differs by at most 1e-7 after three steps, as at -O2
     # (measured 2026-12-18)
-    env["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={devices} "
-                        "--xla_backend_optimization_level=0")
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} {FAST_COMPILE}"
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env.pop("JAX_PLATFORMS", None)
     return env
