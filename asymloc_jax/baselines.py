@@ -15,6 +15,12 @@
   - `rkd` (Park et al. 2019): Huber loss between mean-normalised pairwise
     distances, plus Huber loss between triplet angle cosines (lambda_D = 1,
     lambda_A = 2), on a fixed subset of positions for the O(N^3) angle term.
+    `cross=True` (the default, AsymLoc's Table 1: AML and RKD "applied in an asymmetric
+    manner", as CSD and D3Still are) takes each relation across the two spaces, the
+    student descriptor s_i against teacher items t_j, t_k, with the teacher's own
+    relation of t_i as the target; `cross=False` is Park et al.'s within-space form,
+    which any rotation of the student's space satisfies, so it cannot align the student
+    with the teacher (RESULTS.md: st 0.00).
   - `csd` (Wu et al. 2022): KL(softmax(t_i . T / tau) || softmax(s_i . T / tau))
     over the teacher context T of each anchor (its k most similar teacher neighbours).
   - `d3still` (Xie et al. 2024): decoupled similarity (|s_i.t_j - t_i.t_j|), differential
@@ -139,30 +145,45 @@ def _huber(x):
     return jnp.where(a < 1.0, 0.5 * x * x, a - 0.5)
 
 
-def rkd(s, t, mask, lambda_d=1.0, lambda_a=2.0, n_angle=48):
-    """Relational KD: distance-wise + angle-wise (Park et al. 2019)."""
+def rkd(s, t, mask, lambda_d=1.0, lambda_a=2.0, n_angle=48, cross=True):
+    """Relational KD: distance-wise + angle-wise (Park et al. 2019). s, t: [N, D]; mask [N].
+
+    Distances over the valid pairs i != j: the student's d(s_i, t_j) (cross) or
+    d(s_i, s_j) (within) against the teacher's d(t_i, t_j), each divided by its mean.
+    Angles over triplets of the first n_angle positions: the cosine at j between the
+    directions to i and to k, the student's from s_i and t_k (cross; i != j != k) or s_i
+    and s_k (within), against the teacher's from t_i and t_k. Huber on both differences.
+    """
     valid = mask[:, None] & mask[None, :] & ~jnp.eye(s.shape[0], dtype=bool)
 
-    def pdist(x):
-        return jnp.sqrt(jnp.maximum(2.0 - 2.0 * x @ x.T, 0.0) + 1e-12)
+    def pdist(x, y):
+        return jnp.sqrt(jnp.maximum(2.0 - 2.0 * x @ y.T, 0.0) + 1e-12)
 
-    ds, dt = pdist(s), jax.lax.stop_gradient(pdist(t))
+    ds = pdist(s, t) if cross else pdist(s, s)
+    dt = jax.lax.stop_gradient(pdist(t, t))
     ds = ds / jnp.maximum(_mean(ds, valid), 1e-6)
     dt = dt / jnp.maximum(_mean(dt, valid), 1e-6)
     l_d = _mean(_huber(ds - dt), valid)
     k = min(n_angle, s.shape[0])
 
-    def angles(x):
-        e = x[:k, None, :] - x[None, :k, :]  # [k, k, D]: e_ij = x_i - x_j
+    def unit(e):
         # sqrt(|e|^2 + eps), not jnp.linalg.norm: the norm's gradient is NaN at e = 0
         # (the diagonal e_jj), and 0 * NaN poisons the whole gradient
         n = jnp.sqrt(jnp.sum(e * e, axis=-1, keepdims=True) + 1e-12)
-        e = e / jnp.maximum(n, 1e-6)
-        return jnp.einsum("ijd,kjd->ijk", e, e)  # cos of angle at j between i and k
+        return e / jnp.maximum(n, 1e-6)
+
+    def angles(anchor, other):
+        e_i = unit(anchor[:k, None, :] - other[None, :k, :])  # [i, j, D]: anchor_i - other_j
+        e_k = unit(other[:k, None, :] - other[None, :k, :])  # [k, j, D]: other_k - other_j
+        return jnp.einsum("ijd,kjd->ijk", e_i, e_k)  # cos of the angle at j
 
     m = mask[:k]
     tri = m[:, None, None] & m[None, :, None] & m[None, None, :]
-    l_a = _mean(_huber(angles(s) - jax.lax.stop_gradient(angles(t))), tri)
+    if cross:  # s_i - t_j does not vanish at i = j, t_i - t_j does: drop those triplets
+        off = ~jnp.eye(k, dtype=bool)
+        tri = tri & off[:, :, None] & off.T[None, :, :]
+    a_s = angles(s, t) if cross else angles(s, s)
+    l_a = _mean(_huber(a_s - jax.lax.stop_gradient(angles(t, t))), tri)
     return lambda_d * l_d + lambda_a * l_a
 
 

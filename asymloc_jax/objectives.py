@@ -143,7 +143,7 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
 
     cfg: the config's `loss` section (method, temperature, tau_d, tau_s, tau_t,
     lambda_kd, use_match, use_kd, one_sided, kd_conf_power, tau_desc, csd_weight,
-    num_positions, per_cell_positions, block_size).
+    rkd_cross, num_positions, per_cell_positions, block_size).
     """
     method = cfg.method
     if method not in METHODS:
@@ -183,8 +183,9 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
                           + baselines.csd(s_b["desc"], t_b["desc"], mask))
             out["total"] = out["total"] + cfg.csd_weight * out["csd"]
     else:
-        ld = (baselines.descriptor_loss(method, s_a["desc"], t_a["desc"], mask)
-              + baselines.descriptor_loss(method, s_b["desc"], t_b["desc"], mask))
+        kw = {"cross": bool(cfg.rkd_cross)} if method == "rkd" else {}
+        ld = (baselines.descriptor_loss(method, s_a["desc"], t_a["desc"], mask, **kw)
+              + baselines.descriptor_loss(method, s_b["desc"], t_b["desc"], mask, **kw))
         ldet = (_detector_distillation(student_a, teacher_a, s_a, t_a, mask)
                 + _detector_distillation(student_b, teacher_b, s_b, t_b, mask))
         out = {"total": ld + ldet, "desc": ld, "detector": ldet}

@@ -93,3 +93,93 @@ def test_rkd_gradient_is_finite_with_zero_and_duplicate_difference_vectors():
     e = np.zeros_like(s)
     e[5, 2] = h
     assert float(g[5, 2]) == pytest.approx((f(s + e) - f(s - e)) / (2 * h), rel=0.1, abs=1e-3)
+
+
+def _np_rkd(s, t, mask, cross, lambda_d=1.0, lambda_a=2.0, n_angle=48):
+    """Loop-by-loop RKD (Park et al. 2019) in float64; cross: student item s_i against
+    teacher items t_j, t_k (i != j != k in the angles)."""
+    hub = lambda x: 0.5 * x * x if abs(x) < 1 else abs(x) - 0.5  # noqa: E731
+    idx = [i for i in range(len(s)) if mask[i]]
+    other = t if cross else s
+    pairs = [(i, j) for i in idx for j in idx if i != j]
+    ds = {(i, j): np.linalg.norm(s[i] - other[j]) for i, j in pairs}
+    dt = {(i, j): np.linalg.norm(t[i] - t[j]) for i, j in pairs}
+    ms, mt = np.mean(list(ds.values())), np.mean(list(dt.values()))
+    l_d = np.mean([hub(ds[p] / ms - dt[p] / mt) for p in pairs])
+
+    def cos(a, b):
+        na, nb = np.linalg.norm(a), np.linalg.norm(b)
+        return 0.0 if na < 1e-6 or nb < 1e-6 else float(a @ b) / (na * nb)
+
+    k = min(n_angle, len(s))
+    terms = []
+    for i in (v for v in idx if v < k):
+        for j in (v for v in idx if v < k):
+            for m in (v for v in idx if v < k):
+                if cross and (i == j or m == j):
+                    continue
+                a_s = cos(s[i] - other[j], other[m] - other[j])
+                a_t = cos(t[i] - t[j], t[m] - t[j])
+                terms.append(hub(a_s - a_t))
+    return lambda_d * l_d + lambda_a * float(np.mean(terms))
+
+
+@pytest.mark.parametrize("cross", [True, False])
+def test_rkd_matches_a_loop_by_loop_numpy_rederivation(cross):
+    rng = np.random.default_rng(11)
+    s, t = _norm(rng.normal(size=(10, 6))), _norm(rng.normal(size=(10, 6)))
+    mask = np.ones(10, bool)
+    mask[[3, 8]] = False
+    got = baselines.rkd(jnp.asarray(s, jnp.float32), jnp.asarray(t, jnp.float32),
+                        jnp.asarray(mask), n_angle=7, cross=cross)
+    assert float(got) == pytest.approx(_np_rkd(s, t, mask, cross, n_angle=7), rel=1e-4)
+
+
+def test_within_space_rkd_cannot_tell_a_rotated_student_and_cross_rkd_can():
+    # Park et al.'s relations hold for any rotation of the student's space, so they
+    # cannot make the student's descriptors the teacher's; the cross-space form can
+    rng = np.random.default_rng(5)
+    t = _norm(rng.normal(size=(24, 8)))
+    q, _ = np.linalg.qr(rng.normal(size=(8, 8)))
+    s = jnp.asarray(t @ q, jnp.float32)  # the same relations, another basis
+    t, mask = jnp.asarray(t, jnp.float32), jnp.ones(24, bool)
+    assert float(baselines.rkd(s, t, mask, cross=False)) < 1e-5
+    assert float(baselines.rkd(s, t, mask, cross=True)) > 0.05
+    assert float(baselines.rkd(t, t, mask, cross=True)) < 1e-5
+
+
+@pytest.mark.parametrize("cross", [True, False])
+def test_the_rkd_config_key_reaches_the_loss(cross):
+    from asymloc_jax import objectives
+    from asymloc_jax.train import config_lib
+
+    rng = np.random.default_rng(2)
+    h, w, d = 10, 12, 8
+
+    def dense():
+        desc = _norm(rng.normal(size=(h, w, d)))
+        conf = rng.uniform(0.2, 0.9, (h, w))
+        return {"desc": jnp.asarray(desc, jnp.float32), "conf": jnp.asarray(conf, jnp.float32),
+                "score": jnp.asarray(conf, jnp.float32),
+                "logits": jnp.asarray(np.log(conf / (1 - conf)), jnp.float32),
+                "score_offset": 0.0, "desc_offset": 0.0, "desc_stride": 1.0}
+
+    ta, tb, sa, sb = dense(), dense(), dense(), dense()
+    H, valid = jnp.eye(3), jnp.ones((h, w), bool)
+    cfg = config_lib.base_config(name="t", teacher="silk", student="silk-s5k",
+                                 method="rkd", crop=(h, w), batch_size=1, steps=1,
+                                 stages="student").loss
+    assert cfg.rkd_cross is True  # the paper's asymmetric use is the default
+    with cfg.unlocked():
+        cfg.num_positions = 30
+    cfg.rkd_cross = cross
+    key = jax.random.key(0)
+    out = objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
+    pa, pb, mask = objectives.pair_positions(key, ta, (h, w), H, valid, 30)
+    f = {n: objectives.sample_features(v, p) for n, v, p in
+         (("ta", ta, pa), ("tb", tb, pb), ("sa", sa, pa), ("sb", sb, pb))}
+    m = np.asarray(mask & f["ta"]["inside"] & f["tb"]["inside"] & f["sa"]["inside"]
+                   & f["sb"]["inside"])
+    g = {n: np.asarray(v["desc"], np.float64) for n, v in f.items()}
+    ref = _np_rkd(g["sa"], g["ta"], m, cross) + _np_rkd(g["sb"], g["tb"], m, cross)
+    assert float(out["desc"]) == pytest.approx(ref, rel=1e-3)
