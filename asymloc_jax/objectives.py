@@ -151,6 +151,9 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
     if cfg.csd_weight and method != "asymloc":
         raise ValueError(f"loss.csd_weight adds CSD's term to the asymloc objective; "
                          f"use loss.method=csd for CSD itself (got method {method!r})")
+    if not cfg.rkd_cross and method != "rkd":
+        raise ValueError(f"loss.rkd_cross=False selects RKD's within-space form; it has no "
+                         f"effect on loss.method={method!r}")
     if method == "standard":
         return standard_pair_loss(student_a, student_b, H_ab, valid_b,
                                   temperature=cfg.temperature, block_size=cfg.block_size)

@@ -183,3 +183,7 @@ def test_the_rkd_config_key_reaches_the_loss(cross):
     g = {n: np.asarray(v["desc"], np.float64) for n, v in f.items()}
     ref = _np_rkd(g["sa"], g["ta"], m, cross) + _np_rkd(g["sb"], g["tb"], m, cross)
     assert float(out["desc"]) == pytest.approx(ref, rel=1e-3)
+    if not cross:  # the within-space switch on another method would be silently ignored
+        cfg.method = "csd"
+        with pytest.raises(ValueError, match="rkd_cross"):
+            objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
