@@ -98,7 +98,8 @@ def row(label, ref, c):
     return (f"| {label} | {ref} | {a_acc:.2f} / {b_acc:.2f} | {a_mma:.3f} / {b_mma:.3f} | "
             f"{a3['diff']:+.2f} +- {a3['se']:.2f} | "
             f"{a3['a_better']} / {a3['b_better']} | {c['acc@5']['diff']:+.2f} +- "
-            f"{c['acc@5']['se']:.2f} | {m['diff']:+.3f} +- {m['se']:.3f} | "
+            f"{c['acc@5']['se']:.2f} | {c['auc@5']['diff']:+.3f} +- {c['auc@5']['se']:.3f} | "
+            f"{m['diff']:+.3f} +- {m['se']:.3f} | "
             f"{m['a_better']} / {m['b_better']} | {photos} |")
 
 
@@ -109,8 +110,9 @@ def table(records, tt, baseline, pairing, own=None, baseline_pairing=None):
     reads its records from `own`)."""
     lines = ["| student | compared with | acc@3 (student / other) | MMA@3 (student / other) "
              "| d acc@3 (+- paired s.e.) | pairs better at 3 px (student / other) | d acc@5 "
-             "| d MMA@3 (+- paired s.e.) | pairs with higher MMA (student / other) "
-             "| d MMA@3 per photo |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| d AUC@5 (+- paired s.e.) | d MMA@3 (+- paired s.e.) "
+             "| pairs with higher MMA (student / other) | d MMA@3 per photo |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     other = OTHER[pairing]
     bp = baseline_pairing or pairing
     if baseline and bp != pairing and not (own and baseline in own):

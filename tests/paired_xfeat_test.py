@@ -35,7 +35,11 @@ def test_compare_counts_discordant_pairs_and_splits_mma_by_photo():
     assert c["mma@3"]["diff"] == pytest.approx(0.125)
     assert (c["mma@3"]["a_better"], c["mma@3"]["b_better"]) == (2, 1)
     assert c["photos"] == pytest.approx({"coffee": 0.1, "rocket": 0.15})
+    # AUC@5 shares max(0, 1 - e / 5): a .8 0 .6 0, b .2 .5 .42 0 -> differences
+    # .6 -.5 .18 0, mean .07
+    assert c["auc@5"]["diff"] == pytest.approx(0.07)
     line = p.row("A (st)", "B (st)", c)
+    assert "| +0.070 +- " in line
     assert "| +0.00 +- " in line and "| 1 / 1 |" in line and "coffee +0.100, rocket +0.150" in line
     # absolute values beside the differences: acc@3 2/4 each, MMA@3 .5 and .375
     assert "| A (st) | B (st) | 0.50 / 0.50 | 0.500 / 0.375 |" in line
