@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import baselines
+from conftest import dense_pair_views, sampled_pair_descriptors
 
 
 def _norm(x):
@@ -156,15 +157,7 @@ def test_the_rkd_config_key_reaches_the_loss(cross):
     rng = np.random.default_rng(2)
     h, w, d = 10, 12, 8
 
-    def dense():
-        desc = _norm(rng.normal(size=(h, w, d)))
-        conf = rng.uniform(0.2, 0.9, (h, w))
-        return {"desc": jnp.asarray(desc, jnp.float32), "conf": jnp.asarray(conf, jnp.float32),
-                "score": jnp.asarray(conf, jnp.float32),
-                "logits": jnp.asarray(np.log(conf / (1 - conf)), jnp.float32),
-                "score_offset": 0.0, "desc_offset": 0.0, "desc_stride": 1.0}
-
-    ta, tb, sa, sb = dense(), dense(), dense(), dense()
+    ta, tb, sa, sb = dense_pair_views(rng, h, w, d)
     H, valid = jnp.eye(3), jnp.ones((h, w), bool)
     cfg = config_lib.base_config(name="t", teacher="silk", student="silk-s5k",
                                  method="rkd", crop=(h, w), batch_size=1, steps=1,
@@ -175,12 +168,7 @@ def test_the_rkd_config_key_reaches_the_loss(cross):
     cfg.rkd_cross = cross
     key = jax.random.key(0)
     out = objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
-    pa, pb, mask = objectives.pair_positions(key, ta, (h, w), H, valid, 30)
-    f = {n: objectives.sample_features(v, p) for n, v, p in
-         (("ta", ta, pa), ("tb", tb, pb), ("sa", sa, pa), ("sb", sb, pb))}
-    m = np.asarray(mask & f["ta"]["inside"] & f["tb"]["inside"] & f["sa"]["inside"]
-                   & f["sb"]["inside"])
-    g = {n: np.asarray(v["desc"], np.float64) for n, v in f.items()}
+    g, m = sampled_pair_descriptors(key, (ta, tb, sa, sb), (h, w), H, valid, 30)
     ref = _np_rkd(g["sa"], g["ta"], m, cross) + _np_rkd(g["sb"], g["tb"], m, cross)
     assert float(out["desc"]) == pytest.approx(ref, rel=1e-3)
     if not cross:  # the within-space switch on another method would be silently ignored

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import losses
+from conftest import dense_pair_views, sampled_pair_descriptors
 
 
 def _np_softmax(x, axis):
@@ -296,16 +297,7 @@ def test_csd_weight_adds_same_image_csd_to_the_asymloc_loss():
     rng = np.random.default_rng(7)
     h, w, d = 12, 14, 8
 
-    def dense():
-        desc = rng.normal(size=(h, w, d))
-        desc /= np.linalg.norm(desc, axis=-1, keepdims=True)
-        conf = rng.uniform(0.2, 0.9, (h, w))
-        return {"desc": jnp.asarray(desc, jnp.float32), "conf": jnp.asarray(conf, jnp.float32),
-                "score": jnp.asarray(conf, jnp.float32),
-                "logits": jnp.asarray(np.log(conf / (1 - conf)), jnp.float32),
-                "score_offset": 0.0, "desc_offset": 0.0, "desc_stride": 1.0}
-
-    ta, tb, sa, sb = dense(), dense(), dense(), dense()
+    ta, tb, sa, sb = dense_pair_views(rng, h, w, d)
     H, valid = jnp.eye(3), jnp.ones((h, w), bool)
     cfg = config_lib.base_config(name="t", teacher="silk", student="silk-s5k",
                                  method="asymloc", crop=(h, w), batch_size=1, steps=1,
@@ -316,12 +308,7 @@ def test_csd_weight_adds_same_image_csd_to_the_asymloc_loss():
     base = objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
     cfg.csd_weight = 0.5
     out = objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
-    pa, pb, mask = objectives.pair_positions(key, ta, (h, w), H, valid, 40)
-    f = {n: objectives.sample_features(v, p) for n, v, p in
-         (("ta", ta, pa), ("tb", tb, pb), ("sa", sa, pa), ("sb", sb, pb))}
-    m = np.asarray(mask & f["ta"]["inside"] & f["tb"]["inside"] & f["sa"]["inside"]
-                   & f["sb"]["inside"])
-    g = {n: np.asarray(v["desc"], np.float64) for n, v in f.items()}
+    g, m = sampled_pair_descriptors(key, (ta, tb, sa, sb), (h, w), H, valid, 40)
     ref = _np_csd(g["sa"], g["ta"], m) + _np_csd(g["sb"], g["tb"], m)
     assert "csd" not in base
     assert float(out["csd"]) == pytest.approx(ref, rel=1e-3)
