@@ -437,23 +437,28 @@ def test_loop_counts_that_cannot_run_are_refused_naming_the_key(key, value, tmp_
     assert not (tmp_path / "w").exists()  # refused before the workdir was made
 
 
-def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh():
+def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh(tmp_path):
     from flax.traverse_util import flatten_dict
+    from asymloc_jax.models import shipped
 
+    # the source: a finished workdir of the full-resolution-stem preset (its own seed, so
+    # a copied variable differs from the fresh one it replaces)
+    src = models.init_variables("xfeat-s170k", seed=11)
+    shipped.save("student", src, {"preset": "xfeat-s170k"}, str(tmp_path / "w" / "export"))
+    w = str(tmp_path / "w")
     like = models.init_variables("xfeat-s170k-s2d", seed=3)
-    src = api.load_extractor("asymloc-xfeat-s170k").variables
-    got = train.init_from("asymloc-xfeat-s170k", "xfeat-s170k-s2d", like, partial=True)
+    got = train.init_from(w, "xfeat-s170k-s2d", like, partial=True)
     f_got, f_like, f_src = (flatten_dict({k: t[k] for k in like}) for t in (got, like, src))
     # the new stem and the skip's kernel (16 inputs, was 1) are fresh; the skip's bias
     # (16,) and everything after the stem fit and are copied
     fresh = {k for k in f_like if k[1] in ("stem_0", "stem_1")} | {
         ("params", "skip1", "kernel")}
     assert set(f_got) == set(f_like) and ("params", "skip1", "bias") in f_src
+    assert len(fresh) < len(f_like) / 2
     for k, a in f_got.items():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(f_like[k] if k in fresh
                                                                  else f_src[k]))
     with pytest.raises(ValueError, match="not of the silk family"):
-        train.init_from("asymloc-xfeat-s170k", "silk-s20k",
-                        models.init_variables("silk-s20k"), partial=True)
+        train.init_from(w, "silk-s20k", models.init_variables("silk-s20k"), partial=True)
     with pytest.raises(ValueError, match="init_partial=True"):
-        train.init_from("asymloc-xfeat-s170k", "xfeat-s170k-s2d", like)
+        train.init_from(w, "xfeat-s170k-s2d", like)
