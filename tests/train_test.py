@@ -439,13 +439,12 @@ def test_loop_counts_that_cannot_run_are_refused_naming_the_key(key, value, tmp_
 
 def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh(tmp_path):
     from flax.traverse_util import flatten_dict
-    from asymloc_jax.models import shipped
 
-    # the source: a finished workdir of the full-resolution-stem preset (its own seed, so
-    # a copied variable differs from the fresh one it replaces)
+    # the source: a finished workdir of the full-resolution-stem preset, exported as
+    # training exports it (its own seed, so a copied variable differs from the fresh one)
     src = models.init_variables("xfeat-s170k", seed=11)
-    shipped.save("student", src, {"preset": "xfeat-s170k"}, str(tmp_path / "w" / "export"))
     w = str(tmp_path / "w")
+    train.export(w, "xfeat-s170k", src, {})
     like = models.init_variables("xfeat-s170k-s2d", seed=3)
     got = train.init_from(w, "xfeat-s170k-s2d", like, partial=True)
     f_got, f_like, f_src = (flatten_dict({k: t[k] for k in like}) for t in (got, like, src))
