@@ -1,0 +1,85 @@
+"""experiments/chain_xfeat.py: the Table-1 chain's two trainer commands, as RESULTS.md
+records them, and its refusals before any training."""
+
+import pytest
+
+from conftest import load_experiment
+
+
+def _module():
+    return load_experiment("chain_xfeat")
+
+
+def _keys(cmd):
+    """--config.KEY=VALUE arguments of one command -> {KEY: VALUE} (each key at most once)."""
+    pairs = [a[len("--config."):].partition("=") for a in cmd if a.startswith("--config.")]
+    keys = [k for k, _, _ in pairs]
+    assert len(keys) == len(set(keys)), f"a key given twice: {keys}"
+    return {k: v for k, _, v in pairs}
+
+
+def test_the_two_phases_are_the_recorded_table1_chain():
+    c = _module()
+    p1, p2 = c.commands("runs/x", photos="P", python="py")
+    # RESULTS.md, "Regenerating the tables": phase 1 12k steps, phase 2 2k from its student
+    assert p1[:6] == ["py", "-m", "asymloc_jax.train", "--config",
+                      f"{c.CONFIG}:steps=12000,method=asymloc,student=xfeat-s170k",
+                      "--workdir"] and p1[6] == "runs/x_12k"
+    assert p2[4].endswith(":steps=2000,method=asymloc,student=xfeat-s170k")
+    assert p2[6] == "runs/x_14k"
+    corpus = {"data.folder": "P", "data.list": "P/MANIFEST.tsv", "data.split": "train",
+              "seed": "0", "loss.tau_desc": "0.0", "train.eval_every": "0",
+              "eval.num_pairs": "0"}
+    assert _keys(p1) == corpus
+    assert _keys(p2) == {**corpus, "student.init": "runs/x_12k", "data.crop": "256,256",
+                         "data.batch_size": "2", "loss.num_positions": "1024"}
+
+
+def test_set_overrides_a_default_in_both_phases_and_names_follow_the_steps():
+    c = _module()
+    p1, p2 = c.commands("runs/k", method="csd", seed=1, steps=(500, 250), photos="P",
+                        sets=c.parse_sets(["loss.tau_desc=-1", "loss.lambda_kd=0"]))
+    for cmd in (p1, p2):
+        k = _keys(cmd)
+        assert k["loss.tau_desc"] == "-1" and k["loss.lambda_kd"] == "0" and k["seed"] == "1"
+        assert ",method=csd," in cmd[4]
+    assert p1[6] == "runs/k_500" and p2[6] == "runs/k_750"
+    assert _keys(p2)["student.init"] == "runs/k_500"
+    assert c.phase_dir("w", 14000) == "w_14k"
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        c.parse_sets(["loss.lambda_kd"])
+    with pytest.raises(ValueError, match="two positive"):
+        c.commands("w", steps=(12000,))
+
+
+def test_keys_are_checked_as_the_trainer_reads_them_before_any_phase_runs():
+    c = _module()
+    good = c.commands("runs/x", photos="P", sets={"loss.lambda_kd": "1"})
+    c.check_keys(good)  # every default key exists and every value has its field's type
+    with pytest.raises(KeyError, match="loss.lambda_kdd"):
+        c.check_keys(c.commands("runs/x", photos="P", sets={"loss.lambda_kdd": "1"}))
+    with pytest.raises(ValueError):
+        c.check_keys(c.commands("runs/x", photos="P", sets={"loss.lambda_kd": "two"}))
+
+
+def _manifest(folder, rows):
+    folder.mkdir(exist_ok=True)
+    (folder / "MANIFEST.tsv").write_text(
+        "file\tsplit\n" + "".join(f"{p}\t{s}\n" for p, s in rows))
+
+
+def test_main_refuses_a_folder_without_manifest_an_unknown_split_or_key(tmp_path, capsys):
+    c = _module()
+    for argv, message in (
+            (["--photos", str(tmp_path / "none")], "no MANIFEST.tsv"),
+            (["--photos", str(tmp_path / "p"), "--split", "test"], "split 'test' is not in"),
+            (["--photos", str(tmp_path / "p"), "--set", "nope=1"], "unknown config key")):
+        _manifest(tmp_path / "p", [("a.jpg", "train"), ("b.jpg", "val")])
+        with pytest.raises(SystemExit) as e:
+            c.main(["--workdir", str(tmp_path / "w"), "--dry-run", *argv])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    # a good dry run prints both commands and trains nothing
+    assert c.main(["--workdir", str(tmp_path / "w"), "--dry-run",
+                   "--photos", str(tmp_path / "p")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("phase ") == 2 and not (tmp_path / "w_12k").exists()
