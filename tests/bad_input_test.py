@@ -122,9 +122,13 @@ def test_extract_skips_bad_images_writes_the_rest_and_refuses_other_settings(tmp
         assert sorted(skipped) == ["broken.png", "tiny.png"]
         assert "32x32" in skipped["tiny.png"]
         assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])["model"] == MODEL
-    # the same settings resume (nothing new to write); other settings are refused
-    rc, _ = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out", out,
-                                "--max-keypoints", "64"], capsys)
+    # the same settings resume (nothing new to write, the bad images named again);
+    # other settings are refused
+    with pytest.warns(UserWarning, match="skipping") as again:
+        rc, _ = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out", out,
+                                    "--max-keypoints", "64"], capsys)
+    assert sorted(str(w.message).split(":")[0] for w in again) == [
+        "skipping broken.png", "skipping tiny.png"]
     assert rc == 0
     rc, err = _run(extract.main, ["--model", MODEL, "--images", imgs, "--out", out,
                                   "--max-keypoints", "128"], capsys)
