@@ -27,6 +27,10 @@ over seeds (students named by their labels, one per seed, in the same seed order
 every group): each group's seed-mean acc@3 / AUC@5 / MMA@3 with the seeds' spread, and
 its difference from the baseline group pair by pair (evaluation.seed_group_difference:
 paired s.e. over the pairs, the same-seed differences, whether they agree in sign).
+`--baseline a --twin a1` (a1: a's recipe at another seed) adds the ablation verdicts:
+each student above, below or level with a on AUC@5 and MMA@3, a difference counting
+only beyond two paired s.e. and a1's own difference (the seed noise); `--figure
+ablations.png` draws them.
 Writes the table, then every set's overall metrics, to stdout (and `--out`).
 """
 
@@ -43,6 +47,7 @@ import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
 from asymloc_jax import data  # noqa: E402
 from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
+from asymloc_jax.evaluation import report  # noqa: E402
 from asymloc_jax.models import shipped  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 
@@ -184,6 +189,44 @@ def group_table(records, groups, baseline):
     return "\n".join(lines)
 
 
+ABLATION_METRICS = ("auc@5", "mma@3")
+
+
+def ablation_table(records, baseline, twin, metrics=ABLATION_METRICS):
+    """records {label: per-pair records}, baseline: the reference recipe's label, twin:
+    the label of the same recipe at another seed -> (markdown, arms, twin_diffs): each
+    other student's paired difference from the baseline on `metrics` with its verdict
+    (evaluation.ablation_verdict: above / below only beyond two paired s.e. and the
+    twin's own difference), arms [(label, {metric: (diff, se)})] and twin_diffs {metric:
+    diff} for report.ablation_figure."""
+    for role, label in (("--baseline", baseline), ("--twin", twin)):
+        if label not in records:
+            raise ValueError(f"{role} {label!r} is not one of the --students labels "
+                             f"{sorted(records)}")
+    if twin == baseline:
+        raise ValueError("--twin must be another student than the --baseline")
+    diffs = {label: compare(recs, records[baseline]) for label, recs in records.items()
+             if label != baseline}
+    twin_d = {m: diffs[twin][m]["diff"] for m in metrics}
+    head = " | ".join(f"{m} | d {m} (+- paired s.e.) | verdict" for m in metrics)
+    lines = [f"| arm | {head} |", "|---|" + "---|---|---|" * len(metrics),
+             f"| {baseline} (reference) | " + " | ".join(
+                 f"{diffs[twin]['values'][m][1]:.3f} | - | -" for m in metrics) + " |"]
+    arms = []
+    for label, c in diffs.items():
+        cells = []
+        for m in metrics:
+            d, se = c[m]["diff"], c[m]["se"]
+            verdict = ("the seed noise" if label == twin
+                       else evaluation.ablation_verdict(d, se, twin_d[m]))
+            cells.append(f"{c['values'][m][0]:.3f} | {d:+.4f} +- {se:.4f} | {verdict}")
+        name = f"{label} (seed twin)" if label == twin else label
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        if label != twin:
+            arms.append((label, {m: (c[m]["diff"], c[m]["se"]) for m in metrics}))
+    return "\n".join(lines), arms, twin_d
+
+
 def summary(evals, tt):
     """Markdown: every set's overall acc@1/3/5, AUC@5 and MMA@3 (+- s.e.) for the
     teacher (tt) and each student's st and ss. evals {label: {set: {pairing: metrics}}},
@@ -226,6 +269,11 @@ def main(argv=None):
                          "same seed order in every group")
     ap.add_argument("--group-baseline", default=None, metavar="NAME",
                     help="the group every other group is compared with")
+    ap.add_argument("--twin", default=None, metavar="LABEL",
+                    help="ablations: the baseline's recipe at another seed; adds each "
+                         "student's verdict against the baseline (run K's rule)")
+    ap.add_argument("--figure", default=None, metavar="PNG",
+                    help="with --twin: the ablation figure (paired differences, seed band)")
     ap.add_argument("--out", default=None)
     tx.add_keypoints_arg(ap)
     a = ap.parse_args(argv)
@@ -248,6 +296,12 @@ def main(argv=None):
         ap.error(str(e))
     if a.group_baseline is not None and not groups:
         ap.error("--group-baseline needs --groups")
+    if a.twin is not None and baseline not in students:
+        ap.error("--twin needs --baseline, the reference recipe")
+    if a.twin is not None and a.twin not in students:
+        ap.error(f"--twin {a.twin!r} is not one of the --students labels {sorted(students)}")
+    if a.figure is not None and a.twin is None:
+        ap.error("--figure draws the ablation verdicts: it needs --twin")
     if bpairing not in ("", "st", "ss"):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
@@ -272,6 +326,13 @@ def main(argv=None):
     if groups:
         md += (f"\n\nMethods over seeds ({a.pairing}; seed means pair by pair)\n\n"
                + group_table(records, groups, a.group_baseline))
+    if a.twin is not None:
+        ab, arms, twin_d = ablation_table(records, baseline, a.twin)
+        md += (f"\n\nAblations against {baseline} ({a.pairing}; seed twin {a.twin}: a "
+               "difference counts beyond two paired s.e. and the twin's own)\n\n" + ab)
+        if a.figure:
+            report.ablation_figure(arms, twin_d, a.figure,
+                                   title=f"{name}, {a.pairing}, against {baseline}")
     tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
         teacher, teacher, root, a.max_keypoints)) for s, root in sets.items()}
     md += "\n\n" + summary(full, tts)

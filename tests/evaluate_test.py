@@ -169,3 +169,16 @@ def test_hpatches_eval_gives_the_map_side_its_own_keypoint_budget(tmp_path):
     assert q.budgets == d.budgets == [64] * 3  # the default: the same budget
     with pytest.raises(ValueError, match="db_keypoints must be a positive integer"):
         hpatches_eval(q, d, root, resize="none", db_keypoints=0, progress=False)
+
+
+def test_ablation_verdict_needs_both_two_standard_errors_and_the_seed_twin():
+    v = evaluation.ablation_verdict
+    assert v(0.03, 0.01, 0.012) == "above"     # 3 s.e. and beyond the twin
+    assert v(-0.03, 0.01, 0.012) == "below"
+    assert v(0.015, 0.01, 0.012) == "level"    # beyond the twin, only 1.5 s.e.
+    assert v(-0.0085, 0.0018, -0.012) == "level"  # run K's first arm: 4.7 s.e., within the twin
+    assert v(0.021, 0.01, 0.0, z=2.0) == "above" and v(0.02, 0.01, 0.0) == "level"
+    with pytest.raises(ValueError, match="se is nan"):
+        v(0.1, float("nan"), 0.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        v(0.1, -0.01, 0.0)

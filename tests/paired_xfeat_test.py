@@ -248,3 +248,38 @@ def test_group_table_compares_seed_means_pair_by_pair():
         p.group_table(records, {"asym": ["a0"], "csd": ["c0", "c1"]}, "csd")
     with pytest.raises(SystemExit):
         p.main(["--students", "a=runs/none", "--groups", "bad"])
+
+
+def test_ablation_table_applies_the_two_part_rule_against_the_reference():
+    p = load_experiment("paired_xfeat")
+    seqs = ["v_a-0", "v_b-0", "v_c-0", "v_d-0"]
+
+    def recs(correct, errors=(1.0, 1.0, 9.0, 9.0)):  # 10 matches per pair
+        return [_rec(s, 2, e, 10, c) for s, e, c in zip(seqs, errors, correct)]
+    records = {"ref": recs([5, 5, 5, 5]), "twin": recs([3, 4, 4, 3]),  # MMA -0.15
+               "up": recs([8, 9, 8, 9]),      # +0.35, s.e. 0.029: beyond both
+               "small": recs([6, 6, 6, 6]),   # +0.10, s.e. 0: beyond 2 s.e., not the twin
+               "noisy": recs([9, 1, 9, 1])}   # 0 mean: level
+    md, arms, twin_d = p.ablation_table(records, "ref", "twin")
+    rows = {r.split(" | ")[0].lstrip("| "): r for r in md.splitlines()[2:]}
+    assert twin_d["mma@3"] == pytest.approx(-0.15)
+    # MMA@3 columns: value, d +- s.e. (hand-computed: differences .3 .4 .3 .4 -> mean
+    # .35, sample std .0577, / 2 = .0289), verdict
+    assert "| 0.850 | +0.3500 +- 0.0289 | above |" in rows["up"]
+    assert rows["small"].endswith("| 0.600 | +0.1000 +- 0.0000 | level |")
+    assert rows["noisy"].endswith("| level |")
+    assert "the seed noise" in rows["twin (seed twin)"]
+    assert rows["ref (reference)"].startswith("| ref (reference) | ")
+    # AUC@5: identical errors everywhere, so every arm is level there (d 0, s.e. 0)
+    assert "| +0.0000 +- 0.0000 | level |" in rows["up"]
+    assert [a for a, _ in arms] == ["up", "small", "noisy"]
+    assert arms[0][1]["mma@3"] == pytest.approx((0.35, 0.0289), abs=1e-4)
+    with pytest.raises(ValueError, match="--twin 'x' is not one"):
+        p.ablation_table(records, "ref", "x")
+    with pytest.raises(ValueError, match="another student"):
+        p.ablation_table(records, "ref", "ref")
+    for argv in (["--students", "a=x", "b=y", "--twin", "b"],               # no baseline
+                 ["--students", "a=x", "--baseline", "a", "--twin", "c"],   # unknown twin
+                 ["--students", "a=x", "--figure", "f.png"]):               # no twin
+        with pytest.raises(SystemExit):
+            p.main(argv)

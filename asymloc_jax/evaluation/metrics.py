@@ -174,3 +174,19 @@ def seed_group_difference(a_seeds, b_seeds):
     return {"diff": d["diff"], "se": d["se"], "per_seed": per_seed,
             "consistent": bool(sign != 0 and all(np.sign(p) == sign for p in per_seed)),
             "a_spread": spread(a), "b_spread": spread(b), "n": d["n"]}
+
+
+def ablation_verdict(diff, se, twin_diff, z=2.0):
+    """One arm of an ablation against the reference recipe, on one metric: "above" or
+    "below" when its paired difference `diff` exceeds `z` paired standard errors `se`
+    AND the seed twin's own difference from the reference (`twin_diff`: the same recipe
+    at another seed, the seed noise that the paired s.e. leaves out) in size; else
+    "level" (RESULTS.md, run K's rule)."""
+    for name, v in (("diff", diff), ("se", se), ("twin_diff", twin_diff), ("z", z)):
+        if not np.isfinite(v):
+            raise ValueError(f"ablation_verdict: {name} is {v}")
+    if se < 0 or z < 0:
+        raise ValueError(f"ablation_verdict: se and z must be >= 0, got {se}, {z}")
+    if abs(diff) > z * se and abs(diff) > abs(twin_diff):
+        return "above" if diff > 0 else "below"
+    return "level"

@@ -20,6 +20,7 @@ import sys
 import numpy as np
 
 from asymloc_jax import cli, outputs
+from asymloc_jax.evaluation import metrics as metrics_lib
 
 
 def model_info(name):
@@ -179,6 +180,60 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
         fig.tight_layout(rect=(0, 0.03 + 0.025 * ((len(handles) + 2) // 3), 1, 1))
     else:
         fig.tight_layout()
+    outputs.savefig(fig, path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+VERDICT_COLORS = {"above": "C2", "below": "C3", "level": "C0"}
+
+
+def ablation_figure(arms, twin, path, metrics=("auc@5", "mma@3"), z=2.0, title=None):
+    """The ablation arms' paired differences from the reference recipe, one panel per
+    metric: each arm's difference with a bar of +- z paired s.e., the band +- the seed
+    twin's own difference (the seed noise) shaded, zero marked. arms: [(label, {metric:
+    (diff, se)})], top to bottom; twin: {metric: diff}. Each point is coloured by its
+    verdict (metrics.ablation_verdict: above / below only outside both its bar and the
+    band)."""
+    if not arms:
+        raise ValueError("ablation_figure: no arms to draw")
+    for label, d in arms:
+        missing = [m for m in metrics if m not in d]
+        if missing:
+            raise ValueError(f"ablation_figure: arm {label!r} has no {missing}")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(arms)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 0.9 + 0.38 * n),
+                             sharey=True, squeeze=False)
+    y = np.arange(n)[::-1]
+    for ax, m in zip(axes[0], metrics):
+        band = abs(twin.get(m, 0.0))
+        if band:
+            ax.axvspan(-band, band, color="0.85", lw=0, label="+- seed twin's difference")
+        ax.axvline(0.0, color="0.4", lw=0.8)
+        for yi, (_, d) in zip(y, arms):
+            verdict = metrics_lib.ablation_verdict(d[m][0], d[m][1], band, z)
+            ax.errorbar([d[m][0]], [yi], xerr=[z * d[m][1]], fmt="o", capsize=3, ms=4,
+                        color=VERDICT_COLORS[verdict], label=verdict)
+        ax.set_title(f"d {m} against the reference", fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+        ax.tick_params(labelsize=7)
+    axes[0][0].set_yticks(y)
+    axes[0][0].set_yticklabels([label for label, _ in arms], fontsize=7)
+    handles = {}
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), [f"{lab} (+- {z:g} s.e.)" if lab in VERDICT_COLORS
+                                        else lab for lab in handles],
+               loc="lower center", ncol=len(handles), fontsize=6, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    fig.tight_layout(rect=(0, 0.3 / (0.9 + 0.38 * n), 1, 1))  # room for the legend
     outputs.savefig(fig, path, dpi=150)
     plt.close(fig)
     return path
