@@ -3,8 +3,10 @@ r"""Which half limits student-teacher matching, the detector or the descriptor?
     python experiments/diagnose_xfeat.py asymloc=runs/w/method=asymloc \
         csd=runs/w/method=csd [--baseline asymloc] [--seqs-per-image 4] [--out F.md]
 
-On the held-out synthetic set of results_xfeat.py (student on image 1, teacher on the
-others, 2048 keypoints, MNN + RANSAC 3 px), besides tt / st / ss it swaps one half:
+On the held-out synthetic set of results_xfeat.py (`--photos val`: one pair per val
+photo of the corpus), student on image 1, teacher on the others, 2048 keypoints
+(sub-pixel unless `--keypoints integer`), MNN + RANSAC 3 px, besides tt / st / ss it
+swaps one half:
   st_kpT    student descriptors sampled at the TEACHER's keypoints, vs the teacher
   st_descT  TEACHER descriptors sampled at the student's keypoints, vs the teacher
   ss_kpT    student descriptors at the teacher's keypoints on both sides
@@ -33,7 +35,8 @@ import asymloc_jax  # noqa: E402
 from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
 from asymloc_jax.models import xfeat  # noqa: E402
 from paired_xfeat import compare  # noqa: E402
-from results_xfeat import acc3_se, emit, heldout_set  # noqa: E402
+from results_xfeat import DEFAULT_SHARED, acc3_se, emit, heldout_name, heldout_set  # noqa: E402
+from tables_xfeat import add_keypoints_arg  # noqa: E402
 
 # pairing -> (image-1 features, image-j features); "SS" = student keypoints and
 # descriptors, "TS" = teacher keypoints with student descriptors, and so on
@@ -41,16 +44,19 @@ COMBOS = {"tt": ("TT", "TT"), "st": ("SS", "TT"), "ss": ("SS", "SS"),
           "st_kpT": ("TS", "TT"), "st_descT": ("ST", "TT"), "ss_kpT": ("TS", "TS")}
 
 
-def hybrid(det, desc, k=2048):
+def hybrid(det, desc, k=2048, subpixel=False):
     """jitted image [H, W] -> features with det's keypoints and desc's descriptors
-    (xfeat.sparse; images already multiples of 32, so no rescale)."""
+    (xfeat.sparse on the image resized to multiples of 32, keypoints mapped back to the
+    input pixels with the package's pixel-centre convention, as the extractors do)."""
 
     def one(img):
-        x, _ = xfeat.preprocess(img[..., None])
+        x, (rh, rw) = xfeat.preprocess(img[..., None])
         o1 = jax.tree.map(lambda a: a[0], det.net.apply(det.variables, x[None]))
         o2 = jax.tree.map(lambda a: a[0], desc.net.apply(desc.variables, x[None]))
-        xy, _, mask, d = xfeat.sparse(o1, o2, x.shape[:2], top_k=k, threshold=0.05)
-        return xy.astype(jnp.float32), d, mask
+        xy, _, mask, d = xfeat.sparse(o1, o2, x.shape[:2], top_k=k, threshold=0.05,
+                                      subpixel=subpixel)
+        r = jnp.array([rw, rh], jnp.float32)
+        return (xy.astype(jnp.float32) + 0.5) * r - 0.5, d, mask
 
     fn = jax.jit(one)
 
@@ -116,16 +122,19 @@ def baseline_table(records, baseline):
     return "\n".join(lines)
 
 
-def evaluate(teacher, student, root):
+def evaluate(teacher, student, root, subpixel=False):
     """Extractors -> {pairing: per-pair records {"seq", "k", "error", "matches",
-    "correct"}} over the HPatches-format folder `root`."""
+    "correct"}} over the HPatches-format folder `root` (every H_1_j of each sequence)."""
     nets = {"T": teacher, "S": student}
-    fns = {dd: hybrid(nets[dd[0]], nets[dd[1]]) for dd in ("TT", "SS", "TS", "ST")}
+    fns = {dd: hybrid(nets[dd[0]], nets[dd[1]], subpixel=subpixel)
+           for dd in ("TT", "SS", "TS", "ST")}
     recs = {k: [] for k in COMBOS}
     for seq in sorted(glob.glob(os.path.join(root, "v_*"))):
         im1 = cv2.imread(os.path.join(seq, "1.png"), 0) / 255.0
         f1 = {dd: fn(im1) for dd, fn in fns.items()}
-        for j in range(2, 7):
+        targets = sorted(int(os.path.basename(h)[4:])
+                         for h in glob.glob(os.path.join(seq, "H_1_*")))
+        for j in targets:
             im2 = cv2.imread(os.path.join(seq, f"{j}.png"), 0) / 255.0
             H = np.loadtxt(os.path.join(seq, f"H_1_{j}"))
             f2 = {dd: fn(im2) for dd, fn in fns.items()}
@@ -140,7 +149,12 @@ def main(argv=None):
     ap.add_argument("students", nargs="+", help="label=workdir (or a workdir / preset)")
     ap.add_argument("--baseline", default=None, help="a student label to compare with")
     ap.add_argument("--seqs-per-image", type=int, default=4)
+    ap.add_argument("--photos", choices=("heldout", "val"), default="heldout",
+                    help="the built-in held-out photos' pairs, or one pair per val photo "
+                         "of ../shared/data/photos (the corpus protocol)")
+    ap.add_argument("--shared", default=DEFAULT_SHARED)
     ap.add_argument("--out", default=None)
+    add_keypoints_arg(ap)
     a = ap.parse_args(argv)
     try:
         students = parse_students(a.students)
@@ -148,13 +162,18 @@ def main(argv=None):
         ap.error(str(e))
     if a.baseline is not None and a.baseline not in students:
         ap.error(f"--baseline {a.baseline!r} is not one of the students {sorted(students)}")
+    sp = a.keypoints == "subpixel"
     teacher = asymloc_jax.load_extractor("xfeat")
-    root = heldout_set(tempfile.mkdtemp(), a.seqs_per_image)
-    records = {label: evaluate(teacher, asymloc_jax.load_extractor(wd), root)
+    try:
+        root = heldout_set(tempfile.mkdtemp(), a.seqs_per_image, photos=a.photos,
+                           shared=a.shared)
+    except (FileNotFoundError, ValueError) as e:
+        ap.error(f"--photos {a.photos}: {e}")
+    records = {label: evaluate(teacher, asymloc_jax.load_extractor(wd), root, subpixel=sp)
                for label, wd in students.items()}
     n = len(records[next(iter(records))]["tt"])
-    md = (f"held-out synthetic, {n} pairs, student on image 1, 2048 keypoints\n\n"
-          + summary_table(records))
+    md = (f"{heldout_name(a.seqs_per_image, a.photos)}, {n} pairs, student on image 1, "
+          f"2048 {a.keypoints} keypoints\n\n" + summary_table(records))
     if a.baseline:
         md += "\n\n" + baseline_table(records, a.baseline)
     emit(md, a.out)

@@ -47,3 +47,26 @@ def test_baseline_rows_are_paired_differences_per_swap_without_tt():
     assert lines[2] == "| x | st_descT | +0.00 +- 1.00 | 1 / 1 | +0.200 +- 0.000 | 2 / 0 |"
     with pytest.raises(ValueError, match="not one of the students"):
         d.baseline_table(recs, "nope")
+
+
+def test_unswapped_hybrid_is_the_extractor_on_an_image_xfeat_must_resize():
+    """tt of the swap diagnostic equals the package's XFeat extractor on a 240x320 image
+    (the val pairs' size, resized to 224x320 inside): the same keypoints mapped back with
+    the pixel-centre convention, the same descriptors."""
+    import numpy as np
+    from skimage import data as skdata
+
+    import asymloc_jax
+    from conftest import require_xfeat_weights
+
+    require_xfeat_weights()
+    d = load_experiment("diagnose_xfeat")
+    img = skdata.camera()[100:340, 60:380].astype(np.float32) / 255.0  # 240x320
+    teacher = asymloc_jax.load_extractor("xfeat")
+    got = d.hybrid(teacher, teacher, subpixel=True)(img)
+    ref = asymloc_jax.load_extractor("xfeat", subpixel=True).extract(img)
+    assert len(ref["keypoints"]) > 500
+    np.testing.assert_allclose(got["keypoints"], ref["keypoints"], atol=1e-3)
+    np.testing.assert_allclose(got["descriptors"], ref["descriptors"], atol=1e-4)
+    # the map-back moved them: on the 224-row input the largest y is at most 223
+    assert got["keypoints"][:, 1].max() > 224
