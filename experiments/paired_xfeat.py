@@ -300,6 +300,9 @@ def main(argv=None):
         ap.error("--twin needs --baseline, the reference recipe")
     if a.twin is not None and a.twin not in students:
         ap.error(f"--twin {a.twin!r} is not one of the --students labels {sorted(students)}")
+    if a.twin is not None and bpairing not in ("", a.pairing):
+        ap.error(f"--twin compares every arm used {a.pairing} with the baseline used the "
+                 f"same way; --baseline {a.baseline!r} asks for {bpairing}")
     if a.figure is not None and a.twin is None:
         ap.error("--figure draws the ablation verdicts: it needs --twin")
     if bpairing not in ("", "st", "ss"):

@@ -280,6 +280,7 @@ def test_ablation_table_applies_the_two_part_rule_against_the_reference():
         p.ablation_table(records, "ref", "ref")
     for argv in (["--students", "a=x", "b=y", "--twin", "b"],               # no baseline
                  ["--students", "a=x", "--baseline", "a", "--twin", "c"],   # unknown twin
-                 ["--students", "a=x", "--figure", "f.png"]):               # no twin
+                 ["--students", "a=x", "--figure", "f.png"],                # no twin
+                 ["--students", "a=x", "b=y", "--baseline", "a:ss", "--twin", "b"]):
         with pytest.raises(SystemExit):
             p.main(argv)
