@@ -27,6 +27,8 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from asymloc_jax import data  # noqa: E402
 DEFAULT_PHOTOS = os.path.join(os.path.dirname(ROOT), "shared", "data", "photos")
 CONFIG = os.path.relpath(os.path.join(ROOT, "experiments", "xfeat.py"))
 # every phase: the shipped recipe's descriptor threshold, no validation while training
@@ -52,22 +54,6 @@ def parse_sets(items):
     return out
 
 
-def check_photos(photos, split):
-    """The corpus folder must hold MANIFEST.tsv with a `split` column naming `split`."""
-    manifest = os.path.join(photos, "MANIFEST.tsv")
-    if not os.path.isfile(manifest):
-        raise FileNotFoundError(f"no MANIFEST.tsv in the photos folder {photos!r}")
-    with open(manifest, encoding="utf-8") as f:
-        header = f.readline().rstrip("\n").split("\t")
-        if "split" not in header:
-            raise ValueError(f"{manifest} has no 'split' column (columns: {header})")
-        col = header.index("split")
-        splits = {line.rstrip("\n").split("\t")[col] for line in f if line.strip()}
-    if split not in splits:
-        raise ValueError(f"split {split!r} is not in {manifest} (splits: {sorted(splits)})")
-    return manifest
-
-
 def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12000, 2000),
              photos=DEFAULT_PHOTOS, split="train", sets=None, python=sys.executable):
     """The chain's two `asymloc_jax.train` argument lists, phase 1 then phase 2."""
@@ -75,12 +61,12 @@ def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12
         raise ValueError(f"--steps takes two positive step counts, got {steps}")
     s1, s2 = (int(s) for s in steps)
     d1, d2 = phase_dir(workdir, s1), phase_dir(workdir, s1 + s2)
-    data = {"data.folder": photos, "data.list": os.path.join(photos, "MANIFEST.tsv"),
-            "data.split": split, "seed": str(seed)}
+    corpus = {"data.folder": photos, "data.list": os.path.join(photos, "MANIFEST.tsv"),
+              "data.split": split, "seed": str(seed)}
     sets = dict(sets or {})
     cmds = []
     for n, wd, extra in ((s1, d1, {}), (s2, d2, {"student.init": d1, **PHASE2})):
-        keys = {**data, **COMMON, **extra, **sets}
+        keys = {**corpus, **COMMON, **extra, **sets}
         spec = f"{CONFIG}:steps={n},method={method},student={student}"
         cmd = [python, "-m", "asymloc_jax.train", "--config", spec, "--workdir", wd]
         cmd += [f"--config.{k}={v}" for k, v in keys.items()]
@@ -91,7 +77,6 @@ def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12
 def check_keys(cmds):
     """Builds each phase's config as the trainer will, so an unknown key or a value of the
     wrong type fails before phase 1 starts (not after it, for a phase-2 key)."""
-    sys.path.insert(0, ROOT)
     from asymloc_jax.train import config_lib
 
     for cmd in cmds:
@@ -117,7 +102,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     try:
         steps = tuple(int(s) for s in a.steps.split(","))
-        check_photos(a.photos, a.split)
+        # the trainer's own selection: a missing folder, list or file, an unknown split
+        data.select_files(a.photos, os.path.join(a.photos, "MANIFEST.tsv"), a.split)
         cmds = commands(a.workdir, a.method, a.student, a.seed, steps, a.photos, a.split,
                         parse_sets(a.set))
         check_keys(cmds)

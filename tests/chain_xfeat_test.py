@@ -66,13 +66,16 @@ def _manifest(folder, rows):
     folder.mkdir(exist_ok=True)
     (folder / "MANIFEST.tsv").write_text(
         "file\tsplit\n" + "".join(f"{p}\t{s}\n" for p, s in rows))
+    for p, _ in rows:
+        (folder / p).write_bytes(b"")
 
 
 def test_main_refuses_a_folder_without_manifest_an_unknown_split_or_key(tmp_path, capsys):
     c = _module()
     for argv, message in (
-            (["--photos", str(tmp_path / "none")], "no MANIFEST.tsv"),
-            (["--photos", str(tmp_path / "p"), "--split", "test"], "split 'test' is not in"),
+            (["--photos", str(tmp_path / "none")], "does not exist"),
+            (["--photos", str(tmp_path)], "MANIFEST.tsv' does not exist"),
+            (["--photos", str(tmp_path / "p"), "--split", "test"], "unknown data.split='test'"),
             (["--photos", str(tmp_path / "p"), "--set", "nope=1"], "unknown config key")):
         _manifest(tmp_path / "p", [("a.jpg", "train"), ("b.jpg", "val")])
         with pytest.raises(SystemExit) as e:
