@@ -92,7 +92,7 @@ def summary_table(records):
              "matches | correct@3 |", "|---|---|---|---|---|---|---|---|"]
     for label, by in records.items():
         for name, recs in by.items():
-            h = evaluation.homography_summary([r["error"] for r in recs])
+            h = evaluation.homography_summary(evaluation.pair_errors(recs))
             m = evaluation.matching_summary(recs)
             lines.append(f"| {label} | {name} | {h['acc@1']:.2f} | {h['acc@3']:.2f} +- "
                          f"{acc3_se(h):.2f} | {h['acc@5']:.2f} | {m['mma@3']:.3f} +- "
@@ -122,9 +122,10 @@ def baseline_table(records, baseline):
     return "\n".join(lines)
 
 
-def evaluate(teacher, student, root, subpixel=False):
+def evaluate(teacher, student, root, subpixel=False, ransac_orders=1):
     """Extractors -> {pairing: per-pair records {"seq", "k", "error", "matches",
-    "correct"}} over the HPatches-format folder `root` (every H_1_j of each sequence)."""
+    "correct"} ("errors" too with ransac_orders > 1: evaluation.pair_eval)} over the
+    HPatches-format folder `root` (every H_1_j of each sequence)."""
     nets = {"T": teacher, "S": student}
     fns = {dd: hybrid(nets[dd[0]], nets[dd[1]], subpixel=subpixel)
            for dd in ("TT", "SS", "TS", "ST")}
@@ -139,7 +140,8 @@ def evaluate(teacher, student, root, subpixel=False):
             H = np.loadtxt(os.path.join(seq, f"H_1_{j}"))
             f2 = {dd: fn(im2) for dd, fn in fns.items()}
             for name, (q, d) in COMBOS.items():
-                r = evaluation.pair_eval(f1[q], f2[d], H, (im1.shape[1], im1.shape[0]))
+                r = evaluation.pair_eval(f1[q], f2[d], H, (im1.shape[1], im1.shape[0]),
+                                         ransac_orders=ransac_orders)
                 recs[name].append({"seq": os.path.basename(seq), "k": j, **r})
     return recs
 
@@ -153,9 +155,14 @@ def main(argv=None):
                     help="the built-in held-out photos' pairs, or one pair per val photo "
                          "of ../shared/data/photos (the corpus protocol)")
     ap.add_argument("--shared", default=DEFAULT_SHARED)
+    ap.add_argument("--ransac-orders", type=int, default=1, metavar="T",
+                    help="average each pair's homography metrics over T orders of its "
+                         "matches (paired_xfeat.py --ransac-orders)")
     ap.add_argument("--out", default=None)
     add_keypoints_arg(ap)
     a = ap.parse_args(argv)
+    if a.ransac_orders < 1:
+        ap.error(f"--ransac-orders must be at least 1, got {a.ransac_orders}")
     try:
         students = parse_students(a.students)
     except ValueError as e:
@@ -169,7 +176,8 @@ def main(argv=None):
                            shared=a.shared)
     except (FileNotFoundError, ValueError) as e:
         ap.error(f"--photos {a.photos}: {e}")
-    records = {label: evaluate(teacher, asymloc_jax.load_extractor(wd), root, subpixel=sp)
+    records = {label: evaluate(teacher, asymloc_jax.load_extractor(wd), root, subpixel=sp,
+                               ransac_orders=a.ransac_orders)
                for label, wd in students.items()}
     n = len(records[next(iter(records))]["tt"])
     md = (f"{heldout_name(a.seqs_per_image, a.photos)}, {n} pairs, student on image 1, "

@@ -30,7 +30,9 @@ paired s.e. over the pairs, the same-seed differences, whether they agree in sig
 `--baseline a --twin a1` (a1: a's recipe at another seed) adds the ablation verdicts:
 each student above, below or level with a on AUC@5 and MMA@3, a difference counting
 only beyond two paired s.e. and a1's own difference (the seed noise); `--figure
-ablations.png` draws them.
+ablations.png` draws them. `--ransac-orders 16` averages each pair's homography metrics
+over 16 orders of its matches: OpenCV's RANSAC draws its samples by the matches' order,
+and on the val pairs that noise is most of the paired AUC@5 s.e. (0.019 -> 0.005).
 Writes the table, then every set's overall metrics, to stdout (and `--out`).
 """
 
@@ -274,10 +276,18 @@ def main(argv=None):
                          "student's verdict against the baseline (run K's rule)")
     ap.add_argument("--figure", default=None, metavar="PNG",
                     help="with --twin: the ablation figure (paired differences, seed band)")
+    ap.add_argument("--ransac-orders", type=int, default=1, metavar="T",
+                    help="average each pair's homography metrics over T orders of its "
+                         "matches (OpenCV RANSAC's sampling depends on the order, and "
+                         "that noise dominates paired AUC@5 s.e.; 1 = the protocol's "
+                         "single estimate)")
     ap.add_argument("--out", default=None)
     tx.add_keypoints_arg(ap)
     a = ap.parse_args(argv)
     sp = a.keypoints == "subpixel"
+    if a.ransac_orders < 1:
+        ap.error(f"--ransac-orders must be at least 1, got {a.ransac_orders}")
+    ro = a.ransac_orders
     students = {label: tx.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
                 for label, src in (s.split("=", 1) for s in a.students)}
     baseline, _, bpairing = (a.baseline or "").partition(":")
@@ -309,12 +319,13 @@ def main(argv=None):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
     name = main_set = rx.heldout_name(a.seqs_per_image, a.photos)
-    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp)
+    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp, ro)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
-    tt_all = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints)
+    tt_all = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints,
+                                 ransac_orders=ro)
     tt = tt_all["pairs"]
     full = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, need_pairs=True,
-                                  subpixel=sp)
+                                  subpixel=sp, ransac_orders=ro)
             for label, wd in students.items()}
     evals = {label: e[name] for label, e in full.items()}
     records = {label: e[a.pairing]["pairs"] for label, e in evals.items()}
@@ -324,7 +335,9 @@ def main(argv=None):
         records = {k: only_photos(v, a.only_photos) for k, v in records.items()}
         own = {k: only_photos(v, a.only_photos) for k, v in own.items()}
         name += f", only the {len(tt)} pairs of {' '.join(a.only_photos)}"
-    md = f"{name}, {a.pairing} pairing, {a.max_keypoints} {a.keypoints} keypoints\n\n" + table(
+    orders = f", homography metrics over {ro} RANSAC orders" if ro > 1 else ""
+    md = (f"{name}, {a.pairing} pairing, {a.max_keypoints} {a.keypoints} keypoints{orders}"
+          "\n\n") + table(
         records, tt, baseline or None, a.pairing, own, bpairing or None)
     if groups:
         md += (f"\n\nMethods over seeds ({a.pairing}; seed means pair by pair)\n\n"
@@ -337,7 +350,8 @@ def main(argv=None):
             report.ablation_figure(arms, twin_d, a.figure,
                                    title=f"{name}, {a.pairing}, against {baseline}")
     tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
-        teacher, teacher, root, a.max_keypoints)) for s, root in sets.items()}
+        teacher, teacher, root, a.max_keypoints, ransac_orders=ro))
+        for s, root in sets.items()}
     md += "\n\n" + summary(full, tts)
     rx.emit(md, a.out)
     return 0

@@ -101,29 +101,36 @@ def eval_sets(seqs_per_image, shared, photos="heldout"):
     return sets
 
 
-def evaluate_pairing(query, db, root, max_keypoints, assign="random", db_keypoints=None):
+def evaluate_pairing(query, db, root, max_keypoints, assign="random", db_keypoints=None,
+                     ransac_orders=1):
     """Overall metrics of one pairing, with its per-pair records under "pairs" ({"seq",
-    "k", "error", "matches", "correct"}: what experiments/paired_xfeat.py compares). The
-    map side extracts `db_keypoints` (default `max_keypoints`)."""
+    "k", "error", "matches", "correct"}, and "errors" with ransac_orders > 1: what
+    experiments/paired_xfeat.py compares). The map side extracts `db_keypoints`
+    (default `max_keypoints`)."""
     out = hpatches_eval(query, db, root, assign=assign, resize="none",
                         max_keypoints=max_keypoints, progress=False,
-                        db_keypoints=db_keypoints)
-    keep = ("seq", "k", "error", "matches", "correct")
-    return {**out["overall"], "pairs": [{n: r[n] for n in keep} for r in out["pairs"]]}
+                        db_keypoints=db_keypoints, ransac_orders=ransac_orders)
+    keep = ("seq", "k", "error", "errors", "matches", "correct")
+    return {**out["overall"],
+            "pairs": [{n: r[n] for n in keep if n in r} for r in out["pairs"]]}
 
 
-def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss")):
+def evaluate_student(student, teacher, sets, max_keypoints, pairings=("st", "ss"),
+                     ransac_orders=1):
     """{set name: {pairing: overall metrics}} for pairings among st (student query,
     teacher map, random assignment) and ss. Each image's features are computed once
-    per model (pass the teacher as a CachedExtractor to share it across students)."""
+    per model (pass the teacher as a CachedExtractor to share it across students).
+    `ransac_orders`: see evaluate_pairing."""
     student = CachedExtractor(student)
     out = {}
     for set_name, root in sets.items():
         rows = {}
         if "st" in pairings:
-            rows["st"] = evaluate_pairing(student, teacher, root, max_keypoints)
+            rows["st"] = evaluate_pairing(student, teacher, root, max_keypoints,
+                                          ransac_orders=ransac_orders)
         if "ss" in pairings:
-            rows["ss"] = evaluate_pairing(student, student, root, max_keypoints)
+            rows["ss"] = evaluate_pairing(student, student, root, max_keypoints,
+                                          ransac_orders=ransac_orders)
         out[set_name] = rows
     return out
 

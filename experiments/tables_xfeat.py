@@ -118,12 +118,13 @@ def finished(wd, steps):
     return True
 
 
-def protocol_key(seqs_per_image, max_keypoints, sets, subpixel=False):
+def protocol_key(seqs_per_image, max_keypoints, sets, subpixel=False, ransac_orders=1):
     """The `heldout_eval.json` key of one evaluation protocol (integer keypoints keep
-    the key they had before sub-pixel keypoints were the default, so those entries stay
-    valid; sub-pixel ones are another protocol)."""
+    the key they had before sub-pixel keypoints were the default, and one RANSAC order
+    the key it had before ransac_orders, so those entries stay valid)."""
     return f"seqs_per_image={seqs_per_image},max_keypoints={max_keypoints}," \
-           f"sets={'+'.join(sets)}" + (",keypoints=subpixel" if subpixel else "")
+           f"sets={'+'.join(sets)}" + (",keypoints=subpixel" if subpixel else "") + \
+           (f",ransac_orders={ransac_orders}" if ransac_orders != 1 else "")
 
 
 def add_keypoints_arg(ap):
@@ -166,16 +167,21 @@ def shipped_folder(name, cache=SHIPPED_CACHE):
     return wd
 
 
-def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False, subpixel=True):
+def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False, subpixel=True,
+                ransac_orders=1):
     """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
     this protocol's `key` (entries written before MMA had a standard error, or before
     per-pair records were kept when `need_pairs`, are redone). A shipped student's
     name (no folder) is evaluated without a cache; pass it through shipped_folder
-    first to cache it (paired_xfeat.py and pareto_xfeat.py do). `subpixel`: the
-    student's keypoint mode, which `key` must name (protocol_key)."""
+    first to cache it (paired_xfeat.py and pareto_xfeat.py do). `subpixel` (the
+    student's keypoint mode) and `ransac_orders` must be the ones `key` names
+    (protocol_key)."""
+    if (f",ransac_orders={ransac_orders}" in key) != (ransac_orders != 1):
+        raise ValueError(f"cached_eval: key {key!r} is not the protocol of "
+                         f"ransac_orders={ransac_orders} (protocol_key)")
     if not os.path.isdir(wd):
         out = rx.evaluate_student(asymloc_jax.load_extractor(wd, subpixel=subpixel),
-                                  teacher, sets, max_keypoints)
+                                  teacher, sets, max_keypoints, ransac_orders=ransac_orders)
         rx.release_compiled()
         return out
     path = os.path.join(wd, "heldout_eval.json")
@@ -185,7 +191,8 @@ def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False, subpixe
                                  for r in rows.values() for n in needed)
     if key not in cache or stale:
         cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd, subpixel=subpixel),
-                                         teacher, sets, max_keypoints)
+                                         teacher, sets, max_keypoints,
+                                         ransac_orders=ransac_orders)
         rx.release_compiled()
         write_cache_entry(path, key, cache[key])
     return cache[key]

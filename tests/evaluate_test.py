@@ -182,3 +182,90 @@ def test_ablation_verdict_needs_both_two_standard_errors_and_the_seed_twin():
         v(0.1, float("nan"), 0.0)
     with pytest.raises(ValueError, match=">= 0"):
         v(0.1, -0.01, 0.0)
+
+
+def _outlier_matches(seed=0, n=300, inliers=0.4, noise=1.2):
+    """Features whose MNN matches are the identity: a share `inliers` of image 0's
+    points map under H with Gaussian noise, the rest land anywhere in the image."""
+    rng = np.random.default_rng(seed)
+    H = np.array([[0.9, 0.05, 12.0], [-0.04, 1.05, -6.0], [2e-4, -1e-4, 1.0]])
+    k0 = rng.uniform([0, 0], [319, 239], (n, 2))
+    k1 = evaluation.warp_points(H, k0) + rng.normal(0, noise, (n, 2))
+    out = rng.random(n) > inliers
+    k1[out] = rng.uniform([0, 0], [319, 239], (out.sum(), 2))
+    d = np.eye(n, dtype=np.float32)  # descriptor i matches only i: MNN = identity
+    return {"keypoints": k0, "descriptors": d}, {"keypoints": k1, "descriptors": d}, H
+
+
+def test_ransac_orders_average_opencv_over_seeded_orders_of_the_matches():
+    import cv2
+
+    f0, f1, H = _outlier_matches()
+    r = evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3)
+    assert r["matches"] == 300 and len(r["errors"]) == 5
+    # independent re-derivation: the given order, then default_rng(3)'s permutations
+    rng = np.random.default_rng(3)
+    orders = [np.arange(300)] + [rng.permutation(300) for _ in range(4)]
+    ref = []
+    for o in orders:
+        Hh, _ = cv2.findHomography(f0["keypoints"][o], f1["keypoints"][o], cv2.RANSAC, 3.0)
+        ref.append(evaluation.corner_error(Hh, H, 320, 240))
+    np.testing.assert_allclose(r["errors"], ref, rtol=1e-12)
+    assert r["error"] == ref[0]
+    # OpenCV's RANSAC is deterministic for one order and differs between orders
+    assert evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3) == r
+    assert len(set(np.round(ref, 9))) > 1
+    # one order is the protocol's record, with no "errors"
+    assert "errors" not in evaluation.pair_eval(f0, f1, H, (320, 240))
+    with pytest.raises(ValueError, match="ransac_orders must be a positive integer"):
+        evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=0)
+
+
+def test_ransac_orders_metrics_are_means_over_orders_hand_case():
+    recs = [{"error": 1.0, "errors": [1.0, 7.0], "matches": 4, "correct": 2},
+            {"error": 3.0, "errors": [3.0, 3.0], "matches": 4, "correct": 4},
+            {"error": np.inf, "errors": [np.inf, 0.0], "matches": 4, "correct": 1}]
+    np.testing.assert_allclose(evaluation.per_pair_values(recs, "acc@3"), [0.5, 1, 0.5])
+    # AUC@5 shares: (0.8 + 0) / 2, (0.4 + 0.4) / 2, (0 + 1) / 2
+    np.testing.assert_allclose(evaluation.per_pair_values(recs, "auc@5"), [0.4, 0.4, 0.5])
+    s = evaluation.homography_summary(evaluation.pair_errors(recs))
+    assert s["num_pairs"] == 3 and s["acc@3"] == pytest.approx(4 / 6)
+    assert s["acc@1"] == pytest.approx(2 / 6)
+    # MMA does not involve RANSAC
+    np.testing.assert_allclose(evaluation.per_pair_values(recs, "mma@3"), [0.5, 1, 0.25])
+    assert evaluation.pair_errors([{"error": 2.0}]).shape == (1, 1)
+    with pytest.raises(ValueError, match="different ransac_orders"):
+        evaluation.pair_errors(recs + [{"error": 1.0}])
+
+
+def test_ransac_orders_shrink_the_paired_noise_of_one_feature_set_reordered():
+    # the same matches in two orders: one RANSAC run per pair differs by sampling alone;
+    # averaged over 8 orders the two agree far better (the noise paired_xfeat removes;
+    # independent orders would shrink the spread by 1 / sqrt(8) = 0.35)
+    d1, d8 = [], []
+    for seed in range(24):
+        f0, f1, H = _outlier_matches(seed, n=150, inliers=0.5, noise=1.5)
+        rev = {k: v[::-1] for k, v in f0.items()}, {k: v[::-1] for k, v in f1.items()}
+        a = evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=8)
+        b = evaluation.pair_eval(*rev, H, (320, 240), ransac_orders=8, seed=1)
+        auc = [evaluation.per_pair_values([x], "auc@5")[0] for x in (a, b)]
+        one = [max(0.0, 1 - x["error"] / 5) for x in (a, b)]
+        d1.append(one[0] - one[1])
+        d8.append(auc[0] - auc[1])
+    assert np.std(d1) > 0.05  # one order: the sampling noise is there to remove
+    assert np.std(d8) < 0.6 * np.std(d1)
+
+
+def test_hpatches_eval_refuses_a_bad_ransac_orders_before_any_pair(tmp_path):
+    from asymloc_jax.evaluation.cli import hpatches_eval
+
+    imgs, names = data.builtin_images("heldout")
+    root = hpatches.write_synthetic(str(tmp_path / "hp"), imgs[:1], names[:1],
+                                    pairs_per_seq=2, size=(96, 128))
+    q = _Recorder()
+    with pytest.raises(ValueError, match="ransac_orders must be a positive integer"):
+        hpatches_eval(q, q, root, resize="none", ransac_orders=0, progress=False)
+    assert q.budgets == []
+    r = hpatches_eval(q, _Recorder(), root, resize="none", max_keypoints=64,
+                      ransac_orders=3, progress=False)
+    assert all(len(p["errors"]) == 3 and p["errors"][0] == p["error"] for p in r["pairs"])

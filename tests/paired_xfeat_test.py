@@ -58,7 +58,7 @@ def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, m
     fresh = {"H": {"st": {"acc@3": 0.5, "mma@3": 0.4, "mma@3_se": 0.1,
                           "pairs": [_rec("v_x-0", 2, 1.0, 2, 1)]}}}
     monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
-    monkeypatch.setattr(tx.rx, "evaluate_student", lambda *a: calls.append(a) or fresh)
+    monkeypatch.setattr(tx.rx, "evaluate_student", lambda *a, **k: calls.append(a) or fresh)
     monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
     # the tables do not need per-pair records: the old entry is used as it is
     assert tx.cached_eval(str(wd), "t", {}, "K", 2048) == old and not calls
@@ -73,6 +73,32 @@ def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, m
     assert len(calls) == 2 and not (tmp_path / "asymloc-xfeat-s170k").exists()
 
 
+def test_ransac_orders_are_their_own_cache_protocol(tmp_path, monkeypatch):
+    p = load_experiment("paired_xfeat")
+    tx = p.tx
+    k1 = tx.protocol_key(4, 2048, {"S": 0}, True)
+    k16 = tx.protocol_key(4, 2048, {"S": 0}, True, ransac_orders=16)
+    # one order keeps the key it had before the option, so older entries stay valid
+    assert k1 == "seqs_per_image=4,max_keypoints=2048,sets=S,keypoints=subpixel"
+    assert k16 == k1 + ",ransac_orders=16"
+    wd = tmp_path / "run"
+    wd.mkdir()
+    seen = []
+    monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
+    monkeypatch.setattr(tx.rx, "evaluate_student",
+                        lambda *a, **k: seen.append(k["ransac_orders"]) or {"S": {}})
+    monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
+    tx.cached_eval(str(wd), "t", {}, k16, 2048, ransac_orders=16)
+    assert seen == [16]
+    # a key and an order count that disagree would cache one protocol under another
+    with pytest.raises(ValueError, match="not the protocol of ransac_orders=16"):
+        tx.cached_eval(str(wd), "t", {}, k1, 2048, ransac_orders=16)
+    with pytest.raises(ValueError, match="not the protocol of ransac_orders=1"):
+        tx.cached_eval(str(wd), "t", {}, k16, 2048)
+    with pytest.raises(SystemExit):
+        p.main(["--students", "a=x", "--ransac-orders", "0"])
+
+
 def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
     # two paired_xfeat runs side by side (held-out and training-photo protocols) on the
     # same student folder: each read the cache before the other wrote, and the later
@@ -85,7 +111,7 @@ def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkey
     mine = {"H": {"st": {"acc@3": 0.25, "mma@3": 0.4, "mma@3_se": 0.1}}}
     theirs = {"T": {"st": {"acc@3": 0.5, "mma@3": 0.5, "mma@3_se": 0.1}}}
 
-    def evaluate(*a):
+    def evaluate(*a, **k):
         # the other run finishes while this one is evaluating
         path.write_text(json.dumps({"TRAIN": theirs}))
         return mine
@@ -197,7 +223,8 @@ def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, mon
     monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos: {name: "root"})
     m = {"num_pairs": 1, "acc@1": 1.0, "acc@3": 1.0, "acc@5": 1.0, "auc@5": 0.8,
          "mma@3": 0.75, "mma@3_se": 0.0}
-    monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, r, k: {"pairs": pairs, **m})
+    monkeypatch.setattr(p.rx, "evaluate_pairing",
+                        lambda q, d, r, k, **kw: {"pairs": pairs, **m})
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
     monkeypatch.setattr(p.tx, "cached_eval", lambda wd, *a, **k: seen.append(wd) or {
         name: {"st": {"pairs": pairs, **m}, "ss": {"pairs": pairs, **m}}})

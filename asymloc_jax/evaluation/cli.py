@@ -34,11 +34,13 @@ from asymloc_jax.cli import BadInput
 
 def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480",
                   max_keypoints=4096, ransac_threshold=3.0, progress=True,
-                  db_keypoints=None):
+                  db_keypoints=None, ransac_orders=1):
     """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...], "failures": [...]}.
 
     The query side extracts `max_keypoints`, the map (db) side `db_keypoints` (default
     the same): a map built offline may keep more keypoints than a query can afford.
+    `ransac_orders` > 1 averages every pair's homography metrics over that many orders
+    of its matches (metrics.pair_eval: RANSAC's sampling noise averaged out).
 
     Every ground-truth file is read and checked before the first pair is matched (a bad
     one is refused naming it). A pair that fails later (e.g. an image that cannot be
@@ -47,7 +49,8 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
 
     kq = max_keypoints
     kd = max_keypoints if db_keypoints is None else db_keypoints
-    for name, k in (("max_keypoints", kq), ("db_keypoints", kd)):
+    for name, k in (("max_keypoints", kq), ("db_keypoints", kd),
+                    ("ransac_orders", ransac_orders)):
         if int(k) != k or k < 1:
             raise BadInput(f"{name} must be a positive integer, got {k!r}")
     pairs = hpatches.list_pairs(root)
@@ -62,7 +65,7 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
                 f1, fk = db.extract(i1, kd), query.extract(ik, kq)
             else:
                 f1, fk = query.extract(i1, kq), db.extract(ik, kd)
-            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold)
+            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold, ransac_orders)
         except (ValueError, OSError) as e:
             failures.append({"seq": seq, "k": k, "error": f"{type(e).__name__}: {e}"})
             continue
@@ -71,7 +74,7 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
     for split in ("overall", "i", "v"):
         sel = [r for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
         if sel:
-            out[split] = {**evaluation.homography_summary([r["error"] for r in sel]),
+            out[split] = {**evaluation.homography_summary(evaluation.pair_errors(sel)),
                           **evaluation.matching_summary(sel)}
     return out
 
@@ -115,6 +118,10 @@ def main(argv=None):
                     help="hpatches: the map side's keypoint budget (default "
                          "--max-keypoints; the query keeps --max-keypoints)")
     ap.add_argument("--ransac-threshold", type=float, default=3.0)
+    ap.add_argument("--ransac-orders", type=int, default=1,
+                    help="hpatches: average each pair's homography metrics over this many "
+                         "orders of its matches (OpenCV's RANSAC sampling depends on the "
+                         "order; 1 = the protocol's single estimate)")
     ap.add_argument("--db-scales", default="1",
                     help="the map side's image scales, e.g. 1,0.7071,0.5,1.4142 (a "
                          "multi-scale map; the query stays single-scale)")
@@ -175,8 +182,9 @@ def main(argv=None):
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
                         resize=args.resize, max_keypoints=args.max_keypoints,
                         ransac_threshold=args.ransac_threshold,
-                        db_keypoints=args.db_keypoints)
+                        db_keypoints=args.db_keypoints, ransac_orders=args.ransac_orders)
     res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
+    res["ransac_orders"] = args.ransac_orders
     res["db_scales"] = list(db_scales)
     res["db_keypoints"] = args.db_keypoints or args.max_keypoints
     for split in ("overall", "i", "v"):

@@ -4,6 +4,14 @@ Protocol (docs/evaluation.md 3.1, SuperPoint/SiLK): MNN matches, cv2.findHomogra
 RANSAC at 3 px, mean corner error over the (w-1, h-1) corners, accuracy@eps = fraction of
 pairs with error <= eps, AUC@eps by the trapezoid rule. A failed estimate counts as a
 failed pair (error = inf), never a crash.
+
+RANSAC's sampling: OpenCV seeds its sampler the same way on every call, so one pair's
+estimate depends on the ORDER of its matches, and that noise is large (2026-12-21: the
+same 328 val pairs' matches, reordered only, moved st AUC@5 by +0.039 +- 0.019; a pair's
+AUC@5 varies with the order by 0.23, as a standard deviation). `ransac_orders = T > 1`
+also estimates each pair from T - 1 seeded permutations of its matches and reports every
+metric as the mean over the T orders (the first is the given order, the protocol's
+single estimate): the same quantity in expectation, with that noise averaged out.
 """
 
 from __future__ import annotations
@@ -65,11 +73,16 @@ def error_auc(errors, thresholds):
 
 
 def homography_summary(errors, thresholds=(1, 3, 5)):
+    """Corner errors [N] (one per pair) or [N, T] (T RANSAC orders per pair, pair_errors)
+    -> acc@t and auc@t over all N x T estimates (the mean over orders of each order's
+    value), and num_pairs N."""
     errors = np.asarray(errors, np.float64)
+    n = len(errors)
+    errors = errors.reshape(-1)
     out = {f"acc@{t}": float(np.mean(errors <= t)) if len(errors) else 0.0
            for t in thresholds}
     out.update({f"auc@{t}": v for t, v in error_auc(errors, thresholds).items()})
-    out["num_pairs"] = int(len(errors))
+    out["num_pairs"] = int(n)
     return out
 
 
@@ -84,15 +97,43 @@ def correct_matches(kpts0, kpts1, pairs, H_gt, threshold=3.0):
     return int(np.sum(d <= threshold))
 
 
-def pair_eval(feats0, feats1, H_gt, size, ransac_threshold=3.0):
+def match_orders(n, orders, seed=0):
+    """[orders, n] int64 orders of n matches: the given order first, then orders - 1
+    permutations drawn in sequence from np.random.default_rng(seed) (reproducible)."""
+    if int(orders) != orders or orders < 1:
+        raise ValueError(f"ransac_orders must be a positive integer, got {orders!r}")
+    rng = np.random.default_rng(seed)
+    return np.stack([np.arange(n)] + [rng.permutation(n) for _ in range(int(orders) - 1)])
+
+
+def pair_eval(feats0, feats1, H_gt, size, ransac_threshold=3.0, ransac_orders=1, seed=0):
     """features of image 0 and 1 (api dicts) -> {"error": corner error of the MNN+RANSAC
-    estimate, "matches": MNN matches, "correct": those within 3 px under H_gt}."""
+    estimate, "matches": MNN matches, "correct": those within 3 px under H_gt}; with
+    ransac_orders = T > 1 also "errors": the T corner errors of RANSAC run on the
+    matches in each of match_orders(M, T, seed) (errors[0] == error)."""
     pairs = matching.match_mnn_numpy(feats0["descriptors"], feats1["descriptors"])
-    H = estimate_homography(feats0["keypoints"], feats1["keypoints"], pairs,
-                            ransac_threshold)
-    return {"error": corner_error(H, H_gt, size[0], size[1]), "matches": len(pairs),
-            "correct": correct_matches(feats0["keypoints"], feats1["keypoints"], pairs,
-                                       H_gt)}
+    errors = [corner_error(estimate_homography(feats0["keypoints"], feats1["keypoints"],
+                                               pairs[order], ransac_threshold),
+                           H_gt, size[0], size[1])
+              for order in match_orders(len(pairs), ransac_orders, seed)]
+    out = {"error": errors[0], "matches": len(pairs),
+           "correct": correct_matches(feats0["keypoints"], feats1["keypoints"], pairs,
+                                      H_gt)}
+    if ransac_orders > 1:
+        out["errors"] = errors
+    return out
+
+
+def pair_errors(records):
+    """Per-pair records -> [N, T] float64 corner errors: each record's "errors" (T RANSAC
+    orders, pair_eval) or its one "error" (T = 1). Records with different T are refused."""
+    rows = [r["errors"] if "errors" in r else [r["error"]] for r in records]
+    if len({len(e) for e in rows}) > 1:
+        raise ValueError("the records were evaluated with different ransac_orders: "
+                         f"{sorted({len(e) for e in rows})}")
+    if not rows:
+        return np.zeros((0, 1))
+    return np.array(rows, np.float64)
 
 
 def pair_error(feats0, feats1, H_gt, size, ransac_threshold=3.0):
@@ -121,14 +162,13 @@ def per_pair_values(records, metric):
     correct / matches (0 without matches, what matching_summary averages), "auc@T" the
     pair's share of the area under the recall curve, max(0, 1 - error / T): their mean
     is the area under the empirical (step) recall curve, within 1 / (2N) of error_auc's
-    trapezoid."""
+    trapezoid. Records with T RANSAC orders ("errors") give each pair's mean over them."""
     if metric.startswith("auc@"):
         t = float(metric[4:])
-        e = np.array([r["error"] for r in records], np.float64)
-        return np.clip(1.0 - e / t, 0.0, 1.0)
+        return np.clip(1.0 - pair_errors(records) / t, 0.0, 1.0).mean(1)
     if metric.startswith("acc@"):
         t = float(metric[4:])
-        return np.array([float(r["error"] <= t) for r in records], np.float64)
+        return (pair_errors(records) <= t).mean(1).astype(np.float64)
     if metric == "mma@3":
         return np.array([r["correct"] / max(r["matches"], 1) for r in records], np.float64)
     raise ValueError(f"unknown per-pair metric {metric!r} (acc@T, auc@T or mma@3)")
