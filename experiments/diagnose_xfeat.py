@@ -36,7 +36,7 @@ from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
 from asymloc_jax.models import xfeat  # noqa: E402
 from paired_xfeat import compare  # noqa: E402
 from results_xfeat import DEFAULT_SHARED, acc3_se, emit, heldout_name, heldout_set  # noqa: E402
-from tables_xfeat import add_keypoints_arg  # noqa: E402
+from tables_xfeat import add_keypoints_arg, add_ransac_orders_arg  # noqa: E402
 
 # pairing -> (image-1 features, image-j features); "SS" = student keypoints and
 # descriptors, "TS" = teacher keypoints with student descriptors, and so on
@@ -155,14 +155,10 @@ def main(argv=None):
                     help="the built-in held-out photos' pairs, or one pair per val photo "
                          "of ../shared/data/photos (the corpus protocol)")
     ap.add_argument("--shared", default=DEFAULT_SHARED)
-    ap.add_argument("--ransac-orders", type=int, default=1, metavar="T",
-                    help="average each pair's homography metrics over T orders of its "
-                         "matches (paired_xfeat.py --ransac-orders)")
     ap.add_argument("--out", default=None)
     add_keypoints_arg(ap)
+    add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
-    if a.ransac_orders < 1:
-        ap.error(f"--ransac-orders must be at least 1, got {a.ransac_orders}")
     try:
         students = parse_students(a.students)
     except ValueError as e:

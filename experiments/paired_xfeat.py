@@ -276,17 +276,11 @@ def main(argv=None):
                          "student's verdict against the baseline (run K's rule)")
     ap.add_argument("--figure", default=None, metavar="PNG",
                     help="with --twin: the ablation figure (paired differences, seed band)")
-    ap.add_argument("--ransac-orders", type=int, default=1, metavar="T",
-                    help="average each pair's homography metrics over T orders of its "
-                         "matches (OpenCV RANSAC's sampling depends on the order, and "
-                         "that noise dominates paired AUC@5 s.e.; 1 = the protocol's "
-                         "single estimate)")
     ap.add_argument("--out", default=None)
     tx.add_keypoints_arg(ap)
+    tx.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
     sp = a.keypoints == "subpixel"
-    if a.ransac_orders < 1:
-        ap.error(f"--ransac-orders must be at least 1, got {a.ransac_orders}")
     ro = a.ransac_orders
     students = {label: tx.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
                 for label, src in (s.split("=", 1) for s in a.students)}

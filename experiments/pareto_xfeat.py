@@ -18,7 +18,9 @@ share of the teacher's acc@3 and its boat-pair result when ../shared is there).
 `--latency FILE` (the JSON of `benchmarks/deployed.py --json-out`, measured with the
 same models) adds panels E, F: acc@3 and MMA@3 against the measured query latency of
 `--latency-runtime` (default the JAX forward), the paper's latency view; a student or
-the teacher missing from the file is refused by name.
+the teacher missing from the file is refused by name. `--ransac-orders 16` reads every
+accuracy as its mean over 16 orders of each pair's matches (OpenCV's RANSAC sampling
+follows the order; paired_xfeat.py).
 """
 
 import argparse
@@ -148,8 +150,9 @@ def main(argv=None):
     ap.add_argument("--latency-runtime", default="jax forward",
                     help="which runtime's latency (e.g. 'onnxruntime 1 thread')")
     tx.add_keypoints_arg(ap)
+    tx.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
-    sp = a.keypoints == "subpixel"
+    sp, ro = a.keypoints == "subpixel", a.ransac_orders
     try:
         curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
         folders = {n: tx.shipped_folder(n, a.cache) for _, names in curves for n in names}
@@ -161,9 +164,10 @@ def main(argv=None):
     sets = rx.eval_sets(a.seqs_per_image if a.photos != "val" else 4, a.shared, a.photos)
     set_name = rx.heldout_name(a.seqs_per_image, a.photos)
     key = tx.protocol_key(a.seqs_per_image if a.photos != "val" else 4, a.max_keypoints,
-                          sets, sp)
+                          sets, sp, ro)
     teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER, subpixel=sp))
-    tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints)
+    tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints,
+                             ransac_orders=ro)
     entries, rows = [], [teacher_row(tt, lat.get(TEACHER))]
     from tqdm import tqdm
 
@@ -172,11 +176,13 @@ def main(argv=None):
         wd = folders[name]
         with open(os.path.join(wd, "export", "student.json")) as f:
             preset = json.load(f)["preset"]
-        evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, subpixel=sp)
+        evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, subpixel=sp,
+                               ransac_orders=ro)
         entries.append((curve, name, preset, evals))
         rows += rows_for(curve, name, preset, evals, set_name, lat.get(name))
     os.makedirs(a.out, exist_ok=True)
-    md = markdown(entries, tt, set_name, f"{set_name}, {a.keypoints} keypoints")
+    orders = f", homography metrics over {ro} RANSAC orders" if ro > 1 else ""
+    md = markdown(entries, tt, set_name, f"{set_name}, {a.keypoints} keypoints{orders}")
     rx.emit(md, os.path.join(a.out, "pareto.md"))
     print("wrote", report.pareto_figure(rows, os.path.join(a.out, "pareto.png"),
                                         panels=PANELS + (LATENCY_PANELS if lat else ()),

@@ -135,6 +135,24 @@ def add_keypoints_arg(ap):
                          "rows recorded before 2026-12-18)")
 
 
+def _orders(text):
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def add_ransac_orders_arg(ap):
+    """--ransac-orders T (default 1, the protocol's single RANSAC estimate): average each
+    pair's homography metrics over T seeded orders of its matches (evaluation.pair_eval:
+    OpenCV's RANSAC draws its samples by the order, and on the val pairs that noise is
+    most of the paired AUC@5 s.e.)."""
+    ap.add_argument("--ransac-orders", type=_orders, default=1, metavar="T",
+                    help="average each pair's homography metrics over T orders of its "
+                         "matches (OpenCV RANSAC's sampling follows the order; 1 = the "
+                         "protocol's single estimate)")
+
+
 # where shipped students' evaluations are cached (experiments/pareto_xfeat.py and
 # paired_xfeat.py), one folder per shipped name
 SHIPPED_CACHE = os.path.join("runs", "shipped_eval")

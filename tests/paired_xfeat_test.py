@@ -95,8 +95,11 @@ def test_ransac_orders_are_their_own_cache_protocol(tmp_path, monkeypatch):
         tx.cached_eval(str(wd), "t", {}, k1, 2048, ransac_orders=16)
     with pytest.raises(ValueError, match="not the protocol of ransac_orders=1"):
         tx.cached_eval(str(wd), "t", {}, k16, 2048)
-    with pytest.raises(SystemExit):
-        p.main(["--students", "a=x", "--ransac-orders", "0"])
+    # every table script takes the option from one helper, which refuses T < 1
+    for name, argv in (("paired_xfeat", ["--students", "a=x"]), ("diagnose_xfeat", ["a=x"]),
+                       ("pareto_xfeat", [])):
+        with pytest.raises(SystemExit):
+            load_experiment(name).main(argv + ["--ransac-orders", "0"])
 
 
 def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):

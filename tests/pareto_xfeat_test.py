@@ -103,7 +103,8 @@ def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypa
     ev = {SET: {"st": _metrics(0.30, 0.45), "ss": _metrics(0.25, 0.50)}}
     seen = []
     monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos="heldout": {SET: "root"})
-    monkeypatch.setattr(p.rx, "evaluate_pairing", lambda q, d, root, k: _metrics(0.42, 0.6))
+    monkeypatch.setattr(p.rx, "evaluate_pairing",
+                        lambda q, d, root, k, **kw: _metrics(0.42, 0.6))
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
     monkeypatch.setattr(p.tx, "cached_eval",
                         lambda wd, t, sets, key, k, **kw: seen.append((wd, key)) or ev)
@@ -116,6 +117,11 @@ def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypa
     assert "teacher-teacher acc@3 0.42" in md and f"| Tiny | `{name}` | 48,054 |" in md
     assert "| 71% |" in md  # 0.30 / 0.42
     assert matplotlib.image.imread(str(out / "pareto.png")).shape[:2] == (975, 1350)
+    # over 16 RANSAC orders: its own cache protocol, named in the table's title
+    assert p.main(["--curve", f"Tiny={name}", "--cache", str(tmp_path / "c"),
+                   "--out", str(out), "--ransac-orders", "16"]) == 0
+    assert seen[-1][1].endswith(",keypoints=subpixel,ransac_orders=16")
+    assert "over 16 RANSAC orders" in (out / "pareto.md").read_text()
     with pytest.raises(SystemExit):
         p.main(["--curve", "Tiny=no-such-student", "--out", str(out)])
 
