@@ -74,8 +74,8 @@ def error_auc(errors, thresholds):
 
 def homography_summary(errors, thresholds=(1, 3, 5)):
     """Corner errors [N] (one per pair) or [N, T] (T RANSAC orders per pair, pair_errors)
-    -> acc@t and auc@t over all N x T estimates (the mean over orders of each order's
-    value), and num_pairs N."""
+    -> acc@t over all N x T estimates (the mean of each order's accuracy), auc@t of
+    their pooled recall curve (the mean of the orders' recall curves), and num_pairs N."""
     errors = np.asarray(errors, np.float64)
     n = len(errors)
     errors = errors.reshape(-1)
