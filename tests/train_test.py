@@ -410,6 +410,39 @@ def test_validation_pairs_come_from_the_photos_eval_photos_names(tmp_path):
         inside_fraction("bogus")
 
 
+def test_validation_pools_its_homography_metrics_over_ransac_orders(monkeypatch):
+    """eval.ransac_orders reaches every pair's RANSAC, and acc@t counts all N x T
+    estimates: hand-made corner errors for 2 pairs x 4 orders."""
+    from asymloc_jax.evaluation import metrics
+    from asymloc_jax.train import validation
+
+    c = silk_cfg.get_config("smoke")
+    with c.unlocked():
+        c.eval.num_pairs = 2
+        c.eval.ransac_orders = 4
+    val = validation.Validator(c, "silk-tiny", None)
+    errors = iter([[0.5, 4.0, 10.0, 2.0], [1.0, 1.0, 1.0, 6.0]])
+    seen = []
+
+    def fake_pair_eval(a, b, H, size, ransac_orders=1, **kw):
+        seen.append(ransac_orders)
+        e = next(errors)
+        return {"error": e[0], "errors": e, "matches": 10, "correct": 5}
+
+    class Features:  # two images per pair, any features: pair_eval is replaced
+        def extract_batch(self, imgs):
+            return [{} for _ in imgs]
+
+    monkeypatch.setattr(metrics, "pair_eval", fake_pair_eval)
+    out = val.evaluate(Features())
+    assert seen == [4, 4]
+    # acc@1: 0.5, 1, 1, 1 of 8; acc@3: also 2.0; acc@5: also 4.0
+    assert out["val_ss_acc@1"] == pytest.approx(4 / 8)
+    assert out["val_ss_acc@3"] == pytest.approx(5 / 8)
+    assert out["val_ss_acc@5"] == pytest.approx(6 / 8)
+    assert out["val_ss_mma@3"] == pytest.approx(0.5)
+
+
 def test_train_stop_after_ends_an_invocation_at_a_checkpoint(tmp_path):
     c = _std_cfg()
     with c.unlocked():
@@ -426,7 +459,8 @@ def test_train_stop_after_ends_an_invocation_at_a_checkpoint(tmp_path):
 @pytest.mark.parametrize("key, value", [("train.steps", 0), ("train.steps", -1),
                                         ("train.ckpt_every", 0), ("train.log_every", 0),
                                         ("teacher_train.keep", 0),
-                                        ("train.eval_every", -5)])
+                                        ("train.eval_every", -5),
+                                        ("eval.ransac_orders", 0)])
 def test_loop_counts_that_cannot_run_are_refused_naming_the_key(key, value, tmp_path):
     c = _std_cfg()
     stage, field = key.split(".")

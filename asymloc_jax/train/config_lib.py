@@ -103,9 +103,13 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # Empty: eval.photos. eval.figure: after training, draw tt / st / ss matches of the
     # first validation pair into <workdir>/matches.png. eval.reference: a shipped
     # student or workdir evaluated on the same validation pairs at the end, as a row of
-    # the summary table (what a longer training reaches).
+    # the summary table (what a longer training reaches). eval.ransac_orders: each
+    # pair's homography metrics averaged over that many orders of its matches (OpenCV's
+    # RANSAC sampling follows the order; 1 = the protocol's single estimate, as in
+    # `python -m asymloc_jax.evaluate --ransac-orders`).
     c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024, photos="heldout",
                   folder="", list="", split="", figure=False, reference="",
+                  ransac_orders=1,
                   homography=dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3,
                                   translation=0.0))
     return c

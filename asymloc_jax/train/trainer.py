@@ -368,14 +368,15 @@ def config_record(cfg, files):
 def check_loop(cfg):
     """Raises naming the key when a stage's loop counts (config.train and
     config.teacher_train) cannot run: steps, log_every, ckpt_every and keep >= 1,
-    eval_every and stop_after >= 0."""
-    for name in ("train", "teacher_train"):
-        scfg = cfg[name]
-        for key, least in (("steps", 1), ("log_every", 1), ("ckpt_every", 1), ("keep", 1),
-                           ("eval_every", 0), ("stop_after", 0)):
-            v = scfg.get(key, least)
-            if not isinstance(v, int) or isinstance(v, bool) or v < least:
-                raise ValueError(f"{name}.{key} must be an integer >= {least}, got {v!r}")
+    eval_every and stop_after >= 0; also eval.ransac_orders >= 1, so that a bad value
+    fails before training rather than at the first validation."""
+    checks = [(name, key, least) for name in ("train", "teacher_train")
+              for key, least in (("steps", 1), ("log_every", 1), ("ckpt_every", 1),
+                                 ("keep", 1), ("eval_every", 0), ("stop_after", 0))]
+    for name, key, least in checks + [("eval", "ransac_orders", 1)]:
+        v = cfg[name].get(key, least)
+        if not isinstance(v, int) or isinstance(v, bool) or v < least:
+            raise ValueError(f"{name}.{key} must be an integer >= {least}, got {v!r}")
 
 
 def train_and_evaluate(cfg, workdir, *, stop_after=None):

@@ -89,10 +89,11 @@ class Validator:
             combos["st"] = (ta, sb)
         out = {}
         h, w = self.pairs[0]["image_a"].shape[:2]
+        orders = self.cfg.eval.get("ransac_orders", 1)
         for name, (fa, fb) in combos.items():
-            recs = [evaluation.pair_eval(a, b, p["H_ab"], (w, h))
+            recs = [evaluation.pair_eval(a, b, p["H_ab"], (w, h), ransac_orders=orders)
                     for a, b, p in zip(fa, fb, self.pairs)]
-            s = evaluation.homography_summary([r["error"] for r in recs])
+            s = evaluation.homography_summary(evaluation.pair_errors(recs))
             out.update({f"val_{name}_{k}": v for k, v in s.items() if k != "num_pairs"})
             # MNN matches per pair and the correct ones: a student can be as precise as
             # another against the teacher yet form fewer mutual matches (RESULTS.md),
