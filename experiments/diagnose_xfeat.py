@@ -84,7 +84,7 @@ def parse_students(specs):
 
 def summary_table(records):
     """{student: {pairing: per-pair records}} -> markdown: one row per student and
-    pairing with acc@1 / acc@3 (+- binomial s.e., as results_xfeat's tables) / acc@5,
+    pairing with acc@1 / acc@3 (+- s.e., acc3_se, as results_xfeat's tables) / acc@5,
     MMA@3 (+- s.e.) and the mean numbers
     of MNN matches and of correct ones (RANSAC needs many correct matches, not only a
     high fraction)."""
@@ -94,8 +94,9 @@ def summary_table(records):
         for name, recs in by.items():
             h = evaluation.homography_summary(evaluation.pair_errors(recs))
             m = evaluation.matching_summary(recs)
+            se = acc3_se({**h, "pairs": recs})
             lines.append(f"| {label} | {name} | {h['acc@1']:.2f} | {h['acc@3']:.2f} +- "
-                         f"{acc3_se(h):.2f} | {h['acc@5']:.2f} | {m['mma@3']:.3f} +- "
+                         f"{se:.2f} | {h['acc@5']:.2f} | {m['mma@3']:.3f} +- "
                          f"{m['mma@3_se']:.3f} | {m['matches']:.0f} | {m['correct@3']:.0f} |")
     return "\n".join(lines)
 

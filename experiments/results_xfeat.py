@@ -19,10 +19,12 @@ import shutil
 import sys
 import tempfile
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import data  # noqa: E402
-from asymloc_jax.evaluation import hpatches  # noqa: E402
+from asymloc_jax.evaluation import hpatches, metrics  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 from asymloc_jax.evaluation.cli import hpatches_eval  # noqa: E402
 
@@ -153,7 +155,15 @@ def emit(md, out=None):
 
 
 def acc3_se(r):
-    """Binomial standard error of acc@3 over the set's pairs."""
+    """Standard error of acc@3 over the set's pairs: the binomial sqrt(p (1 - p) / N)
+    for one RANSAC order per pair; when the per-pair records hold several orders
+    ("errors", --ransac-orders), the population standard deviation of the pairs'
+    order-averaged acc@3 over sqrt(N), which is the binomial at one order and smaller
+    when the orders of a pair disagree (a pair's mean is not one Bernoulli draw)."""
+    pairs = r.get("pairs") or []
+    if pairs and any("errors" in p for p in pairs):
+        v = metrics.per_pair_values(pairs, "acc@3")
+        return float(np.std(v) / np.sqrt(len(v)))
     return (r["acc@3"] * (1 - r["acc@3"]) / r["num_pairs"]) ** 0.5
 
 

@@ -239,7 +239,7 @@ def write_cache_entry(path, key, value):
 
 
 def fmt_metrics(r):
-    """acc@1, acc@3 (+- binomial s.e.), acc@5, MMA@3 (+- s.e. over pairs; the fraction
+    """acc@1, acc@3 (+- s.e.: rx.acc3_se), acc@5, MMA@3 (+- s.e. over pairs; the fraction
     of MNN matches within 3 px, averaged over pairs: a finer signal than acc when
     budgets are short)."""
     return [f"{r['acc@1']:.2f}", f"{r['acc@3']:.2f} +- {rx.acc3_se(r):.2f}",

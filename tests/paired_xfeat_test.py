@@ -314,3 +314,20 @@ def test_ablation_table_applies_the_two_part_rule_against_the_reference():
                  ["--students", "a=x", "b=y", "--baseline", "a:ss", "--twin", "b"]):
         with pytest.raises(SystemExit):
             p.main(argv)
+
+
+def test_acc3_se_is_the_binomial_at_one_order_and_the_spread_of_pair_means_over_several():
+    rx = load_experiment("results_xfeat")
+    # one order: 2 of 4 pairs within 3 px -> sqrt(0.5 * 0.5 / 4) = 0.25
+    one = {"acc@3": 0.5, "num_pairs": 4,
+           "pairs": [{"error": e} for e in (1.0, 2.0, 4.0, 9.0)]}
+    assert rx.acc3_se(one) == pytest.approx(0.25)
+    # two orders: per-pair acc@3 0.5, 1, 0 (mean 0.5); population sd sqrt(0.5 / 3),
+    # over sqrt(3): sqrt(1 / 18) = 0.2357, below the binomial sqrt(0.25 / 3) = 0.2887
+    two = {"acc@3": 0.5, "num_pairs": 3,
+           "pairs": [{"error": 1.0, "errors": [1.0, 5.0]},
+                     {"error": 0.0, "errors": [0.0, 0.0]},
+                     {"error": 4.0, "errors": [4.0, 4.0]}]}
+    assert rx.acc3_se(two) == pytest.approx((1 / 18) ** 0.5)
+    assert rx.acc3_se({k: v for k, v in two.items() if k != "pairs"}) == pytest.approx(
+        (0.25 / 3) ** 0.5)
