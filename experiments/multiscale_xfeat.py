@@ -4,7 +4,7 @@ scales, against the paper's single-scale teacher pipeline.
     python experiments/multiscale_xfeat.py [--student [LABEL=]NAME,...] [--baseline LABEL] \
         [--scales 1,0.7071,0.5,1.4142] [--max-keypoints 2048] [--out FILE] \
         [--subpixel | --subpixel-only] [--merge score:2,equal:0] [--sets val,zoom,...] \
-        [--map-keypoints 2048,4096,8192]
+        [--map-keypoints 2048,4096,8192] [--ransac-orders 16]
 
 Sets: the 328 `val` photos of ../shared/data/photos (one 240x320 pair each) under the
 validation homographies (scale 0.7-1.0, tilt and rotation +-0.3 rad) and under strong
@@ -22,7 +22,9 @@ cross-scale suppression radius in input pixels; the default map is score:0).
 --map-keypoints N[,N...] gives the multi-scale map rows a map of N keypoints, one set
 of rows per N (the map is built offline and may keep more; the query keeps
 --max-keypoints, and the single-scale rows, tt above all, keep --max-keypoints on both
-sides).
+sides). --ransac-orders T averages each pair's acc / AUC over T orders of its matches
+(OpenCV's RANSAC samples by the order; on 10 real pairs one order's AUC@5 is mostly that
+noise).
 """
 
 import argparse
@@ -35,6 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import paired_xfeat as px  # noqa: E402
 import results_xfeat as rx  # noqa: E402
+import tables_xfeat as tx  # noqa: E402
 from asymloc_jax.deploy import multiscale  # noqa: E402
 from asymloc_jax.deploy.extractor import check_scales  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
@@ -122,6 +125,7 @@ def main(argv=None):
     ap.add_argument("--map-keypoints", default=None,
                     help="keypoints of the multi-scale map, comma-separated for several "
                          "(default --max-keypoints)")
+    tx.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
     kmaps = parse_map_keypoints(a.map_keypoints, a.max_keypoints)
     scales = check_scales(a.scales)
@@ -161,14 +165,17 @@ def main(argv=None):
                     teacher, m)
     who = ", ".join(f"{lab}={n}" for lab, n in students.items())
     lines = [f"query {who} (st) or xfeat (tt); map xfeat; {k} keypoints; "
-             f"differences against tt (integer keypoints, single scale)\n",
+             f"differences against tt (integer keypoints, single scale)"
+             + (f"; homography metrics over {a.ransac_orders} RANSAC orders"
+                if a.ransac_orders > 1 else "") + "\n",
              "| set | pairing | pairs | acc@1 | acc@3 | acc@5 | AUC@5 | MMA@3 | "
              "d acc@3 vs tt (+- s.e.) | d AUC@5 vs tt (+- s.e.) | d MMA@3 vs tt (+- s.e.) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     paired = []
     with tempfile.TemporaryDirectory() as tmp:
         for set_name, root in sets(a.shared, tmp, a.sets.split(",")).items():
-            res = {label: rx.evaluate_pairing(q, d, root, k, db_keypoints=map_k.get(label))
+            res = {label: rx.evaluate_pairing(q, d, root, k, db_keypoints=map_k.get(label),
+                                              ransac_orders=a.ransac_orders)
                    for label, (q, d) in rows.items()}
             for label, m in res.items():
                 lines.append(f"| {set_name} | {label} | {m['num_pairs']} | "
