@@ -155,14 +155,13 @@ def emit(md, out=None):
 
 
 def acc3_se(r):
-    """Standard error of acc@3 over the set's pairs: the binomial sqrt(p (1 - p) / N)
-    for one RANSAC order per pair; when the per-pair records hold several orders
-    ("errors", --ransac-orders), the population standard deviation of the pairs'
-    order-averaged acc@3 over sqrt(N), which is the binomial at one order and smaller
-    when the orders of a pair disagree (a pair's mean is not one Bernoulli draw)."""
-    pairs = r.get("pairs") or []
-    if pairs and any("errors" in p for p in pairs):
-        v = metrics.per_pair_values(pairs, "acc@3")
+    """Standard error of acc@3 over the set's pairs: the population standard deviation
+    of the pairs' acc@3 (each averaged over its RANSAC orders, "errors") over sqrt(N).
+    At one order per pair that is the binomial sqrt(p (1 - p) / N), which is used when
+    the record holds no per-pair records; over several orders it is smaller when a
+    pair's orders disagree (a pair's mean is not one Bernoulli draw)."""
+    if r.get("pairs"):
+        v = metrics.per_pair_values(r["pairs"], "acc@3")
         return float(np.std(v) / np.sqrt(len(v)))
     return (r["acc@3"] * (1 - r["acc@3"]) / r["num_pairs"]) ** 0.5
 
