@@ -40,10 +40,9 @@ from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 # (curve label, students smallest first): one recipe per curve, so a curve shows the
 # effect of size alone (RESULTS.md, "Shipped", says how each student was trained)
 CURVES = (
-    ("AsymLoc tau_desc=0, corpus", ("asymloc-xfeat-s170k",)),
     ("AsymLoc tau_desc=0, corpus, designed for latency",
      ("asymloc-xfeat-s50k", "asymloc-xfeat-s100k")),
-    ("AsymLoc tau_desc=0, corpus, latency stem, 5k more steps", ("asymloc-xfeat-s170k-s2d",)),
+    ("AsymLoc tau_desc=0, corpus, latency stem", ("asymloc-xfeat-s170k",)),
     ("AsymLoc (paper's loss), 16 photos", ("asymloc-xfeat-s500k",)),
     ("CSD", ("csd-xfeat-s170k",)),
     ("Standard", ("standard-xfeat-s170k",)),

@@ -6,7 +6,7 @@ pairs, and draw their matches.
     python -m asymloc_jax.train --config experiments/quickstart.py
 
 A short run (1,200 steps, about 5k training pairs): the student is far from converged;
-the table's last rows are the shipped `asymloc-xfeat-s170k` (24k steps) on the same
+the table's last rows are the shipped `asymloc-xfeat-s170k` (14k steps on the corpus) on the same
 pairs, for scale (RESULTS.md). `experiments/xfeat.py` is the full recipe,
 `experiments/silk.py` the SiLK-family entry point (a SiLK teacher must be trained from
 scratch first: no SiLK weights can be had without torch, see docs/training.md).
