@@ -44,12 +44,15 @@ def phase_dir(workdir, total_steps):
 
 
 def parse_sets(items):
-    """['loss.lambda_kd=0', ...] -> {'loss.lambda_kd': '0', ...}; a malformed item is refused."""
+    """['loss.lambda_kd=0', ...] -> {'loss.lambda_kd': '0', ...}; a malformed item or a
+    key given twice is refused."""
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key or not value:
             raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
+        if key in out:
+            raise ValueError(f"--set gives {key} twice ({out[key]!r} and {value!r})")
         out[key] = value
     return out
 
@@ -97,7 +100,7 @@ def main(argv=None):
     ap.add_argument("--steps", default="12000,2000", help="phase 1, phase 2 steps")
     ap.add_argument("--photos", default=os.path.relpath(DEFAULT_PHOTOS))
     ap.add_argument("--split", default="train")
-    ap.add_argument("--set", nargs="*", default=(), metavar="KEY=VALUE")
+    ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     a = ap.parse_args(argv)
     try:

@@ -250,7 +250,7 @@ def summary(evals, tt):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
+    ap.add_argument("--students", nargs="+", action="extend", required=True, help="label=workdir")
     ap.add_argument("--baseline", default=None, metavar="LABEL[:st|ss]",
                     help="student every student is compared with, used with --pairing "
                          "or, after a colon, the other way")
@@ -260,13 +260,13 @@ def main(argv=None):
     ap.add_argument("--seqs-per-image", type=int, default=4)
     ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
                     help="synthetic pairs from the held-out photos or the training ones")
-    ap.add_argument("--only-photos", nargs="+", default=None, metavar="PHOTO",
+    ap.add_argument("--only-photos", nargs="+", action="extend", default=None, metavar="PHOTO",
                     help="compare on the pairs of these photos only (\"skimage\": the 16 "
                          "default training photos, those a data.builtin=skimage student "
                          "saw)")
     ap.add_argument("--cache", default=tx.SHIPPED_CACHE,
                     help="where shipped students' evaluations are cached")
-    ap.add_argument("--groups", nargs="+", default=None, metavar="NAME=LABEL,LABEL",
+    ap.add_argument("--groups", nargs="+", action="extend", default=None, metavar="NAME=LABEL,LABEL",
                     help="methods over seeds: each group's students, one per seed, in the "
                          "same seed order in every group")
     ap.add_argument("--group-baseline", default=None, metavar="NAME",

@@ -175,7 +175,7 @@ def fmt_mma(r):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--students", nargs="+", required=True, help="label=workdir")
+    ap.add_argument("--students", nargs="+", action="extend", required=True, help="label=workdir")
     ap.add_argument("--shared", default=DEFAULT_SHARED)
     ap.add_argument("--teacher", default="xfeat", help="map model: preset or workdir")
     ap.add_argument("--max-keypoints", type=int, default=2048)

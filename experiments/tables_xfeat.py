@@ -301,9 +301,9 @@ def main(argv=None):
     ap.add_argument("--workdir", default=os.path.join("runs", "xfeat_tables"))
     ap.add_argument("--eval-only", action="store_true",
                     help="tabulate finished settings only; train nothing")
-    ap.add_argument("--only", nargs="*", default=(),
+    ap.add_argument("--only", nargs="*", action="extend", default=[],
                     help="folder names of the rows to train / evaluate (method=csd ...)")
-    ap.add_argument("--set", nargs="*", default=(), metavar="KEY=VALUE",
+    ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                     help="config overrides for every row, e.g. data.builtin=wheels")
     ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)

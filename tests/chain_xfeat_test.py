@@ -86,3 +86,18 @@ def test_main_refuses_a_folder_without_manifest_an_unknown_split_or_key(tmp_path
                    "--photos", str(tmp_path / "p")]) == 0
     out = capsys.readouterr().out
     assert out.count("phase ") == 2 and not (tmp_path / "w_12k").exists()
+
+
+def test_a_repeated_set_adds_its_overrides_and_a_key_given_twice_is_refused(tmp_path, capsys):
+    # `--set a=1 --set b=2` once kept only b=2: the first flag's override was dropped
+    c = _module()
+    _manifest(tmp_path / "p", [("a.jpg", "train")])
+    base = ["--workdir", str(tmp_path / "w"), "--dry-run", "--photos", str(tmp_path / "p")]
+    assert c.main([*base, "--set", "loss.tau_s=0.1", "--set", "loss.tau_t=0.2"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("phase ")]
+    assert len(lines) == 2
+    for ln in lines:
+        assert "--config.loss.tau_s=0.1" in ln.split() and "--config.loss.tau_t=0.2" in ln.split()
+    with pytest.raises(SystemExit) as e:
+        c.main([*base, "--set", "loss.tau_s=0.1", "--set", "loss.tau_s=0.5"])
+    assert e.value.code == 2 and "loss.tau_s twice" in capsys.readouterr().err

@@ -18,6 +18,18 @@ def test_grid_settings_and_overrides():
     assert cfg.loss.tau_s == 0.1 and cfg.data.crop == (32, 48) and cfg.loss.use_kd is False
     with pytest.raises(KeyError, match="tau_x"):
         config_lib.set_override(cfg, "loss.tau_x", "1")
+    with pytest.raises(ValueError, match="loss.tau_s twice"):
+        sweep.grid_settings(["loss.tau_s=1", "loss.tau_s=0.5"])
+
+
+def test_repeated_grid_and_set_flags_add_up(capsys):
+    # `--grid a=.. --grid b=..` once kept only the last flag's keys
+    assert sweep.main(["--config", "experiments/xfeat.py:smoke", "--grid", "seed=0,1",
+                       "--grid", "loss.tau_s=1,0.5", "--set", "train.steps=1",
+                       "--set", "eval.num_pairs=1", "--list"]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert [r.split("\t")[1] for r in rows] == [
+        "seed=0,tau_s=1", "seed=0,tau_s=0.5", "seed=1,tau_s=1", "seed=1,tau_s=0.5"]
 
 
 def test_sweep_runs_each_setting_and_writes_tables(tmp_path):

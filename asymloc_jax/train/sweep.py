@@ -34,6 +34,8 @@ def grid_settings(items):
         k, _, v = it.partition("=")
         if not v:
             raise ValueError(f"grid item {it!r} must look like key=v1,v2,...")
+        if k in keys:
+            raise ValueError(f"the grid gives {k} twice")
         keys.append(k)
         values.append(v.split(","))
     return [dict(zip(keys, combo)) for combo in itertools.product(*values)]
@@ -124,8 +126,9 @@ def write_tables(rows, workdir, missing=()):
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.sweep")
     ap.add_argument("--config", required=True, help="experiments/x.py[:variant]")
-    ap.add_argument("--grid", nargs="*", default=None, help="key=v1,v2 ...")
-    ap.add_argument("--set", nargs="*", default=(), help="fixed overrides key=value")
+    ap.add_argument("--grid", nargs="*", action="extend", default=None, help="key=v1,v2 ...")
+    ap.add_argument("--set", nargs="*", action="extend", default=[],
+                    help="fixed overrides key=value (repeatable)")
     ap.add_argument("--workdir", default=None)
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--list", action="store_true", help="print the numbered settings")
