@@ -30,13 +30,18 @@ paired s.e. over the pairs, the same-seed differences, whether they agree in sig
 `--baseline a --twin a1` (a1: a's recipe at another seed) adds the ablation verdicts:
 each student above, below or level with a on AUC@5 and MMA@3, a difference counting
 only beyond two paired s.e. and a1's own difference (the seed noise); `--figure
-ablations.png` draws them. `--ransac-orders 16` averages each pair's homography metrics
+ablations.png` draws them. `--ablations docs/figures/ablations.json` keeps the arms in a
+record, so that arms evaluated on different days draw in one figure: each run adds (or
+re-evaluates) its arms, refused unless its protocol and its reference's values are the
+record's; without `--twin` the record's seed-twin difference decides; `--ablations R
+--figure F` alone redraws F from R. `--ransac-orders 16` averages each pair's homography metrics
 over 16 orders of its matches: OpenCV's RANSAC draws its samples by the matches' order,
 and on the val pairs that noise is most of the paired AUC@5 s.e. (0.019 -> 0.005).
 Writes the table, then every set's overall metrics, to stdout (and `--out`).
 """
 
 import argparse
+import json
 import os
 import sys
 
@@ -194,39 +199,135 @@ def group_table(records, groups, baseline):
 ABLATION_METRICS = ("auc@5", "mma@3")
 
 
-def ablation_table(records, baseline, twin, metrics=ABLATION_METRICS):
+def ablation_table(records, baseline, twin=None, metrics=ABLATION_METRICS, twin_diffs=None):
     """records {label: per-pair records}, baseline: the reference recipe's label, twin:
-    the label of the same recipe at another seed -> (markdown, arms, twin_diffs): each
-    other student's paired difference from the baseline on `metrics` with its verdict
-    (evaluation.ablation_verdict: above / below only beyond two paired s.e. and the
-    twin's own difference), arms [(label, {metric: (diff, se)})] and twin_diffs {metric:
-    diff} for report.ablation_figure."""
+    the label of the same recipe at another seed, or None with `twin_diffs` {metric:
+    diff}, that twin's difference recorded earlier (an ablation record's) -> (markdown,
+    arms, twin_diffs): each other student's paired difference from the baseline on
+    `metrics` with its verdict (evaluation.ablation_verdict: above / below only beyond
+    two paired s.e. and the twin's own difference), arms [(label, {metric: (diff, se)})]
+    and twin_diffs {metric: diff} for report.ablation_figure."""
+    if (twin is None) == (twin_diffs is None):
+        raise ValueError("ablation_table: give the seed twin's label or its recorded "
+                         "differences, one of the two")
     for role, label in (("--baseline", baseline), ("--twin", twin)):
-        if label not in records:
+        if label is not None and label not in records:
             raise ValueError(f"{role} {label!r} is not one of the --students labels "
                              f"{sorted(records)}")
     if twin == baseline:
         raise ValueError("--twin must be another student than the --baseline")
     diffs = {label: compare(recs, records[baseline]) for label, recs in records.items()
              if label != baseline}
-    twin_d = {m: diffs[twin][m]["diff"] for m in metrics}
+    if not diffs:
+        raise ValueError("ablation_table: no arm besides the --baseline")
+    if twin is not None:
+        twin_diffs = {m: diffs[twin][m]["diff"] for m in metrics}
+    missing = [m for m in metrics if m not in twin_diffs]
+    if missing:
+        raise ValueError(f"ablation_table: the recorded twin has no {missing}")
+    ref = reference_values(records[baseline], metrics)
     head = " | ".join(f"{m} | d {m} (+- paired s.e.) | verdict" for m in metrics)
     lines = [f"| arm | {head} |", "|---|" + "---|---|---|" * len(metrics),
              f"| {baseline} (reference) | " + " | ".join(
-                 f"{diffs[twin]['values'][m][1]:.3f} | - | -" for m in metrics) + " |"]
+                 f"{ref[m]:.3f} | - | -" for m in metrics) + " |"]
+    if twin is None:
+        lines.append("| seed twin (recorded) | " + " | ".join(
+            f"- | {twin_diffs[m]:+.4f} | the seed noise" for m in metrics) + " |")
     arms = []
     for label, c in diffs.items():
         cells = []
         for m in metrics:
             d, se = c[m]["diff"], c[m]["se"]
             verdict = ("the seed noise" if label == twin
-                       else evaluation.ablation_verdict(d, se, twin_d[m]))
+                       else evaluation.ablation_verdict(d, se, twin_diffs[m]))
             cells.append(f"{c['values'][m][0]:.3f} | {d:+.4f} +- {se:.4f} | {verdict}")
         name = f"{label} (seed twin)" if label == twin else label
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
         if label != twin:
             arms.append((label, {m: (c[m]["diff"], c[m]["se"]) for m in metrics}))
-    return "\n".join(lines), arms, twin_d
+    return "\n".join(lines), arms, twin_diffs
+
+
+def reference_values(records, metrics=ABLATION_METRICS):
+    """Per-pair records -> {metric: mean}, the reference recipe's own values."""
+    return {m: float(evaluation.per_pair_values(records, m).mean()) for m in metrics}
+
+
+# An ablation record (JSON, e.g. docs/figures/ablations.json) keeps every arm evaluated
+# against one reference so that arms evaluated on different days draw in one figure:
+# {"protocol": str, "reference": {"label", "values": {metric: mean}}, "twin": {"label",
+# "diff": {metric: diff}}, "arms": [{"label", "diff": {metric: [diff, se]}, optional
+# "paper": the paper's number for that setting, kept by hand}], "title": the figure's,
+# "note": str}.
+RECORD_TOLERANCE = 5e-4  # the reference's values must agree to the printed digit
+
+
+def ablation_record(protocol, baseline, ref_values, twin, twin_diffs, arms, title="",
+                    note=""):
+    return {"protocol": protocol, "title": title,
+            "reference": {"label": baseline, "values": dict(ref_values)},
+            "twin": {"label": twin, "diff": dict(twin_diffs)},
+            "arms": [{"label": label, "diff": {m: list(v) for m, v in d.items()}}
+                     for label, d in arms],
+            "note": note}
+
+
+def merge_ablation_record(old, new, tol=RECORD_TOLERANCE):
+    """The record `old` with `new`'s arms added (an arm of the same label replaced, in
+    place) and, when `new` measured its twin, `new`'s twin. Refused unless both are
+    the same protocol and the same reference (its values within `tol`): a paired
+    difference means nothing against another reference."""
+    if old["protocol"] != new["protocol"]:
+        raise ValueError(f"the ablation record is of another protocol:\n  "
+                         f"{old['protocol']}\nnot\n  {new['protocol']}")
+    ov, nv = old["reference"]["values"], new["reference"]["values"]
+    off = {m: (ov[m], nv[m]) for m in nv if m not in ov or abs(ov[m] - nv[m]) > tol}
+    if off or set(ov) != set(nv):
+        raise ValueError(f"the ablation record's reference {old['reference']['label']!r} "
+                         f"is not this run's {new['reference']['label']!r}: (recorded, "
+                         f"now) {off or (sorted(ov), sorted(nv))}")
+    out = {**old, "arms": [dict(a) for a in old["arms"]]}
+    index = {a["label"]: i for i, a in enumerate(out["arms"])}
+    for a in new["arms"]:
+        if a["label"] in index:  # re-evaluated: new numbers, hand-kept fields stay
+            i = index[a["label"]]
+            out["arms"][i] = {**out["arms"][i], **a}
+        else:
+            out["arms"].append(dict(a))
+    if new["twin"]["label"] is not None:
+        out["twin"] = new["twin"]
+    if new.get("note"):
+        out["note"] = new["note"]
+    return out
+
+
+def load_record(path):
+    try:
+        with open(path) as f:
+            record = json.load(f)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--ablations {path}: cannot read the ablation record ({e})")
+    need = {"protocol", "reference", "twin", "arms"} - set(record)
+    if need:
+        raise SystemExit(f"--ablations {path}: not an ablation record (no {sorted(need)})")
+    return record
+
+
+def save_record(record, path):
+    """Written whole or not at all (a temporary file renamed over the record)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def record_arms(record):
+    """An ablation record -> (arms, twin_diffs, notes) as report.ablation_figure takes
+    them (notes: {label: "paper X"} for the arms with a recorded paper number)."""
+    arms = [(a["label"], {m: tuple(v) for m, v in a["diff"].items()}) for a in record["arms"]]
+    notes = {a["label"]: f"paper {a['paper']}" for a in record["arms"] if a.get("paper")}
+    return arms, dict(record["twin"]["diff"]), notes
 
 
 def summary(evals, tt):
@@ -250,7 +351,8 @@ def summary(evals, tt):
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--students", nargs="+", action="extend", required=True, help="label=workdir")
+    ap.add_argument("--students", nargs="+", action="extend", default=[],
+                    help="label=workdir (or a shipped name)")
     ap.add_argument("--baseline", default=None, metavar="LABEL[:st|ss]",
                     help="student every student is compared with, used with --pairing "
                          "or, after a colon, the other way")
@@ -275,11 +377,27 @@ def main(argv=None):
                     help="ablations: the baseline's recipe at another seed; adds each "
                          "student's verdict against the baseline (run K's rule)")
     ap.add_argument("--figure", default=None, metavar="PNG",
-                    help="with --twin: the ablation figure (paired differences, seed band)")
+                    help="with --twin or --ablations: the ablation figure (paired "
+                         "differences, seed band; with --ablations every recorded arm)")
+    ap.add_argument("--ablations", default=None, metavar="JSON",
+                    help="the ablation record: this run's arms are added to it (the "
+                         "same protocol and reference only); without --twin its seed "
+                         "twin's recorded difference decides the verdicts; without "
+                         "--students, --figure redraws it and nothing is evaluated")
     ap.add_argument("--out", default=None)
     tx.add_keypoints_arg(ap)
     tx.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
+    if not a.students:
+        if a.ablations and a.figure:
+            record = load_record(a.ablations)
+            arms, twin_d, notes = record_arms(record)
+            report.ablation_figure(arms, twin_d, a.figure, title=record.get("title"),
+                                   notes=notes)
+            print("wrote", a.figure)
+            return 0
+        ap.error("--students is required (without it only --ablations JSON --figure PNG "
+                 "redraws a recorded ablation figure)")
     sp = a.keypoints == "subpixel"
     ro = a.ransac_orders
     students = {label: tx.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
@@ -307,8 +425,13 @@ def main(argv=None):
     if a.twin is not None and bpairing not in ("", a.pairing):
         ap.error(f"--twin compares every arm used {a.pairing} with the baseline used the "
                  f"same way; --baseline {a.baseline!r} asks for {bpairing}")
-    if a.figure is not None and a.twin is None:
-        ap.error("--figure draws the ablation verdicts: it needs --twin")
+    if a.figure is not None and a.twin is None and a.ablations is None:
+        ap.error("--figure draws the ablation verdicts: it needs --twin or --ablations")
+    if a.ablations is not None and baseline not in students:
+        ap.error("--ablations needs --baseline, the reference recipe")
+    if a.ablations is not None and a.twin is None and not os.path.exists(a.ablations):
+        ap.error(f"--ablations {a.ablations}: no such record; the first run that writes "
+                 "it needs --twin (the seed noise)")
     if bpairing not in ("", "st", "ss"):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
     sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
@@ -336,13 +459,30 @@ def main(argv=None):
     if groups:
         md += (f"\n\nMethods over seeds ({a.pairing}; seed means pair by pair)\n\n"
                + group_table(records, groups, a.group_baseline))
-    if a.twin is not None:
-        ab, arms, twin_d = ablation_table(records, baseline, a.twin)
-        md += (f"\n\nAblations against {baseline} ({a.pairing}; seed twin {a.twin}: a "
+    if a.twin is not None or a.ablations is not None:
+        old = load_record(a.ablations) if a.ablations and os.path.exists(a.ablations) else None
+        recorded = old["twin"]["diff"] if old is not None and a.twin is None else None
+        try:
+            ab, arms, twin_d = ablation_table(records, baseline, a.twin, twin_diffs=recorded)
+        except ValueError as e:
+            ap.error(str(e))
+        twin_name = a.twin or f"{old['twin']['label']}, recorded"
+        md += (f"\n\nAblations against {baseline} ({a.pairing}; seed twin {twin_name}: a "
                "difference counts beyond two paired s.e. and the twin's own)\n\n" + ab)
+        title = f"{name}, {a.pairing}, against {baseline}"
+        if a.ablations:
+            new = ablation_record(f"{key}; {a.pairing}", baseline,
+                                  reference_values(records[baseline]),
+                                  a.twin, twin_d, arms, title=title)
+            try:
+                record = new if old is None else merge_ablation_record(old, new)
+            except ValueError as e:
+                ap.error(f"--ablations {a.ablations}: {e}")
+            save_record(record, a.ablations)
+            arms, twin_d, notes = record_arms(record)
         if a.figure:
-            report.ablation_figure(arms, twin_d, a.figure,
-                                   title=f"{name}, {a.pairing}, against {baseline}")
+            report.ablation_figure(arms, twin_d, a.figure, title=title,
+                                   notes=notes if a.ablations else None)
     tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
         teacher, teacher, root, a.max_keypoints, ransac_orders=ro))
         for s, root in sets.items()}

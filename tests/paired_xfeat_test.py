@@ -331,3 +331,104 @@ def test_acc3_se_is_the_binomial_at_one_order_and_the_spread_of_pair_means_over_
     assert rx.acc3_se(two) == pytest.approx((1 / 18) ** 0.5)
     assert rx.acc3_se({k: v for k, v in two.items() if k != "pairs"}) == pytest.approx(
         (0.25 / 3) ** 0.5)
+
+
+def test_the_ablation_record_gathers_arms_run_on_different_days(tmp_path, monkeypatch):
+    p = load_experiment("paired_xfeat")
+    name = p.rx.heldout_name(1)
+    seqs = ["v_a-0", "v_b-0", "v_c-0", "v_d-0"]
+    correct = {"ref": [5, 5, 5, 5], "twin": [3, 4, 4, 3],   # MMA@3 0.5; twin -0.15
+               "up": [8, 9, 8, 9],                         # +0.35 +- 0.029: above
+               "small": [6, 6, 6, 6],                      # +0.10: level (< the twin's)
+               "moved": [5, 5, 5, 6]}                      # a reference that moved
+    m = {"num_pairs": 4, "acc@1": 1.0, "acc@3": 1.0, "acc@5": 1.0, "auc@5": 0.8,
+         "mma@3": 0.5, "mma@3_se": 0.0}
+
+    def ev(wd, *a, **k):
+        recs = [_rec(s, 2, 1.0, 10, c) for s, c in zip(seqs, correct[wd.split("/")[-1]])]
+        return {name: {"st": {"pairs": recs, **m}, "ss": {"pairs": recs, **m}}}
+    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos: {name: "root"})
+    monkeypatch.setattr(p.rx, "evaluate_pairing",
+                        lambda q, d, r, k, **kw: {"pairs": ev("x/ref")[name]["st"]["pairs"], **m})
+    monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
+    monkeypatch.setattr(p.tx, "cached_eval", ev)
+    rec, fig = tmp_path / "ablations.json", tmp_path / "ablations.png"
+    common = ["--seqs-per-image", "1", "--baseline", "ref", "--ablations", str(rec),
+              "--out", str(tmp_path / "t.md")]
+
+    def run(*students, extra=()):
+        return p.main(["--students", *(f"{s}=x/{s}" for s in students), *common, *extra])
+    with pytest.raises(SystemExit):  # a new record needs the twin (the seed noise)
+        run("ref", "up")
+    assert not rec.exists()
+    assert run("ref", "twin", "up", extra=["--twin", "twin", "--figure", str(fig)]) == 0
+    first = json.loads(rec.read_text())
+    # AUC@5 of a 1 px error: (5 - 1) / 5
+    assert first["reference"] == {"label": "ref", "values": {"auc@5": pytest.approx(0.8),
+                                                             "mma@3": pytest.approx(0.5)}}
+    assert first["twin"]["label"] == "twin"
+    assert first["twin"]["diff"]["mma@3"] == pytest.approx(-0.15)
+    assert [a["label"] for a in first["arms"]] == ["up"] and fig.exists()
+    # another day: one more arm, no twin run; the recorded twin decides its verdict
+    fig.unlink()
+    assert run("ref", "small", extra=["--figure", str(fig)]) == 0
+    md = (tmp_path / "t.md").read_text()
+    assert "| seed twin (recorded) |" in md and "| 0.600 | +0.1000 +- 0.0000 | level |" in md
+    second = json.loads(rec.read_text())
+    assert [a["label"] for a in second["arms"]] == ["up", "small"] and fig.exists()
+    assert second["twin"] == first["twin"]
+    # an arm evaluated again replaces its entry in place
+    correct["up"] = [7, 7, 7, 7]
+    assert run("ref", "up") == 0
+    third = json.loads(rec.read_text())
+    assert [a["label"] for a in third["arms"]] == ["up", "small"]
+    assert third["arms"][0]["diff"]["mma@3"] == pytest.approx([0.2, 0.0])
+    # against another reference the differences mean nothing: refused, record untouched
+    correct["ref"] = correct["moved"]
+    with pytest.raises(SystemExit):
+        run("ref", "small")
+    assert json.loads(rec.read_text()) == third
+    # without --students the recorded figure is redrawn and nothing is evaluated
+    monkeypatch.setattr(p.tx, "cached_eval", lambda *a, **k: pytest.fail("evaluated"))
+    redrawn = tmp_path / "again.png"
+    assert p.main(["--ablations", str(rec), "--figure", str(redrawn)]) == 0
+    assert redrawn.exists()
+    with pytest.raises(SystemExit):
+        p.main(["--ablations", str(rec)])
+
+
+def test_merging_ablation_records_refuses_another_protocol_and_keeps_arm_order():
+    p = load_experiment("paired_xfeat")
+    old = p.ablation_record("K", "a", {"auc@5": 0.397, "mma@3": 0.607}, "s1",
+                            {"auc@5": -0.02, "mma@3": -0.009},
+                            [("x", {"auc@5": (-0.01, 0.006), "mma@3": (0.0, 0.002)})])
+    new = p.ablation_record("K", "a", {"auc@5": 0.3972, "mma@3": 0.6068}, None,
+                            {"auc@5": -0.02, "mma@3": -0.009},
+                            [("y", {"auc@5": (0.01, 0.006), "mma@3": (0.001, 0.002)})])
+    merged = p.merge_ablation_record(old, new)
+    assert [a["label"] for a in merged["arms"]] == ["x", "y"]
+    assert merged["twin"]["label"] == "s1"  # a run without a twin keeps the recorded one
+    assert [a["label"] for a in old["arms"]] == ["x"]  # the old record is not changed
+    with pytest.raises(ValueError, match="another protocol"):
+        p.merge_ablation_record(old, {**new, "protocol": "L"})
+    off = {**new, "reference": {"label": "a", "values": {"auc@5": 0.40, "mma@3": 0.607}}}
+    with pytest.raises(ValueError, match="reference"):
+        p.merge_ablation_record(old, off)
+
+
+def test_a_re_evaluated_arm_keeps_its_hand_kept_paper_number(tmp_path):
+    p = load_experiment("paired_xfeat")
+    ref, twin = {"auc@5": 0.4, "mma@3": 0.6}, {"auc@5": -0.02, "mma@3": -0.009}
+    old = p.ablation_record("K", "a", ref, "s1", twin,
+                            [("x", {"auc@5": (-0.01, 0.006), "mma@3": (0.0, 0.002)})])
+    old["arms"][0]["paper"] = "0.70"
+    new = p.ablation_record("K", "a", ref, None, twin,
+                            [("x", {"auc@5": (0.02, 0.005), "mma@3": (0.001, 0.002)})])
+    merged = p.merge_ablation_record(old, new)
+    assert merged["arms"] == [{"label": "x", "paper": "0.70",
+                               "diff": {"auc@5": [0.02, 0.005], "mma@3": [0.001, 0.002]}}]
+    arms, twin_d, notes = p.record_arms(merged)
+    assert notes == {"x": "paper 0.70"} and twin_d == twin
+    assert p.report.ablation_figure(arms, twin_d, str(tmp_path / "f.png"), notes=notes)
+    with pytest.raises(ValueError, match="does not draw"):
+        p.report.ablation_figure(arms, twin_d, str(tmp_path / "g.png"), notes={"y": "0.8"})

@@ -188,13 +188,15 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
 VERDICT_COLORS = {"above": "C2", "below": "C3", "level": "C0"}
 
 
-def ablation_figure(arms, twin, path, metrics=("auc@5", "mma@3"), z=2.0, title=None):
+def ablation_figure(arms, twin, path, metrics=("auc@5", "mma@3"), z=2.0, title=None,
+                    notes=None):
     """The ablation arms' paired differences from the reference recipe, one panel per
     metric: each arm's difference with a bar of +- z paired s.e., the band +- the seed
     twin's own difference (the seed noise) shaded, zero marked. arms: [(label, {metric:
     (diff, se)})], top to bottom; twin: {metric: diff}. Each point is coloured by its
     verdict (metrics.ablation_verdict: above / below only outside both its bar and the
-    band)."""
+    band). notes: {label: text} written right of the last panel (e.g. the paper's
+    number for that arm)."""
     if not arms:
         raise ValueError("ablation_figure: no arms to draw")
     for label, d in arms:
@@ -222,6 +224,15 @@ def ablation_figure(arms, twin, path, metrics=("auc@5", "mma@3"), z=2.0, title=N
         ax.set_title(f"d {m} against the reference", fontsize=8)
         ax.grid(axis="x", alpha=0.3)
         ax.tick_params(labelsize=7)
+    notes = notes or {}
+    unknown = sorted(set(notes) - {label for label, _ in arms})
+    if unknown:
+        raise ValueError(f"ablation_figure: notes for arms it does not draw: {unknown}")
+    last = axes[0][-1]
+    for yi, (label, _) in zip(y, arms):
+        if label in notes:
+            last.annotate(notes[label], (1.03, yi), xycoords=("axes fraction", "data"),
+                          fontsize=7, va="center", annotation_clip=False)
     axes[0][0].set_yticks(y)
     axes[0][0].set_yticklabels([label for label, _ in arms], fontsize=7)
     handles = {}
@@ -233,7 +244,8 @@ def ablation_figure(arms, twin, path, metrics=("auc@5", "mma@3"), z=2.0, title=N
                loc="lower center", ncol=len(handles), fontsize=6, frameon=False)
     if title:
         fig.suptitle(title, fontsize=8)
-    fig.tight_layout(rect=(0, 0.3 / (0.9 + 0.38 * n), 1, 1))  # room for the legend
+    # room for the legend below and the notes on the right
+    fig.tight_layout(rect=(0, 0.3 / (0.9 + 0.38 * n), 0.9 if notes else 1, 1))
     outputs.savefig(fig, path, dpi=150)
     plt.close(fig)
     return path
