@@ -66,6 +66,7 @@ def _roundtrip(fmt, model, tmp_path, need):
         for g, rr in zip(got, ref):
             assert g.shape == rr.shape
             np.testing.assert_allclose(g, rr, atol=1e-4)
+    return path
 
 
 @pytest.mark.parametrize("model", ["xfeat-s50k", "silk-s20k"])
@@ -76,7 +77,17 @@ def test_stablehlo_file_roundtrip_for_students(model, tmp_path):
 @pytest.mark.parametrize("model", ["xfeat-s50k", "xfeat-s50k-s2d", "superpoint-s60k",
                                    "silk-s20k"])
 def test_onnx_export_matches_jax_forward_with_symbolic_batch(model, tmp_path):
-    _roundtrip("onnx", model, tmp_path, ["jax2onnx", "onnx", "onnxruntime"])
+    path = _roundtrip("onnx", model, tmp_path, ["jax2onnx", "onnx", "onnxruntime"])
+    import onnx
+
+    m = onnx.load(str(path))
+    # every intermediate shape the file declares is the one ONNX infers from its nodes
+    # (a stale NHWC shape on an NCHW tensor made onnxruntime warn "Error merging shape
+    # info ... Falling back to lenient merge" on every session)
+    onnx.shape_inference.infer_shapes(m, strict_mode=True)
+    assert m.graph.value_info, "the intermediate shapes are declared"
+    dims = [d.dim_param or d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == ["B", 64, 96, 1]
 
 
 @pytest.mark.parametrize("model", ["xfeat-s50k", "superpoint-s60k", "silk-s20k"])

@@ -82,6 +82,12 @@ def export_onnx(extractor, height, width, path, batch=None):
     model = to_onnx(dense_fn(extractor), [("B" if batch is None else batch, height, width, 1)],
                     model_name="asymloc_dense", input_names=["images"],
                     output_names=["score", "descriptors"])
+    # jax2onnx 0.17.1 keeps the NHWC shape in the value_info of tensors its layout pass
+    # made NCHW, and onnxruntime then warns on every session that it cannot merge them:
+    # drop the intermediate shapes and let ONNX infer them from the nodes (strictly, so
+    # a graph it cannot type fails here, not on the device)
+    del model.graph.value_info[:]
+    model = onnx.shape_inference.infer_shapes(model, strict_mode=True)
     onnx.save(model, path)
 
 
