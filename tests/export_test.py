@@ -124,3 +124,22 @@ def test_fixed_batch_export_has_static_shapes_and_matches_jax(tmp_path):
                         "--size", "64x96", "--batch", "0", "--out", str(tmp_path / "m")],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "--batch must be a positive integer" in r.stderr
+
+
+def test_onnx_export_cli_prints_its_result_not_the_converters_noise(tmp_path):
+    import importlib.util
+
+    missing = [m for m in ("jax2onnx", "onnx", "onnxruntime")
+               if importlib.util.find_spec(m) is None]
+    if missing:
+        pytest.skip(f"optional extra for onnx export not installed (missing {missing})")
+    # a fresh process: jax2onnx reports its plugins once, at its first conversion
+    r = subprocess.run([sys.executable, "-m", "asymloc_jax.export", "--model",
+                        "asymloc-xfeat-s50k", "--size", "64x96", "--format", "onnx",
+                        "--out", str(tmp_path / "m.onnx")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "wrote" in r.stdout and "max |diff|" in r.stdout
+    # before: one traceback per Equinox plugin (Equinox is left out on purpose), one
+    # warning per shape constant, one onnxruntime shape-merge warning per NCHW tensor
+    for noise in ("equinox", "Traceback", "Skipping serialization", "MergeShapeInfo"):
+        assert noise not in r.stderr, noise

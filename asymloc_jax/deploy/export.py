@@ -27,6 +27,7 @@ printed.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 
@@ -71,17 +72,44 @@ TFLITE_HINT = ("TFLite export needs the optional extra (its own environment, ~2.
                "pip install -r requirements-tflite.txt")
 
 
+class _MissingEquinox(logging.Filter):
+    """Drops jax2onnx's report, with a traceback, of each Equinox plugin it cannot import:
+    Equinox is left out on purpose (the Linen networks need none of them), and the 50
+    tracebacks buried the export's own output."""
+
+    def filter(self, record):
+        return "No module named 'equinox'" not in record.getMessage()
+
+
 def export_onnx(extractor, height, width, path, batch=None):
     """Writes the dense network as ONNX (input "images" [B, H, W, 1], symbolic B unless
     `batch` fixes it)."""
+    plugins, quiet = logging.getLogger("jax2onnx.plugins.plugin_system"), _MissingEquinox()
+    plugins.addFilter(quiet)
+    try:
+        return _export_onnx(extractor, height, width, path, batch)
+    finally:
+        plugins.removeFilter(quiet)
+
+
+def _export_onnx(extractor, height, width, path, batch):
     try:
         import onnx
         from jax2onnx import to_onnx
     except ImportError as e:
         raise ImportError(f"{ONNX_HINT} ({e})") from e
-    model = to_onnx(dense_fn(extractor), [("B" if batch is None else batch, height, width, 1)],
-                    model_name="asymloc_dense", input_names=["images"],
-                    output_names=["score", "descriptors"])
+    # onnx_ir warns once per shape constant whose value type it leaves out of the
+    # value_info ("Skipping serialization"); the value_info is re-inferred below anyway
+    serde = logging.getLogger("onnx_ir.serde")
+    level = serde.level
+    serde.setLevel(logging.ERROR)
+    try:
+        model = to_onnx(dense_fn(extractor),
+                        [("B" if batch is None else batch, height, width, 1)],
+                        model_name="asymloc_dense", input_names=["images"],
+                        output_names=["score", "descriptors"])
+    finally:
+        serde.setLevel(level)
     # jax2onnx 0.17.1 keeps the NHWC shape in the value_info of tensors its layout pass
     # made NCHW, and onnxruntime then warns on every session that it cannot merge them:
     # drop the intermediate shapes and let ONNX infer them from the nodes (strictly, so
