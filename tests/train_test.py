@@ -165,7 +165,10 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule, ca
     capsys.readouterr()
     resumed, _ = _run(cfg(), tmp_path / "b")
     assert re.search(r"resumed student at step 2 from \S+ckpt", capsys.readouterr().out)
-    chex.assert_trees_all_close(jax.device_get(full), jax.device_get(resumed), atol=1e-6)
+    # bit for bit: on one machine a run resumed from its checkpoint is the uninterrupted
+    # run exactly (XLA's CPU code may differ between CPU types, so runs on different
+    # machines need not be)
+    chex.assert_trees_all_equal(jax.device_get(full), jax.device_get(resumed))
     recs = [json.loads(l) for l in open(tmp_path / "b" / "metrics.jsonl")]
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3]
     want = [_half_cosine(1e-3, i, 3) for i in range(3)] if schedule == "cosine" else [
