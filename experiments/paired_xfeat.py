@@ -52,7 +52,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
 import results_xfeat as rx  # noqa: E402
 import tables_xfeat as tx  # noqa: E402
-from asymloc_jax import data  # noqa: E402
+from asymloc_jax import data, outputs  # noqa: E402
 from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
 from asymloc_jax.evaluation import report  # noqa: E402
 from asymloc_jax.models import shipped  # noqa: E402
@@ -313,15 +313,6 @@ def load_record(path):
     return record
 
 
-def save_record(record, path):
-    """Written whole or not at all (a temporary file renamed over the record)."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def record_arms(record):
     """An ablation record -> (arms, twin_diffs, notes) as report.ablation_figure takes
     them (notes: {label: "paper X"} for the arms with a recorded paper number)."""
@@ -478,8 +469,9 @@ def main(argv=None):
                 record = new if old is None else merge_ablation_record(old, new)
             except ValueError as e:
                 ap.error(f"--ablations {a.ablations}: {e}")
-            save_record(record, a.ablations)
+            outputs.write_json(a.ablations, record)  # whole or not at all
             arms, twin_d, notes = record_arms(record)
+            title = record.get("title") or title  # the record's, as when redrawn alone
         if a.figure:
             report.ablation_figure(arms, twin_d, a.figure, title=title,
                                    notes=notes if a.ablations else None)
