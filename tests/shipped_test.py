@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from asymloc_jax.deploy import extractor as api
 from asymloc_jax.models import presets as models
@@ -45,6 +46,30 @@ def test_ship_a_finished_workdir(tmp_path, monkeypatch):
     assert shipped.card("sp-shipped")["name"] == "sp-shipped"
     e = api.load_extractor("sp-shipped")
     assert e.info["preset"] == "superpoint-s60k"
+
+
+def test_ship_records_the_workdirs_validation_without_per_pair_records(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
+    wd = tmp_path / "run"
+    v = models.init_variables("superpoint-s60k", seed=2)
+    shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
+                                "steps": 3, "metrics": {}}, directory=str(wd / "export"))
+    with pytest.raises(SystemExit):  # nothing evaluated yet: refused, nothing shipped
+        shipped.main(["--from", str(wd), "--name", "sp-val", "--validation"])
+    assert not shipped.has_weights("sp-val")
+    cached = {"keypoints=subpixel,ransac_orders=16": {"val (2 pairs)": {
+        "st": {"acc@3": 0.123456, "num_pairs": 2, "pairs": [{"seq": "a"}, {"seq": "b"}]},
+        "ss": {"mma@3": 2 / 3, "num_pairs": 2, "pairs": []}}}}
+    (wd / "heldout_eval.json").write_text(json.dumps(cached))
+    shipped.main(["--from", str(wd), "--name", "sp-val", "--validation"])
+    assert shipped.card("sp-val")["validation"] == {
+        "keypoints=subpixel,ransac_orders=16": {"val (2 pairs)": {
+            "st": {"acc@3": 0.1235, "num_pairs": 2}, "ss": {"mma@3": 0.6667, "num_pairs": 2}}}}
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(SystemExit):
+        shipped.main(["--from", str(wd), "--name", "sp-bad", "--validation", str(bad)])
+    assert not shipped.has_weights("sp-bad")
 
 
 def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):

@@ -133,6 +133,22 @@ def ship_workdir(workdir, name, note="", extra=None, directory=None):
     return card
 
 
+def validation_summary(evaluations, digits=4):
+    """A workdir's cached evaluations ({protocol key: {set: {pairing: metrics}}}, the
+    heldout_eval.json that experiments/paired_xfeat.py writes) -> the same without the
+    per-pair records, floats rounded to `digits`, for a card's "validation" block."""
+    def metrics(m):
+        return {k: round(v, digits) if isinstance(v, float) else v
+                for k, v in m.items() if k != "pairs"}
+    try:
+        return {key: {s: {pairing: metrics(m) for pairing, m in rows.items()}
+                      for s, rows in sets.items()}
+                for key, sets in evaluations.items()}
+    except (AttributeError, TypeError) as e:
+        raise ValueError("not a cached evaluation ({protocol: {set: {pairing: metrics}}}, "
+                         f"the heldout_eval.json of a workdir): {e}") from None
+
+
 def main(argv=None):
     import argparse
 
@@ -143,15 +159,29 @@ def main(argv=None):
     ap.add_argument("--note", default="")
     ap.add_argument("--evaluation", default=None,
                     help="JSON file with evaluation results to record in the card")
+    ap.add_argument("--validation", nargs="?", const="", default=None, metavar="JSON",
+                    help="record the workdir's cached evaluations (its heldout_eval.json, "
+                         "or this file) without per-pair records as the card's "
+                         "validation block")
     a = ap.parse_args(argv)
     if a.workdir:
         if not a.name:
             ap.error("--from needs --name")
-        extra = None
+        extra = {}
         if a.evaluation:
             with open(a.evaluation) as f:
-                extra = {"evaluation": json.load(f)}
-        ship_workdir(a.workdir, a.name, a.note, extra)
+                extra["evaluation"] = json.load(f)
+        if a.validation is not None:
+            path = a.validation or os.path.join(a.workdir, "heldout_eval.json")
+            if not os.path.exists(path):
+                ap.error(f"--validation: {path} does not exist (evaluate the workdir "
+                         "with experiments/paired_xfeat.py first)")
+            with open(path) as f:
+                try:
+                    extra["validation"] = validation_summary(json.load(f))
+                except ValueError as e:
+                    ap.error(f"--validation {path}: {e}")
+        ship_workdir(a.workdir, a.name, a.note, extra or None)
         print(f"shipped {a.name} -> {WEIGHTS_DIR}")
     for n in names():
         c = card(n)
