@@ -36,12 +36,17 @@ def test_every_shipped_model_loads_and_has_a_card():
     assert set(shipped.names()) <= listed
 
 
-def test_ship_a_finished_workdir(tmp_path, monkeypatch):
-    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
-    wd = tmp_path / "run"
+def _finished_workdir(wd):
+    """A workdir holding an exported (untrained) SuperPoint student, as training leaves it."""
     v = models.init_variables("superpoint-s60k", seed=2)
     shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
                                 "steps": 3, "metrics": {}}, directory=str(wd / "export"))
+    return wd
+
+
+def test_ship_a_finished_workdir(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
+    wd = _finished_workdir(tmp_path / "run")
     shipped.main(["--from", str(wd), "--name", "sp-shipped"])
     assert shipped.card("sp-shipped")["name"] == "sp-shipped"
     e = api.load_extractor("sp-shipped")
@@ -50,10 +55,7 @@ def test_ship_a_finished_workdir(tmp_path, monkeypatch):
 
 def test_ship_records_the_workdirs_validation_without_per_pair_records(tmp_path, monkeypatch):
     monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
-    wd = tmp_path / "run"
-    v = models.init_variables("superpoint-s60k", seed=2)
-    shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
-                                "steps": 3, "metrics": {}}, directory=str(wd / "export"))
+    wd = _finished_workdir(tmp_path / "run")
     with pytest.raises(SystemExit):  # nothing evaluated yet: refused, nothing shipped
         shipped.main(["--from", str(wd), "--name", "sp-val", "--validation"])
     assert not shipped.has_weights("sp-val")
