@@ -55,10 +55,19 @@ def _once(fn):
     return time.perf_counter() - t
 
 
+def _after_switch(fn):
+    """One untimed call, then the timed one: the first call after the other framework's
+    pays for that framework's worker threads, which still wait actively on the two
+    cores (torch's libgomp; 2026-12-22: JAX's first call after torch 36 ms, the next 30)."""
+    _once(fn)
+    return _once(fn)
+
+
 def main(rounds=15):
-    """JAX and PyTorch calls alternate round by round (this VM's speed drifts over
-    seconds, so timing one block after the other biases the ratio); medians of each and
-    the median of the per-round ratios are reported."""
+    """JAX and PyTorch alternate round by round (this VM's speed drifts over seconds, so
+    timing one block after the other biases the ratio); in each round each framework is
+    called twice and the second call timed (`_after_switch`); medians of each and the
+    median of the per-round ratios are reported."""
     print(header())
     v = xfeat.pretrained_variables()
     net = XFeatNet()
@@ -82,7 +91,7 @@ def main(rounds=15):
                 for fn in fns:  # warm up / compile
                     for _ in range(3):
                         _once(fn)
-                ts = [[_once(fn) for fn in fns] for _ in range(rounds)]
+                ts = [[_after_switch(fn) for fn in fns] for _ in range(rounds)]
             tj = float(np.median([t[0] for t in ts])) * 1e3
             if m is None:
                 print(f"batch {b} | jax   | {name:16s} | {tj:8.1f} ms")
