@@ -19,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from asymloc_jax.models import xfeat  # noqa: E402
+from asymloc_jax.nets import native  # noqa: E402
 from asymloc_jax.nets.xfeat import XFeatNet  # noqa: E402
 from benchmarks.common import header  # noqa: E402
 
@@ -67,39 +68,48 @@ def main(rounds=15):
     """JAX and PyTorch alternate round by round (this VM's speed drifts over seconds, so
     timing one block after the other biases the ratio); in each round each framework is
     called twice and the second call timed (`_after_switch`); medians of each and the
-    median of the per-round ratios are reported."""
+    median of the per-round ratios are reported. JAX runs twice per round: as shipped
+    (the native few-channel convolution kernel where it builds, nets/native.py, and the
+    CPU glue formulations, `fast_glue`) and as plain XLA ops (`native_convs="xla",
+    fast_glue=False`: what the exports run), the baseline of both."""
     print(header())
     v = xfeat.pretrained_variables()
-    net = XFeatNet()
-    bb = jax.jit(net.apply)
-    dc = jax.jit(jax.vmap(functools.partial(xfeat.detect_and_compute, top_k=4096),
-                          in_axes=(None, 0)))
+    ok, why = native.available()
+    print("native stem kernel: " + ("built" if ok else f"unavailable ({why})"))
+    nets = {"auto": XFeatNet(), "plain": XFeatNet(native_convs="xla", fast_glue=False)}
+    modes = tuple(nets)
+    bbs = {m: jax.jit(n.apply) for m, n in nets.items()}
+    dcs = {m: jax.jit(jax.vmap(functools.partial(xfeat.detect_and_compute, top_k=4096,
+                                                 net=n), in_axes=(None, 0)))
+           for m, n in nets.items()}
     torch, m = torch_model()
     if m is None:
         print("torch not installed: PyTorch rows skipped")
     for b in (1, 8):
         x = jnp.asarray(image(b))[..., None]
-        cases = {"backbone": [lambda: bb(v, x)],
-                 "detectAndCompute": [lambda: dc(v, x)]}
+        cases = {"backbone": {k: (lambda f=f: f(v, x)) for k, f in bbs.items()},
+                 "detectAndCompute": {k: (lambda f=f: f(v, x)) for k, f in dcs.items()}}
         if m is not None:
             xt = torch.from_numpy(image(b))[:, None]
-            cases["backbone"].append(lambda: m.net(xt))
-            cases["detectAndCompute"].append(lambda: m.detectAndCompute(xt, top_k=4096))
+            cases["backbone"]["torch"] = lambda: m.net(xt)
+            cases["detectAndCompute"]["torch"] = lambda: m.detectAndCompute(xt, top_k=4096)
         for name, fns in cases.items():
             ctx = torch.inference_mode() if m is not None else contextlib.nullcontext()
             with ctx:
-                for fn in fns:  # warm up / compile
+                for fn in fns.values():  # warm up / compile
                     for _ in range(3):
                         _once(fn)
-                ts = [[_after_switch(fn) for fn in fns] for _ in range(rounds)]
-            tj = float(np.median([t[0] for t in ts])) * 1e3
-            if m is None:
-                print(f"batch {b} | jax   | {name:16s} | {tj:8.1f} ms")
-                continue
-            tt = float(np.median([t[1] for t in ts])) * 1e3
-            ratio = float(np.median([t[0] / t[1] for t in ts]))
-            print(f"batch {b} | jax   | {name:16s} | {tj:8.1f} ms | torch {tt:8.1f} ms | "
-                  f"{ratio:.2f}x torch (median of {rounds} alternating rounds)")
+                ts = [{k: _after_switch(fn) for k, fn in fns.items()} for _ in range(rounds)]
+            for k in modes:
+                label = "jax" if k == "auto" else "jax, plain XLA"
+                tj = float(np.median([t[k] for t in ts])) * 1e3
+                row = f"batch {b} | {label:14s} | {name:16s} | {tj:8.1f} ms"
+                if m is not None:
+                    tt = float(np.median([t["torch"] for t in ts])) * 1e3
+                    ratio = float(np.median([t[k] / t["torch"] for t in ts]))
+                    row += (f" | torch {tt:8.1f} ms | {ratio:.2f}x torch "
+                            f"(median of {rounds} alternating rounds)")
+                print(row)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import pytest
 
 from asymloc_jax.models import presets as models
+from asymloc_jax.nets import native
 from asymloc_jax.nets.layers import count_macs
 
 
@@ -37,6 +38,9 @@ def test_student_size_within_5_percent_and_teacher_dim(name):
                                         ("xfeat-s170k-s2d", (1, 256, 256, 1))])
 def test_analytic_macs_agree_with_xla_cost_analysis(name, shape):
     net, _ = models.build(name)
+    # XLA's own convolutions: its cost analysis does not see into the CPU kernel's
+    # custom calls (nets/native.py)
+    net = native.without_kernel(net)
     v = models.init_variables(name)
     macs = count_macs(net, v, shape)
     cost = jax.jit(net.apply).lower(v, jnp.zeros(shape)).compile().cost_analysis()

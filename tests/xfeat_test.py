@@ -91,12 +91,13 @@ def test_missing_weights_error_says_how_to_install(monkeypatch):
 
 
 @pytest.mark.parametrize("src,dst", [((5, 7), (20, 28)), ((6, 8), (12, 16)), ((5, 7), (3, 4)),
-                                     ((4, 4), (13, 9))])
-def test_upsample_bilinear_matches_opencv_inter_linear(src, dst):
+                                     ((4, 4), (13, 9)), ((1, 3), (3, 9))])
+@pytest.mark.parametrize("slices", [False, True])
+def test_upsample_bilinear_matches_opencv_inter_linear(src, dst, slices):
     from asymloc_jax.nets.xfeat import upsample_bilinear
 
     x = np.random.default_rng(0).normal(size=(2, *src, 3)).astype(np.float32)
-    got = np.asarray(upsample_bilinear(jnp.asarray(x), dst))
+    got = np.asarray(upsample_bilinear(jnp.asarray(x), dst, slices=slices))
     for b in range(2):
         for c in range(3):
             ref = cv2.resize(x[b, ..., c], (dst[1], dst[0]), interpolation=cv2.INTER_LINEAR)
@@ -119,6 +120,38 @@ def test_shifted_conv_equals_lax_conv(cin, k, stride, pad):
         x, w, *args, dimension_numbers=("NHWC", "HWIO", "NHWC")) ** 2))(w)
     g = jax.grad(lambda w: jnp.sum(shifted_conv(x, w, *args) ** 2))(w)
     np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-3)
+
+
+def test_block_mean_and_pointwise_conv_equal_their_numpy_definitions():
+    from asymloc_jax.nets.layers import block_mean, pointwise_conv
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, 8, 12, 3)).astype(np.float32)
+    ref = x.reshape(2, 2, 4, 3, 4, 3).mean(axis=(2, 4))
+    np.testing.assert_allclose(block_mean(jnp.asarray(x), 4), ref, atol=1e-6)
+    with pytest.raises(ValueError, match="multiples of 4, got 8x10"):
+        block_mean(jnp.zeros((1, 8, 10, 1)), 4)
+    w = rng.normal(size=(1, 1, 3, 5)).astype(np.float32)
+    got = pointwise_conv(jnp.asarray(x), jnp.asarray(w), (1, 1), ((0, 0), (0, 0)))
+    np.testing.assert_allclose(got, np.einsum("bhwc,co->bhwo", x, w[0, 0]), atol=1e-5)
+    with pytest.raises(ValueError, match="1x1 stride-1 kernel"):
+        pointwise_conv(jnp.asarray(x), jnp.zeros((3, 3, 3, 5)), (1, 1), ((1, 1), (1, 1)))
+    with pytest.raises(ValueError, match="zero padding"):
+        pointwise_conv(jnp.asarray(x), jnp.asarray(w), (1, 1), ((1, 1), (0, 0)))
+
+
+@pytest.mark.parametrize("preset", ["xfeat", "xfeat-s170k-s2d"])
+def test_cpu_formulations_give_the_plain_networks_outputs(preset):
+    from asymloc_jax.models import presets
+
+    net, _ = presets.build(preset)
+    v = presets.init_variables(preset, seed=1, size=(64, 96))
+    x = jnp.asarray(np.random.default_rng(2).uniform(size=(2, 64, 96, 1)), jnp.float32)
+    got = jax.jit(net.apply)(v, x)
+    plain = net.clone(fast_glue=False, shifted_small_convs=False, native_convs="xla")
+    ref = jax.jit(plain.apply)(v, x)
+    for k in ref:
+        np.testing.assert_allclose(got[k], ref[k], atol=1e-4, rtol=1e-4)
 
 
 def test_s2d_stem_is_local_to_4x4_blocks_and_counts_its_macs():

@@ -37,12 +37,17 @@ import numpy as np
 
 from asymloc_jax import cli, outputs
 from asymloc_jax.cli import BadInput
+from asymloc_jax.nets import native
 
 
 def dense_fn(extractor):
     fam, net, v = extractor.family, extractor.net, extractor.variables
-    if getattr(net, "shifted_small_convs", False):  # plain Conv ops for edge runtimes
+    # plain Conv ops for edge runtimes: no slice sums, no custom call
+    if getattr(net, "shifted_small_convs", False):
         net = net.clone(shifted_small_convs=False)
+    if getattr(net, "fast_glue", False):
+        net = net.clone(fast_glue=False)
+    net = native.without_kernel(net)
 
     def f(images):
         d = fam.dense(net, net.apply(v, images))

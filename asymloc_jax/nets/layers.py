@@ -58,6 +58,38 @@ def shifted_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilat
     return out
 
 
+def pointwise_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                   dimension_numbers=None, feature_group_count=1, precision=None):
+    """lax.conv_general_dilated for a 1x1, stride-1, unpadded NHWC x HWIO convolution,
+    written as one matmul over the channel axis (XLA's CPU dot runs a 60x80x64 -> 64
+    layer in about 0.5 ms where its convolution takes 0.8; benchmarks/README.md)."""
+    del dimension_numbers, precision
+    if rhs.shape[:2] != (1, 1) or tuple(window_strides) != (1, 1):
+        raise ValueError(f"pointwise_conv needs a 1x1 stride-1 kernel, got {rhs.shape[:2]} "
+                         f"stride {tuple(window_strides)}")
+    if isinstance(padding, str) or any(v != 0 for p in padding for v in p):
+        raise ValueError(f"pointwise_conv needs zero padding, got {padding!r}")
+    for d in (lhs_dilation, rhs_dilation):
+        if d is not None and any(v != 1 for v in d):
+            raise ValueError("pointwise_conv supports no dilation")
+    if feature_group_count != 1:
+        raise ValueError("pointwise_conv supports no grouped convolution")
+    return jnp.dot(lhs, rhs[0, 0])
+
+
+def block_mean(x, block):
+    """[B, H, W, C] -> [B, H/b, W/b, C], the mean of each b x b block (= nn.avg_pool with
+    window and stride b), as sums of b row slices then b column slices: about 6x faster
+    than XLA's CPU reduce-window over a 480x640 image."""
+    b, h, w, c = x.shape
+    if h % block or w % block:
+        raise ValueError(f"block_mean needs H, W multiples of {block}, got {h}x{w}")
+    y = x.reshape(b, h // block, block, w * c)
+    y = sum(y[:, :, i] for i in range(block))
+    y = y.reshape(b, h // block, w // block, block, c)
+    return sum(y[:, :, :, i] for i in range(block)) / (block * block)
+
+
 def batch_norm(train, affine=True, name=None):
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
                         use_scale=affine, use_bias=affine, name=name)

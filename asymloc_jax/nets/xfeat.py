@@ -7,13 +7,17 @@ keep the 64-D descriptor so they match the teacher with MNN. BasicLayer = conv (
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from asymloc_jax.sampling import l2_normalize
-from asymloc_jax.nets.layers import batch_norm, conv, shifted_conv, space_to_depth
+from asymloc_jax.nets import native
+from asymloc_jax.nets.layers import (batch_norm, block_mean, conv, pointwise_conv, shifted_conv,
+                                     space_to_depth)
 
 
 def instance_norm(x, eps=1e-5):
@@ -41,14 +45,41 @@ def interp_matrix(n_out, n_in):
     return m
 
 
-def upsample_bilinear(x, size):
+def _upsample_axis(x, r, axis):
+    """Integer-factor r bilinear upsampling of one axis (align_corners=False, clamped).
+
+    Output sample r * i + k reads input coordinate i + o_k, o_k = (k + 0.5) / r - 0.5 in
+    (-0.5, 0.5): a blend of x[i] with its previous (o_k < 0) or next (o_k > 0) sample,
+    the image's edge sample repeated past its ends (= the coordinate clamp). Slices,
+    one multiply-add per phase and an interleave: no gather, no matmul.
+    """
+    n = x.shape[axis]
+    sl = functools.partial(jax.lax.slice_in_dim, x, axis=axis)
+    prev = jnp.concatenate([sl(0, 1), sl(0, n - 1)], axis=axis)
+    nxt = jnp.concatenate([sl(1, n), sl(n - 1, n)], axis=axis)
+    phases = []
+    for k in range(r):
+        o = (k + 0.5) / r - 0.5
+        phases.append(prev * -o + x * (1 + o) if o < 0 else x * (1 - o) + nxt * o)
+    y = jnp.stack(phases, axis=axis + 1)
+    return y.reshape(x.shape[:axis] + (n * r,) + x.shape[axis + 1:])
+
+
+def upsample_bilinear(x, size, slices=False):
     """align_corners=False bilinear resize of [B, h, w, C] to (H, W) (no antialias).
 
-    Written as two small matmuls with constant weights rather than jax.image.resize, so
-    it never needs the batch size as a constant (symbolic-batch ONNX/StableHLO export).
+    Two constant-matrix products; with `slices`, integer factors (XFeat's x2 and x4 at
+    any input that is a multiple of 32) are per-phase blends of shifted slices instead
+    (`_upsample_axis`), 5x faster under XLA on CPU. Neither needs the batch size as a
+    constant (symbolic-batch ONNX/StableHLO export).
     """
     _, h, w, _ = x.shape
-    x = jnp.einsum("Hh,bhwc->bHwc", interp_matrix(size[0], h), x)
+    if slices and size[0] % h == 0:
+        x = _upsample_axis(x, size[0] // h, 1)
+    else:
+        x = jnp.einsum("Hh,bhwc->bHwc", interp_matrix(size[0], h), x)
+    if slices and size[1] % w == 0:
+        return _upsample_axis(x, size[1] // w, 2)
     return jnp.einsum("Ww,bhwc->bhWc", interp_matrix(size[1], w), x)
 
 
@@ -57,12 +88,23 @@ class BasicLayer(nn.Module):
     kernel: int = 3
     stride: int = 1
     shifted_small_convs: bool = True
+    native_convs: str = "auto"
+    fast_glue: bool = False
 
     @nn.compact
     def __call__(self, x, train=False):
         pad = 1 if self.kernel == 3 else 0
-        # 1-4 input channels at full resolution: XLA's CPU conv is slow there
-        fn = shifted_conv if self.shifted_small_convs and x.shape[-1] <= 4 else None
+        # few channels at full resolution: XLA's CPU conv is slow there. The native
+        # kernel where it applies (nets/native.py), else shifted-slice sums for 1-4
+        # input channels, else XLA's own.
+        fn = None
+        if self.kernel == 3 and native.use_kernel(self.native_convs, x.shape[-1],
+                                                  self.features):
+            fn = native.small_conv
+        elif self.shifted_small_convs and x.shape[-1] <= 4:
+            fn = shifted_conv
+        elif self.kernel == 1 and self.fast_glue:
+            fn = pointwise_conv
         x = conv(self.features, self.kernel, self.stride, pad, bias=False, name="conv",
                  conv_fn=fn)(x)
         x = batch_norm(train, affine=False, name="bn")(x)
@@ -88,6 +130,16 @@ class XFeatNet(nn.Module):
     # shifted-slice sums for the 1-4 channel convolutions (faster on CPU; export turns
     # this off so edge runtimes see plain Conv ops)
     shifted_small_convs: bool = True
+    # the compiled few-channel CPU convolution (nets/native.py) for the 3x3 layers of at
+    # most 24 input and 8-32 output channels (XFeat's stem and block2, the students'
+    # small layers): "auto" (where it builds), "native" (raise where it cannot), "xla"
+    # (never; exports and multi-device training use this)
+    native_convs: str = "auto"
+    # XLA-on-CPU formulations of the glue between the layers, same results up to float
+    # reassociation: 1x1 convolutions as matmuls, the stem's 4x4 average pool as slice
+    # sums, the fusion's x2 / x4 upsampling as slice blends (exports turn this off, so
+    # edge runtimes see Conv / AveragePool and the matrix upsampling they were timed on)
+    fast_glue: bool = True
     # "xfeat": the official full-resolution stem (block1: four 3x3 layers at H, H/2, H/2,
     # H/4, 1-8 channels there); "s2d": a latency stem, the image's 4x4 pixel blocks as
     # 16 channels at H/4 (space_to_depth) then `stem_convs` 3x3 layers of block1[-1]
@@ -121,49 +173,54 @@ class XFeatNet(nn.Module):
         x = images if images.shape[-1] == 1 else jnp.mean(images, axis=-1, keepdims=True)
         x = jax.lax.stop_gradient(instance_norm(x))
         b1 = self.block1
+        native.check_mode(self.native_convs)
+        Layer = functools.partial(BasicLayer, shifted_small_convs=self.shifted_small_convs,
+                                  native_convs=self.native_convs, fast_glue=self.fast_glue)
+        pw = pointwise_conv if self.fast_glue else None
         if self.stem == "xfeat":
             y = x
             for i, (ch, st) in enumerate(zip(b1, (1, 2, 1, 2))):
-                y = BasicLayer(ch, 3, st, self.shifted_small_convs,
-                               name=f"block1_{i}")(y, train)
-            s = nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4))
+                y = Layer(ch, 3, st, name=f"block1_{i}")(y, train)
+            s = (block_mean(x, 4) if self.fast_glue
+                 else nn.avg_pool(x, window_shape=(4, 4), strides=(4, 4)))
         elif self.stem == "s2d":
             if self.stem_convs < 0:
                 raise ValueError(f"stem_convs must be >= 0, got {self.stem_convs}")
             y = s = space_to_depth(x, 4)
             for i in range(self.stem_convs):
-                y = BasicLayer(b1[-1], 3, 1, name=f"stem_{i}")(y, train)
+                y = Layer(b1[-1], 3, 1, name=f"stem_{i}")(y, train)
             y = y if self.stem_convs else 0.0  # 0 layers: the linear skip alone
         else:
             raise ValueError(f"unknown XFeat stem {self.stem!r}; known: xfeat, s2d")
-        s = conv(b1[-1], 1, name="skip1")(s)
+        s = conv(b1[-1], 1, name="skip1", conv_fn=pw)(s)
         x2 = y + s
         for i in range(self.block2_layers):
-            x2 = BasicLayer(self.block2, 3, 1, name=f"block2_{i}")(x2, train)
-        x3 = BasicLayer(self.block3, 3, 2, name="block3_0")(x2, train)
-        x3 = BasicLayer(self.block3, 3, 1, name="block3_1")(x3, train)
-        x3 = BasicLayer(self.block3, 1, 1, name="block3_2")(x3, train)
-        x4 = BasicLayer(self.block3, 3, 2, name="block4_0")(x3, train)
+            x2 = Layer(self.block2, 3, 1, name=f"block2_{i}")(x2, train)
+        x3 = Layer(self.block3, 3, 2, name="block3_0")(x2, train)
+        x3 = Layer(self.block3, 3, 1, name="block3_1")(x3, train)
+        x3 = Layer(self.block3, 1, 1, name="block3_2")(x3, train)
+        x4 = Layer(self.block3, 3, 2, name="block4_0")(x3, train)
         for i in range(1, self.block4_layers):
-            x4 = BasicLayer(self.block3, 3, 1, name=f"block4_{i}")(x4, train)
-        x5 = BasicLayer(self.block5, 3, 2, name="block5_0")(x4, train)
+            x4 = Layer(self.block3, 3, 1, name=f"block4_{i}")(x4, train)
+        x5 = Layer(self.block5, 3, 2, name="block5_0")(x4, train)
         for i in range(1, self.block5_layers):
-            x5 = BasicLayer(self.block5, 3, 1, name=f"block5_{i}")(x5, train)
-        x5 = BasicLayer(self.block3, 1, 1, name="block5_3")(x5, train)
+            x5 = Layer(self.block5, 3, 1, name=f"block5_{i}")(x5, train)
+        x5 = Layer(self.block3, 1, 1, name="block5_3")(x5, train)
         size = x3.shape[1:3]
-        f = x3 + upsample_bilinear(x4, size) + upsample_bilinear(x5, size)
+        up = functools.partial(upsample_bilinear, size=size, slices=self.fast_glue)
+        f = x3 + up(x4) + up(x5)
         for i in range(self.fusion_layers):
-            f = BasicLayer(self.fusion, 3, 1, name=f"fusion_{i}")(f, train)
-        feats = conv(self.desc_dim, 1, name="fusion_2")(f)
+            f = Layer(self.fusion, 3, 1, name=f"fusion_{i}")(f, train)
+        feats = conv(self.desc_dim, 1, name="fusion_2", conv_fn=pw)(f)
         h = feats
         for i in range(self.head_layers):
-            h = BasicLayer(self.head, 1, 1, name=f"heatmap_{i}")(h, train)
-        reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2")(h))
+            h = Layer(self.head, 1, 1, name=f"heatmap_{i}")(h, train)
+        reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2", conv_fn=pw)(h))
         reliability = jax.lax.index_in_dim(reliability, 0, -1, keepdims=False)
         k = space_to_depth(x, 8)
         for i in range(self.kpt_layers):
-            k = BasicLayer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
-        cell_logits = conv(65, 1, name="keypoint_3")(k)
+            k = Layer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
+        cell_logits = conv(65, 1, name="keypoint_3", conv_fn=pw)(k)
         desc = l2_normalize(feats)
         return {"feats": feats, "descriptors": desc, "cell_logits": cell_logits,
                 "reliability": reliability}

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from asymloc_jax import cli, data, outputs
 from asymloc_jax.train import checkpointing, distributed
 from asymloc_jax.models import presets as models
+from asymloc_jax.nets import native
 from asymloc_jax.train import sharding
 from asymloc_jax.models import shipped
 from asymloc_jax.train import train_step as ts
@@ -167,6 +168,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
             raise ValueError("student and teacher descriptor dimensions differ")
         teacher_vars = load_teacher(cfg, workdir)
     mesh = mesh or sharding.make_mesh()
+    if mesh.devices.size > 1:  # the CPU kernel is a custom call, which GSPMD cannot split
+        net, teacher_net = native.without_kernel(net), native.without_kernel(teacher_net)
     main = distributed.is_main()
     rows = sharding.local_rows(mesh, cfg.data.batch_size)
     opt_cfg = cfg.opt if not is_teacher else cfg.teacher_opt
