@@ -47,6 +47,7 @@ def numpy_conv(x, w, stride, pad):
     (8, 24, 3, (2, 2), ((1, 1), (1, 1)), (15, 17)),  # odd sizes, stride 2
     (24, 24, 3, (1, 1), ((1, 1), (1, 1)), (9, 14)),
     (16, 32, 3, (1, 2), ((0, 2), (1, 0)), (10, 12)),  # asymmetric stride and padding
+    (40, 40, 3, (2, 2), ((1, 1), (1, 1)), (12, 21)),  # the widest it takes
     (3, 16, 1, (1, 1), ((0, 0), (0, 0)), (5, 7)),     # 1x1
     (5, 16, 3, (1, 1), ((0, 0), (0, 0)), (3, 3)),     # a single output pixel, no border
 ])
@@ -84,9 +85,9 @@ def test_small_conv_gradient_is_lax_convs_and_vmap_runs_per_image():
 
 
 def test_small_conv_refuses_shapes_it_is_not_written_for():
-    x = jnp.zeros((1, 8, 8, 32))
-    with pytest.raises(ValueError, match="does not support 32 -> 8 channels"):
-        native.small_conv(x, jnp.zeros((3, 3, 32, 8)), (1, 1), ((1, 1), (1, 1)))
+    x = jnp.zeros((1, 8, 8, 48))
+    with pytest.raises(ValueError, match="does not support 48 -> 8 channels"):
+        native.small_conv(x, jnp.zeros((3, 3, 48, 8)), (1, 1), ((1, 1), (1, 1)))
     with pytest.raises(ValueError, match="does not support 8 -> 12 channels"):
         native.small_conv(x[..., :8], jnp.zeros((3, 3, 8, 12)), (1, 1), ((1, 1), (1, 1)))
     with pytest.raises(ValueError, match="explicit padding"):
@@ -96,7 +97,8 @@ def test_small_conv_refuses_shapes_it_is_not_written_for():
                           rhs_dilation=(2, 2))
     with pytest.raises(ValueError, match="unknown native_convs mode 'fast'; known: auto"):
         native.check_mode("fast")
-    assert native.supports(8, 24) and not native.supports(8, 4) and not native.supports(25, 8)
+    assert native.supports(8, 24) and native.supports(40, 40)
+    assert not native.supports(8, 4) and not native.supports(41, 8) and not native.supports(8, 48)
 
 
 def test_library_build_errors_name_the_problem(tmp_path, monkeypatch):

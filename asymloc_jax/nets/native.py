@@ -2,7 +2,7 @@
 
 XLA's CPU convolution is slow when both channel counts are small: XFeat's full-resolution
 stem (4 -> 8 and 8 -> 8 channels at 240x320, 8 -> 24 at 120x160), its 24-channel block2,
-and the students' 8-24 channel layers. `kernels/small_conv.cc` computes those 3x3 layers
+and the students' 8-40 channel layers. `kernels/small_conv.cc` computes those 3x3 layers
 directly, one 8-float register per 8 output channels per pixel, sharing rows with XLA's
 intra-op thread pool (benchmarks/README.md has the timings).
 
@@ -43,7 +43,7 @@ SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels", "sm
 TARGET = "asymloc_small_conv"
 MODES = ("auto", "native", "xla")
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-fPIC", "-shared", "-w")
-MAX_CIN, COUT_STEP, MAX_COUT = 24, 8, 32
+MAX_CIN, COUT_STEP, MAX_COUT = 40, 8, 40
 
 
 class NativeKernelError(RuntimeError):

@@ -131,7 +131,7 @@ class XFeatNet(nn.Module):
     # this off so edge runtimes see plain Conv ops)
     shifted_small_convs: bool = True
     # the compiled few-channel CPU convolution (nets/native.py) for the 3x3 layers of at
-    # most 24 input and 8-32 output channels (XFeat's stem and block2, the students'
+    # most 40 input and 8-40 output channels (XFeat's stem and block2, the students'
     # small layers): "auto" (where it builds), "native" (raise where it cannot), "xla"
     # (never; exports and multi-device training use this)
     native_convs: str = "auto"

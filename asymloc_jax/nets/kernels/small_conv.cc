@@ -7,7 +7,7 @@
 //
 // Call (see asymloc_jax/nets/native.py): x [..., H, W, Cin] f32, w [1.., KH, KW, Cin, Cout]
 // f32 (leading dims all 1), attrs stride_y, stride_x, pad_top, pad_left;
-// result [..., Ho, Wo, Cout] f32, Cout a multiple of 8 up to 32. Out-of-image taps read 0.
+// result [..., Ho, Wo, Cout] f32, Cout a multiple of 8 up to 40. Out-of-image taps read 0.
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
@@ -40,7 +40,7 @@ inline void store8(float* p, v8 v) { std::memcpy(p, &v, sizeof(v)); }
 template <int NV>
 void conv_row(const Shape& s, const float* x, const float* w, float* y, int64_t n, int64_t oy) {
   // pixels per register block: NV * PX accumulators + NV weights + 1 broadcast <= 16 YMM
-  constexpr int PX = NV == 1 ? 8 : (NV == 2 ? 5 : (NV == 3 ? 4 : 3));
+  constexpr int PX = NV == 1 ? 8 : (NV == 2 ? 5 : (NV == 3 ? 4 : (NV == 4 ? 3 : 2)));
   const int64_t cin = s.cin;
   float* yrow = y + ((n * s.ho + oy) * s.wo) * s.cout;
   // columns whose taps all lie inside the image
@@ -101,7 +101,8 @@ void run_rows(const Shape& s, const float* x, const float* w, float* y, int64_t 
     case 1: return conv_rows<1>(s, x, w, y, r0, r1);
     case 2: return conv_rows<2>(s, x, w, y, r0, r1);
     case 3: return conv_rows<3>(s, x, w, y, r0, r1);
-    default: return conv_rows<4>(s, x, w, y, r0, r1);
+    case 4: return conv_rows<4>(s, x, w, y, r0, r1);
+    default: return conv_rows<5>(s, x, w, y, r0, r1);
   }
 }
 
@@ -141,8 +142,8 @@ ffi::Error SmallConv(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<
   }
   if (wd[q - 2] != s.cin || yd[r - 1] != s.cout)
     return ffi::Error::InvalidArgument("small_conv: channel counts differ");
-  if (s.cout % 8 != 0 || s.cout > 32 || s.cout < 8)
-    return ffi::Error::InvalidArgument("small_conv: Cout must be 8, 16, 24 or 32");
+  if (s.cout % 8 != 0 || s.cout > 40 || s.cout < 8)
+    return ffi::Error::InvalidArgument("small_conv: Cout must be 8, 16, 24, 32 or 40");
   if (s.sy < 1 || s.sx < 1) return ffi::Error::InvalidArgument("small_conv: stride < 1");
   auto work = std::make_shared<Work>();
   work->s = s;
