@@ -82,6 +82,10 @@ def test_small_conv_gradient_is_lax_convs_and_vmap_runs_per_image():
     got = jax.jit(jax.vmap(lambda x: native.small_conv(x, w, *args)))(xs)
     for i in range(3):
         np.testing.assert_allclose(got[i], ref(xs[i], w, *args), atol=2e-4, rtol=1e-5)
+    # vmapped over the weights: refused by name, not computed wrongly
+    with pytest.raises(Exception, match="batched weights"):
+        jax.block_until_ready(jax.jit(jax.vmap(lambda w: native.small_conv(x, w, *args)))(
+            jnp.stack([w, w])))
 
 
 def test_small_conv_refuses_shapes_it_is_not_written_for():

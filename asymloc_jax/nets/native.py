@@ -15,8 +15,8 @@ library. `small_conv` has `lax.conv_general_dilated`'s signature (nn.Conv's hook
 forward runs the kernel on CPU and `lax.conv` on any other platform, and the backward is
 `lax.conv`'s, so training through it works as through a plain convolution.
 
-Mode (XFeatNet.native_convs): "auto" uses the kernel where it builds and says once, in
-the log, when it falls back to XLA; "native" raises where it cannot build; "xla" never
+Mode (XFeatNet.native_convs): "auto" uses the kernel when JAX's default backend is the
+CPU and the kernel builds, and says once, in the log, when it falls back to XLA; "native" raises where it cannot build; "xla" never
 uses it (exports to ONNX / TFLite / StableHLO do this: a custom call does not travel;
 so does training over several devices, since a custom call has no SPMD partitioning
 rule and XLA would gather the sharded batch to run it).
@@ -151,6 +151,8 @@ def use_kernel(mode, cin, cout):
     check_mode(mode)
     if mode == "xla" or not supports(cin, cout):
         return False
+    if mode == "auto" and jax.default_backend() != "cpu":
+        return False  # a GPU / TPU runs XLA's own convolution well; nothing to build
     ok, why = available()
     if not ok:
         if mode == "native":
@@ -207,7 +209,9 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 def small_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                dimension_numbers=None, feature_group_count=1, precision=None):
     """lax.conv_general_dilated for NHWC x HWIO, float32, few channels (see `supports`),
-    run by the native kernel on CPU. Same result up to float reassociation."""
+    run by the native kernel on CPU. Same result up to float reassociation. vmap over the
+    input is supported; over the weights (an ensemble) it raises at run time ("batched
+    weights"): use native_convs="xla" there."""
     del dimension_numbers, precision  # Flax passes NHWC / HWIO numbers
     for d in (lhs_dilation, rhs_dilation):
         if d is not None and any(v != 1 for v in d):
