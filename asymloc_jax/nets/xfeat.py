@@ -94,9 +94,9 @@ class BasicLayer(nn.Module):
     @nn.compact
     def __call__(self, x, train=False):
         pad = 1 if self.kernel == 3 else 0
-        # few channels at full resolution: XLA's CPU conv is slow there. The native
-        # kernel where it applies (nets/native.py), else shifted-slice sums for 1-4
-        # input channels, else XLA's own.
+        # XLA's CPU convolution is slow with few channels: the native kernel for 3x3
+        # layers of at most 40 channels (nets/native.py), else shifted-slice sums for
+        # 1-4 input channels, else (fast_glue) 1x1 layers as matmuls, else XLA's own.
         fn = None
         if self.kernel == 3 and native.use_kernel(self.native_convs, x.shape[-1],
                                                   self.features):
