@@ -178,3 +178,28 @@ def test_exports_and_multi_device_training_turn_the_kernel_off():
     text = jax.jit(export.dense_fn(E)).lower(x).as_text()
     assert native.TARGET not in text
     assert "reduce_window" in text  # the plain average pool, not the CPU glue's slice sums
+
+
+def test_a_training_gradient_through_the_kernel_and_glue_equals_plain_xlas():
+    """Train-mode BatchNorm, a student with XFeat's stem (kernel on block1_1..3, block2,
+    block3 / fusion at 40 channels): the loss and every parameter gradient agree."""
+    _kernel_or_skip()
+    from asymloc_jax.models import presets
+
+    net, _ = presets.build("xfeat-s170k")
+    v = presets.init_variables("xfeat-s170k", seed=0, size=(64, 64))
+    x = jnp.asarray(np.random.default_rng(4).uniform(size=(2, 64, 64, 1)), jnp.float32)
+
+    def loss(params, m):
+        out, _ = m.apply({"params": params, "batch_stats": v["batch_stats"]}, x, train=True,
+                         mutable=["batch_stats"])
+        return (jnp.mean(out["feats"] ** 2) + jnp.mean(jax.nn.log_softmax(out["cell_logits"]))
+                + jnp.mean(out["reliability"]))
+
+    plain = net.clone(native_convs="xla", fast_glue=False)
+    assert _custom_calls(lambda p: loss(p, net), v["params"]) > 0
+    lv, g = jax.jit(jax.value_and_grad(lambda p: loss(p, net)))(v["params"])
+    lr, gr = jax.jit(jax.value_and_grad(lambda p: loss(p, plain)))(v["params"])
+    np.testing.assert_allclose(lv, lr, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(gr)):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4 * float(jnp.max(jnp.abs(b))))
