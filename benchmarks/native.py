@@ -14,7 +14,6 @@ interleaved rounds (medians; each case's ratio to XLA is the median of per-round
 import argparse
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -25,24 +24,13 @@ from asymloc_jax.models import xfeat  # noqa: E402
 from asymloc_jax.nets import native  # noqa: E402
 from asymloc_jax.nets.xfeat import XFeatNet  # noqa: E402
 from benchmarks.common import header  # noqa: E402
+from benchmarks.models import interleaved  # noqa: E402
 
 # (H, W, Cin, Cout, stride, where)
 SHAPES = [(480, 640, 4, 8, 2, "XFeat block1_1"), (240, 320, 8, 8, 1, "XFeat block1_2"),
           (240, 320, 8, 24, 2, "XFeat block1_3"), (120, 160, 24, 24, 1, "XFeat block2"),
           (120, 160, 16, 16, 1, "0.17M stem / block2"), (120, 160, 32, 32, 1, "0.05M / 0.1M block2"),
           (120, 160, 32, 24, 2, "0.05M block3_0"), (60, 80, 40, 40, 1, "0.17M block3 / fusion")]
-
-
-def interleaved(fns, rounds):
-    for f in fns.values():
-        jax.block_until_ready(f())
-    ts = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, f in fns.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f())
-            ts[k].append(time.perf_counter() - t)
-    return {k: np.asarray(v) for k, v in ts.items()}
 
 
 def main():
@@ -65,7 +53,8 @@ def main():
         xla = jax.jit(lambda x, k: jax.lax.conv_general_dilated(
             x, k, *args, dimension_numbers=("NHWC", "HWIO", "NHWC")))
         nat = jax.jit(lambda x, k: native.small_conv(x, k, *args))
-        ts = interleaved({"xla": lambda: xla(x, k), "kernel": lambda: nat(x, k)}, a.rounds)
+        ts = {n: np.asarray(t) for n, t in
+              interleaved({"xla": (xla, (x, k)), "kernel": (nat, (x, k))}, a.rounds).items()}
         print(f"| {where} | {h}x{w} | {cin} -> {cout}, {st} | {np.median(ts['xla']) * 1e3:.2f} | "
               f"{np.median(ts['kernel']) * 1e3:.2f} | {np.median(ts['kernel'] / ts['xla']):.2f} |")
     v = xfeat.pretrained_variables()
@@ -74,8 +63,8 @@ def main():
             "glue only": XFeatNet(native_convs="xla"),
             "kernel only": XFeatNet(fast_glue=False),
             "kernel + glue (default)": XFeatNet()}
-    fns = {n: (lambda f=jax.jit(m.apply): f(v, img)) for n, m in nets.items()}
-    ts = interleaved(fns, a.rounds)
+    fns = {n: (jax.jit(m.apply), (v, img)) for n, m in nets.items()}
+    ts = {n: np.asarray(t) for n, t in interleaved(fns, a.rounds).items()}
     print(f"\n2. XFeat forward, 480x640, batch 1, {a.rounds} interleaved rounds")
     print("| network | ms (median) | p25-p75 | / plain XLA |")
     print("|---|---|---|---|")

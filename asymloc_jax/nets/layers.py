@@ -26,6 +26,16 @@ def conv(features, kernel, stride=1, padding=0, bias=True, name=None, conv_fn=No
                    use_bias=bias, name=name, conv_general_dilated=conv_fn)
 
 
+def check_plain_conv(name, lhs_dilation, rhs_dilation, feature_group_count):
+    """The conv_general_dilated hooks here (shifted, pointwise, native) compute neither
+    dilated nor grouped convolutions: refuse them by the hook's name."""
+    for d in (lhs_dilation, rhs_dilation):
+        if d is not None and any(v != 1 for v in d):
+            raise ValueError(f"{name} supports no dilation")
+    if feature_group_count != 1:
+        raise ValueError(f"{name} supports no grouped convolution")
+
+
 def shifted_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                  dimension_numbers=None, feature_group_count=1, precision=None):
     """lax.conv_general_dilated for NHWC x HWIO with very few input channels, written as
@@ -36,11 +46,7 @@ def shifted_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilat
     result up to float reassociation; use it only where Cin is tiny.
     """
     del dimension_numbers, precision  # Flax passes NHWC / HWIO numbers
-    for d in (lhs_dilation, rhs_dilation):
-        if d is not None and any(v != 1 for v in d):
-            raise ValueError("shifted_conv supports no dilation")
-    if feature_group_count != 1:
-        raise ValueError("shifted_conv supports no grouped convolution")
+    check_plain_conv("shifted_conv", lhs_dilation, rhs_dilation, feature_group_count)
     kh, kw, cin, _ = rhs.shape
     sy, sx = window_strides
     x = jnp.pad(lhs, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
@@ -69,11 +75,7 @@ def pointwise_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dil
                          f"stride {tuple(window_strides)}")
     if isinstance(padding, str) or any(v != 0 for p in padding for v in p):
         raise ValueError(f"pointwise_conv needs zero padding, got {padding!r}")
-    for d in (lhs_dilation, rhs_dilation):
-        if d is not None and any(v != 1 for v in d):
-            raise ValueError("pointwise_conv supports no dilation")
-    if feature_group_count != 1:
-        raise ValueError("pointwise_conv supports no grouped convolution")
+    check_plain_conv("pointwise_conv", lhs_dilation, rhs_dilation, feature_group_count)
     return jnp.dot(lhs, rhs[0, 0])
 
 

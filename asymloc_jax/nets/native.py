@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asymloc_jax.nets.layers import check_plain_conv
+
 log = logging.getLogger(__name__)
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "kernels", "small_conv.cc")
@@ -213,11 +215,7 @@ def small_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilatio
     input is supported; over the weights (an ensemble) it raises at run time ("batched
     weights"): use native_convs="xla" there."""
     del dimension_numbers, precision  # Flax passes NHWC / HWIO numbers
-    for d in (lhs_dilation, rhs_dilation):
-        if d is not None and any(v != 1 for v in d):
-            raise ValueError("small_conv supports no dilation")
-    if feature_group_count != 1:
-        raise ValueError("small_conv supports no grouped convolution")
+    check_plain_conv("small_conv", lhs_dilation, rhs_dilation, feature_group_count)
     if isinstance(padding, str):
         raise ValueError("small_conv needs explicit padding pairs, not " + repr(padding))
     if not supports(rhs.shape[2], rhs.shape[3]):
