@@ -67,9 +67,10 @@ class Extractor:
                  resize_max=None,
                  nms_radius=None, border=None, threshold=_RAISE, subpixel=None,
                  dense_fn=None, info=None, max_compiled_shapes=64, scales=(1.0,),
-                 scale_budget="score", scale_nms=0.0):
+                 scale_budget="score", scale_nms=0.0, rotations=(0.0,)):
         self.name = name
         self.scales = check_scales(scales)
+        self.rotations = check_rotations(rotations)
         self.scale_budget = multiscale.check_budget(scale_budget)
         self.scale_nms = multiscale.check_radius(scale_nms)
         self.preset = models.get_preset(name) if name in models.PRESETS else None
@@ -197,43 +198,55 @@ class Extractor:
         several `scales`, see _multi_scale."""
         k = _keypoint_budget(self.max_num_keypoints if max_num_keypoints is None
                              else max_num_keypoints)
-        if self.scales != (1.0,):
+        if self.scales != (1.0,) or self.rotations != (0.0,):
             return self._multi_scale(images, k)
         return self._single_scale(images, k)
 
     def _multi_scale(self, images, k):
-        """Features from every scale s of self.scales: the image resized by s (area
-        interpolation down, bilinear up), extracted by the jitted single-scale path, its
-        keypoints mapped back to the input's pixels (pixel-centre convention: x_in =
-        (x_s + 0.5) * w_in / w_s - 0.5), then merged by deploy/multiscale.merge:
-        scale_budget "score" extracts every scale with budget k and keeps the k best
-        scores of the union, "equal" gives each scale k / S; scale_nms r > 0 drops a
-        keypoint within r input pixels of a stronger one of another scale (0 keeps
-        every duplicate, each with its scale's descriptor)."""
+        """Features from every view (s, a), s in self.scales, a in self.rotations: the
+        image resized by s (area interpolation down, bilinear up), then rotated by a
+        degrees (rotate_view), extracted by the jitted single-scale path, its keypoints
+        mapped back to the input's pixels (pixel-centre convention: x_in = (x_s + 0.5) *
+        w_in / w_s - 0.5 after undoing the rotation; a rotated view keeps only keypoints
+        that fall at least ROTATION_MARGIN px inside the image), then merged by
+        deploy/multiscale.merge: scale_budget "score" extracts every view with budget k
+        and keeps the k best scores of the union, "equal" gives each view k / V;
+        scale_nms r > 0 drops a keypoint within r input pixels of a stronger one of
+        another view (0 keeps every duplicate, each with its view's descriptor)."""
         grey = [_to_gray_float(im, f"image {i}") for i, im in enumerate(images)]
-        budgets = multiscale.per_scale_budgets(k, len(self.scales), self.scale_budget)
-        per_scale = []
-        for s, ks in zip(self.scales, budgets):
-            scaled = []
+        views = [(s, a) for s in self.scales for a in self.rotations]
+        budgets = multiscale.per_scale_budgets(k, len(views), self.scale_budget)
+        per_view = []
+        for (s, a), ks in zip(views, budgets):
+            scaled, backs = [], []
             for x in grey:
                 h, w = x.shape
                 f = s * self._resize_factor(h, w)  # resize / resize_max, then the scale
                 hs, ws = max(1, int(round(h * f))), max(1, int(round(w * f)))
                 interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
-                scaled.append(x if (hs, ws) == (h, w) else
-                              cv2.resize(x, (ws, hs), interpolation=interp))
-            per_scale.append(self._single_scale(scaled, ks, apply_resize=False))
+                xs = x if (hs, ws) == (h, w) else cv2.resize(x, (ws, hs),
+                                                             interpolation=interp)
+                xr, back = rotate_view(xs, a)
+                scaled.append(xr)
+                backs.append((back, ws, hs))
+            per_view.append((self._single_scale(scaled, ks, apply_resize=False), backs))
         out = []
         for i, x in enumerate(grey):
             h, w = x.shape
             kps, scores, descs = [], [], []
-            for feats in per_scale:
+            for feats, backs in per_view:
                 f = feats[i]
-                ws, hs = f["image_size"]
-                kps.append((f["keypoints"] + 0.5) * np.array([w / ws, h / hs], np.float32)
-                           - 0.5)
-                scores.append(f["keypoint_scores"])
-                descs.append(f["descriptors"])
+                back, ws, hs = backs[i]
+                kp, keep = f["keypoints"], slice(None)
+                if back is not None:
+                    kp = kp @ back[:, :2].T.astype(np.float32) + back[:, 2].astype(np.float32)
+                    m = ROTATION_MARGIN
+                    keep = ((kp[:, 0] >= m) & (kp[:, 0] <= ws - 1 - m) & (kp[:, 1] >= m)
+                            & (kp[:, 1] <= hs - 1 - m))
+                    kp = kp[keep]
+                kps.append((kp + 0.5) * np.array([w / ws, h / hs], np.float32) - 0.5)
+                scores.append(f["keypoint_scores"][keep])
+                descs.append(f["descriptors"][keep])
             kp, sc, de = multiscale.merge(kps, scores, descs, k, budget=self.scale_budget,
                                           nms_radius=self.scale_nms)
             out.append({"keypoints": kp, "keypoint_scores": sc, "descriptors": de,
@@ -269,6 +282,56 @@ class Extractor:
     __call__ = extract
 
 
+ROTATION_MARGIN = 4.0  # px: a rotated view's keypoints nearer the image edge are dropped
+
+
+def rotate_view(x, degrees):
+    """x [H, W] float32 rotated by `degrees` (counter-clockwise as displayed) about
+    its centre onto a canvas that holds all of it (zeros outside) -> (rotated [H', W'],
+    back [2, 3] float64 affine mapping rotated pixels to x's pixels, pixel-centre
+    convention), or (x, None) for 0 degrees. Multiples of 90 degrees are exact
+    (np.rot90); others interpolate bilinearly."""
+    a = float(degrees) % 360.0
+    if a == 0.0:
+        return x, None
+    h, w = x.shape
+    if a in (90.0, 180.0, 270.0):
+        q = int(a // 90)
+        xr = np.ascontiguousarray(np.rot90(x, q))
+        # np.rot90 k=1: out[i, j] = x[j, W-1-i]; as (x, y): rotated (u, v) -> (W-1-v, u)
+        back = {1: [[0, -1, w - 1], [1, 0, 0]],
+                2: [[-1, 0, w - 1], [0, -1, h - 1]],
+                3: [[0, 1, 0], [-1, 0, h - 1]]}[q]
+        return xr, np.array(back, np.float64)
+    fwd = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), a, 1.0)
+    c, s = abs(fwd[0, 0]), abs(fwd[0, 1])
+    w2, h2 = int(np.ceil(w * c + h * s)), int(np.ceil(w * s + h * c))
+    fwd[0, 2] += (w2 - 1) / 2.0 - (w - 1) / 2.0
+    fwd[1, 2] += (h2 - 1) / 2.0 - (h - 1) / 2.0
+    xr = cv2.warpAffine(x, fwd, (w2, h2), flags=cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return xr, cv2.invertAffineTransform(fwd)
+
+
+def check_rotations(rotations):
+    """A tuple of finite angles in degrees, no two equal modulo 360; anything else is
+    refused naming the value."""
+    if isinstance(rotations, str):
+        rotations = [t for t in rotations.replace(" ", "").split(",") if t]
+    try:
+        vals = tuple(float(r) for r in rotations)
+    except (TypeError, ValueError):
+        raise ValueError(f"rotations must be a list of angles in degrees, got "
+                         f"{rotations!r}") from None
+    if not vals:
+        raise ValueError("rotations is empty")
+    if not all(np.isfinite(v) for v in vals):
+        raise ValueError(f"rotations must be finite, got {list(vals)}")
+    if len({v % 360.0 for v in vals}) != len(vals):
+        raise ValueError(f"rotations has a repeated angle (modulo 360): {list(vals)}")
+    return vals
+
+
 def check_scales(scales):
     """A tuple of positive finite floats (the first need not be 1); anything else is
     refused naming the value."""
@@ -300,8 +363,10 @@ def load_extractor(name_or_workdir, weights=_RAISE, **options):
         only, never silent).
       **options: max_num_keypoints, resize, resize_max, nms_radius, border, threshold,
         subpixel, max_compiled_shapes, scales (e.g. (1, 0.7071, 0.5, 1.4142): a
-        multi-scale map, see Extractor._multi_scale), scale_budget ("score" or
-        "equal") and scale_nms (pixels; 0 keeps duplicates across scales).
+        multi-scale map, see Extractor._multi_scale), rotations (degrees, e.g. (0, 45,
+        -45): a map extracted at several in-plane rotations as well, one view per
+        scale and rotation), scale_budget ("score" or "equal") and scale_nms (pixels;
+        0 keeps duplicates across views).
     """
     preset, variables, info = registry.resolve(name_or_workdir, weights)
     return Extractor(preset, variables, info=info, **options)

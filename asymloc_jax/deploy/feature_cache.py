@@ -16,6 +16,7 @@ to drop them. Returned arrays are copies, so callers may modify them freely.
 from __future__ import annotations
 
 import hashlib
+import os
 
 import numpy as np
 
@@ -68,3 +69,66 @@ class CachedExtractor:
         return self.extract_batch([image], max_num_keypoints)[0]
 
     __call__ = extract
+
+
+def weights_digest(variables):
+    """A short content hash of a model's variables (every leaf's bytes, in tree order)."""
+    import jax
+
+    h = hashlib.blake2b(digest_size=12)
+    for leaf in jax.tree_util.tree_leaves(variables):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(a.dtype.str.encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def extractor_fingerprint(extractor):
+    """What an Extractor's output depends on besides the image and the keypoint budget:
+    its network, weights and every extraction option -> a hex string."""
+    e = extractor
+    parts = [e.name, e.info.get("preset", ""), weights_digest(e.variables), e.subpixel,
+             e.nms_radius, e.border, e.threshold, e.resize, e.resize_max, e.scales,
+             getattr(e, "rotations", (0.0,)), e.scale_budget, e.scale_nms]
+    return hashlib.blake2b(repr(parts).encode(), digest_size=10).hexdigest()
+
+
+class DiskFeatureCache(CachedExtractor):
+    """A CachedExtractor that also keeps every entry on disk, one `.npz` per image and
+    keypoint budget in `folder/<fingerprint>/`, written atomically (outputs.atomic_path):
+    a run that is interrupted keeps what it finished and the next one starts there.
+    `fingerprint` names the model and its options (extractor_fingerprint); give two
+    extractors the same one only when they give the same features."""
+
+    def __init__(self, extractor, folder, fingerprint=None):
+        super().__init__(extractor)
+        self.fingerprint = fingerprint or extractor_fingerprint(extractor)
+        self.folder = os.path.join(folder, self.fingerprint)
+        self.disk_hits = 0
+
+    def _path(self, key):
+        digest, shape, dtype, k = key
+        return os.path.join(self.folder, f"{digest}-{'x'.join(map(str, shape))}-{k}.npz")
+
+    def extract_batch(self, images, max_num_keypoints=None):
+        k = self.extractor.max_num_keypoints if max_num_keypoints is None \
+            else max_num_keypoints
+        for im in images:
+            key = image_key(im, k)
+            if key not in self._cache:
+                path = self._path(key)
+                if os.path.exists(path):
+                    try:
+                        with np.load(path) as z:
+                            self._cache[key] = {n: z[n] for n in z.files}
+                        self.disk_hits += 1
+                    except (OSError, ValueError, EOFError):  # unreadable: extracted anew
+                        pass
+        before = set(self._cache)
+        out = super().extract_batch(images, max_num_keypoints)
+        from asymloc_jax import outputs
+
+        for key in set(self._cache) - before:
+            with outputs.atomic_path(self._path(key)) as tmp:
+                np.savez(tmp, **self._cache[key])
+        return out

@@ -6,6 +6,13 @@ r"""Benchmarks for any query model x database model pairing.
     python -m asymloc_jax.evaluate pose --query Q --db xfeat --data scannet_test_images \
         --pairs scannet_test_pairs_with_gt.txt [--pose-threshold 0.5]
 
+    python -m asymloc_jax.evaluate compare --models a=asymloc-xfeat-s170k \
+        b=csd-xfeat-s170k --baseline b --bench real [--out results/real]
+
+Each subcommand has its own options (`evaluate SUBCOMMAND --help`); one it does not
+honour is refused. `compare` (evaluation/compare.py) runs several models pair by pair
+on the real benchmark or the validation pairs.
+
 MODEL is a preset / shipped name (`xfeat`) or a training workdir. Query features come
 from --query, map features from --db. HPatches: `--assign random` draws per pair (seeded)
 which image goes to the db model as the paper does; `--assign fixed` keeps image 1 on the
@@ -79,60 +86,142 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
     return out
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate")
-    ap.add_argument("benchmark", choices=["hpatches", "pose", "imc", "localize"])
-    ap.add_argument("--manifest", default=None, help="localize: JSON manifest "
-                    "(asymloc_jax/evaluation/localize.py load_manifest)")
-    ap.add_argument("--poses-out", default=None, help="localize: hloc-style results txt")
-    ap.add_argument("--colmap-model", default=None, help="localize: an existing COLMAP "
-                    "model giving the database cameras and poses (re-triangulated with "
-                    "the --db model's features)")
-    ap.add_argument("--triangulation", choices=["pycolmap", "dlt"], default="pycolmap",
-                    help="localize: COLMAP's triangulator (pycolmap) or DLT per match")
-    ap.add_argument("--map-dir", default=None, help="localize: where the COLMAP database "
-                    "and triangulated model are written (default: a temporary folder)")
-    ap.add_argument("--max-pairs", type=int, default=None, help="imc: random subset size")
-    ap.add_argument("--query", default="asymloc-xfeat-s170k",
+def _models(sp, query_default="asymloc-xfeat-s170k"):
+    sp.add_argument("--query", default=query_default,
                     help="query-side model: shipped name, preset or workdir "
                          "(default: the shipped asymloc-xfeat-s170k student)")
-    ap.add_argument("--db", default="xfeat",
+    sp.add_argument("--db", default="xfeat",
                     help="map-side model (default: the pretrained XFeat teacher)")
-    ap.add_argument("--data", required=True,
-                    help="HPatches-format folder, or the image root for pose")
-    ap.add_argument("--pairs", default=None, help="pose: SuperGlue 38-field .txt (ScanNet, "
-                    "YFCC), XFeat megadepth_1500.json, LoFTR MegaDepth scene-info npz "
-                    "(comma-separated) or LoFTR ScanNet test.npz (with --intrinsics)")
-    ap.add_argument("--intrinsics", default=None, help="pose: LoFTR intrinsics.npz")
-    ap.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv",
-                    help="pose: OpenCV essential matrix or PoseLib (pip install poselib)")
-    ap.add_argument("--pose-resize", default="640x480",
-                    help="pose: WxH the images are resized to, or none")
-    ap.add_argument("--pose-threshold", type=float, default=0.5,
-                    help="pose: RANSAC threshold in pixels (LoFTR 0.5, SuperGlue 1.0)")
-    ap.add_argument("--assign", choices=["random", "fixed"], default="random")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
-    ap.add_argument("--max-keypoints", type=int, default=4096)
-    ap.add_argument("--db-keypoints", type=int, default=None,
-                    help="hpatches: the map side's keypoint budget (default "
-                         "--max-keypoints; the query keeps --max-keypoints)")
-    ap.add_argument("--ransac-threshold", type=float, default=3.0)
-    ap.add_argument("--ransac-orders", type=int, default=1,
-                    help="hpatches: average each pair's homography metrics over this many "
-                         "orders of its matches (OpenCV's RANSAC sampling depends on the "
-                         "order; 1 = the protocol's single estimate)")
-    ap.add_argument("--db-scales", default="1",
+    sp.add_argument("--db-scales", default="1",
                     help="the map side's image scales, e.g. 1,0.7071,0.5,1.4142 (a "
                          "multi-scale map; the query stays single-scale)")
-    ap.add_argument("--out", default=None)
-    args = ap.parse_args(argv)
+    sp.add_argument("--max-keypoints", type=int, default=4096)
+    sp.add_argument("--out", default=None, help="results JSON (written atomically)")
+
+
+def parser():
+    ap = argparse.ArgumentParser(prog="python -m asymloc_jax.evaluate",
+                                 description="Benchmarks for any query x map pairing; "
+                                 "`compare` runs several models on the real or val pairs.")
+    sub = ap.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    h = sub.add_parser("hpatches", help="homographies on HPatches-layout sequences")
+    _models(h)
+    h.add_argument("--data", required=True, help="HPatches-format folder")
+    h.add_argument("--assign", choices=["random", "fixed"], default="random")
+    h.add_argument("--seed", type=int, default=0)
+    h.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
+    h.add_argument("--db-keypoints", type=int, default=None,
+                   help="the map side's keypoint budget (default --max-keypoints; the "
+                        "query keeps --max-keypoints)")
+    h.add_argument("--ransac-threshold", type=float, default=3.0)
+    h.add_argument("--ransac-orders", type=int, default=1,
+                   help="average each pair's homography metrics over this many orders of "
+                        "its matches (OpenCV's RANSAC sampling depends on the order; 1 = "
+                        "the protocol's single estimate)")
+    p = sub.add_parser("pose", help="relative pose AUC on a pairs file")
+    _models(p)
+    p.add_argument("--data", required=True, help="the image root of the pairs file")
+    p.add_argument("--pairs", required=True,
+                   help="SuperGlue 38-field .txt (ScanNet, YFCC, Strecha), XFeat "
+                        "megadepth_1500.json, LoFTR MegaDepth scene-info npz "
+                        "(comma-separated) or LoFTR ScanNet test.npz (with --intrinsics)")
+    p.add_argument("--intrinsics", default=None, help="LoFTR intrinsics.npz")
+    p.add_argument("--estimator", choices=["opencv", "poselib"], default="opencv",
+                   help="OpenCV essential matrix or PoseLib")
+    p.add_argument("--pose-resize", default="640x480",
+                   help="WxH the images are resized to, or none")
+    p.add_argument("--pose-threshold", type=float, default=0.5,
+                   help="RANSAC threshold in pixels (LoFTR 0.5, SuperGlue 1.0)")
+    m = sub.add_parser("imc", help="IMC2022 train-folder layout, mAA")
+    _models(m)
+    m.add_argument("--data", required=True, help="IMC2022 train folder")
+    m.add_argument("--max-pairs", type=int, default=None, help="random subset size per scene")
+    m.add_argument("--seed", type=int, default=0)
+    lo = sub.add_parser("localize", help="student queries against a teacher-built map")
+    _models(lo)
+    lo.add_argument("--data", required=True, help="the image root of the manifest's names")
+    lo.add_argument("--manifest", required=True, help="JSON manifest (docs/evaluation.md)")
+    lo.add_argument("--poses-out", default=None,
+                    help="hloc-style results txt, one `name qw qx qy qz tx ty tz` per query")
+    lo.add_argument("--colmap-model", default=None, help="an existing COLMAP model giving "
+                    "the database cameras and poses (re-triangulated with the --db "
+                    "model's features)")
+    lo.add_argument("--triangulation", choices=["pycolmap", "dlt"], default="pycolmap",
+                    help="COLMAP's triangulator (pycolmap) or DLT per match")
+    lo.add_argument("--map-dir", default=None, help="keep the COLMAP database and "
+                    "triangulated model here (default: a temporary folder, removed)")
+    c = sub.add_parser("compare", help="several models, tt / st / ss, paired, on the "
+                       "real pairs or the val pairs (evaluation/compare.py)")
+    c.add_argument("--models", nargs="+", action="extend", required=True,
+                   metavar="LABEL=MODEL[:OPT=V...]",
+                   help="options: keypoints, subpixel, map_scales, map_rotations, "
+                        "map_keypoints, map_subpixel (evaluation/compare.py)")
+    c.add_argument("--baseline", default=None, metavar="LABEL",
+                   help="compare every model's st with this model's st, pair by pair")
+    c.add_argument("--bench", default="real", choices=["real", "val", "planar", "pose"])
+    c.add_argument("--shared", default=None,
+                   help="the folder holding data/ (default: ../shared beside the "
+                        "repository, else ./shared)")
+    c.add_argument("--teacher", default="xfeat", help="the map model (default XFeat)")
+    c.add_argument("--keypoints", type=int, default=2048)
+    c.add_argument("--ransac-orders", type=int, default=16,
+                   help="homographies: RANSAC runs per pair, each on another order of "
+                        "its matches, averaged (OpenCV's sampling follows the order)")
+    c.add_argument("--pose-orders", type=int, default=4,
+                   help="poses: the same for the essential matrix (each takes 10-100 ms)")
+    c.add_argument("--pose-threshold", type=float, default=1.0,
+                   help="essential-matrix RANSAC threshold in pixels")
+    c.add_argument("--seed", type=int, default=0, help="the map / query assignment's seed")
+    c.add_argument("--cache", default=None, help="feature cache folder (default "
+                   "~/.cache/asymloc_jax/compare or $ASYMLOC_CACHE_DIR/compare)")
+    c.add_argument("--out", default=None, help="writes OUT.md and OUT.json")
+    c.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def default_shared():
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    for cand in (os.path.join(here, "..", "shared"), os.path.join(os.getcwd(), "..", "shared"),
+                 os.path.join(os.getcwd(), "shared")):
+        if os.path.isdir(os.path.join(cand, "data")):
+            return os.path.normpath(cand)
+    return os.path.normpath(os.path.join(here, "..", "shared"))
+
+
+def _compare_main(args):
+    from asymloc_jax.evaluation import compare
+
+    specs = compare.parse_models(args.models)
+    cache = args.cache or os.path.join(
+        os.environ.get("ASYMLOC_CACHE_DIR") or os.path.join(
+            os.path.expanduser("~"), ".cache", "asymloc_jax"), "compare")
+    if args.out and os.path.isdir(args.out):
+        raise BadInput(f"--out {args.out} is a folder; give a file stem (OUT.md, OUT.json)")
+    res = compare.run(specs, args.bench, shared=args.shared or default_shared(),
+                      cache_dir=cache, teacher=args.teacher, keypoints=args.keypoints,
+                      orders=args.ransac_orders, pose_orders=args.pose_orders,
+                      pose_threshold=args.pose_threshold,
+                      seed=args.seed, baseline=args.baseline,
+                      progress=not args.no_progress)
+    print(compare.write(res, args.out), end="")
+    return 0
+
+
+def main(argv=None):
+    args = parser().parse_args(argv)
+    if args.benchmark == "compare":
+        return _compare_main(args)
     import asymloc_jax
 
     if args.out and os.path.isdir(args.out):
         raise BadInput(f"--out {args.out} is a folder; give a .json file path")
     if args.benchmark == "hpatches":  # every ground-truth file, before any model loads
         hpatches.check_pairs(hpatches.list_pairs(args.data))
+    if args.benchmark == "localize":  # the manifest and every image, before any model
+        from asymloc_jax.evaluation import localize
+
+        manifest = localize.load_manifest(args.manifest, args.colmap_model)
+        localize.check_images(args.data, manifest)
 
     from asymloc_jax.deploy.extractor import check_scales
 
@@ -147,22 +236,28 @@ def main(argv=None):
         return _pose_main(args, q, d)
     if args.benchmark == "localize":
         from asymloc_jax import data
-        from asymloc_jax.evaluation import localize
 
-        db_cams, db_poses, pairs, q_cams, retrieval, q_poses = localize.load_manifest(
-            args.manifest, args.colmap_model)
+        db_cams, db_poses, pairs, q_cams, retrieval, q_poses = manifest
         read = lambda names: {n: data.read_image(os.path.join(args.data, n))  # noqa: E731
                               for n in names}
         res = localize.run(d, q, read(db_cams), db_cams, db_poses, pairs, read(q_cams),
                            q_cams, retrieval, q_poses, args.max_keypoints,
                            triangulation=args.triangulation, map_dir=args.map_dir)
         if args.poses_out:
-            localize.write_poses(args.poses_out, res["poses"])
-        print(f"map points={res['num_points']} recall={res.get('recall')}")
-        res["poses"] = {k: None if v is None else [np.asarray(v[0]).tolist(),
-                                                   np.asarray(v[1]).tolist()]
+            with outputs.atomic_path(args.poses_out) as tmp:
+                localize.write_poses(tmp, res["poses"])
+        print(localize.results_table(res))
+        res["poses"] = {k: None if v is None else {"R": np.asarray(v[0]).tolist(),
+                                                   "t": np.asarray(v[1]).tolist()}
                         for k, v in res["poses"].items()}
-        res.update(query=args.query, db=args.db, benchmark="localize")
+        if "errors" in res:
+            res["errors"] = {k: {"position_m": _finite(e[0]), "rotation_deg": _finite(e[1])}
+                             for k, e in res["errors"].items()}
+            res["summary"] = {k: _finite(v) for k, v in res["summary"].items()}
+            res["recall_percent"] = res.pop("recall")
+        res.update(query=args.query, db=args.db, benchmark="localize",
+                   db_scales=list(db_scales), max_keypoints=args.max_keypoints,
+                   triangulation=args.triangulation)
         if args.out:
             outputs.write_json(args.out, res)
         return 0
@@ -200,11 +295,13 @@ def main(argv=None):
     return 1 if res["failures"] else 0
 
 
+def _finite(v):
+    return float(v) if np.isfinite(v) else None
+
+
 def _pose_main(args, q, d):
     from asymloc_jax.evaluation import pose
 
-    if not args.pairs:
-        raise BadInput("pose needs --pairs")
     if args.pairs.endswith(".json"):
         pairs = pose.read_xfeat_megadepth(args.pairs)
     elif args.pairs.endswith(".npz") and "pair_infos" in __import__("numpy").load(

@@ -1,0 +1,396 @@
+r"""`python -m asymloc_jax.evaluate compare`: several models on one benchmark, pair by pair.
+
+    python -m asymloc_jax.evaluate compare --models a=asymloc-xfeat-s170k \
+        b=csd-xfeat-s170k --baseline b --bench real [--out results/real]
+
+A model is `LABEL=MODEL[:OPTION=VALUE...]`: MODEL a shipped name, preset or workdir (the
+query side); options (each refused if unknown or malformed):
+
+    keypoints=N        the query's keypoint budget (default --keypoints, 2048)
+    subpixel=0|1       the query's sub-pixel refinement (default the model's, XFeat: 1)
+    map_scales=S,S..   the map's image scales, e.g. 1,0.7071,0.5,1.4142 (default 1)
+    map_rotations=A,A.. the map's in-plane rotations in degrees, e.g. 0,45,-45 (default 0)
+    map_keypoints=N    the map's keypoint budget (default --keypoints)
+    map_subpixel=0|1   the map's sub-pixel refinement (default the teacher's)
+
+The map is the teacher's (`--teacher`, default the pretrained XFeat). For every model
+three pairings run on the same pairs and assignment (evaluation/paired.py): **tt** the
+teacher's own single-scale pipeline (once, shared), **st** the model's query against the
+teacher's map built with the model's map options, **ss** the model on both sides (its
+query options, single view). Benchmarks (`--bench`, evaluation/sets.py): `real` = the
+real planar sets (hpatches-sample, oxford-affine, boat; pooled) + Strecha relative pose
+(per scene, pooled); `val` = the 328 synthetic validation pairs; `planar` / `pose`
+either half of `real`.
+
+Every image's features are extracted once per model and options and kept in `--cache`
+(one .npz per image, written atomically: an interrupted run resumes where it stopped).
+Outputs: a Markdown report on stdout and in `<out>.md`, everything (protocol, summaries,
+paired differences, per-pair records) in `<out>.json`. Every model name, option and
+benchmark file is checked before the first extraction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from asymloc_jax import outputs
+from asymloc_jax.cli import BadInput
+from asymloc_jax.evaluation import paired, sets
+
+QUERY_OPTIONS = ("keypoints", "subpixel")
+MAP_OPTIONS = ("map_scales", "map_rotations", "map_keypoints", "map_subpixel")
+HEADLINE = {"planar": ("auc@5", "acc@3", "mma@3"), "pose": ("auc@10",)}
+DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "asymloc_jax", "compare")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+    label: str
+    model: str
+    keypoints: int | None = None
+    subpixel: bool | None = None
+    map_scales: tuple = (1.0,)
+    map_rotations: tuple = (0.0,)
+    map_keypoints: int | None = None
+    map_subpixel: bool | None = None
+
+    def map_options(self):
+        return {"scales": self.map_scales, "rotations": self.map_rotations,
+                "subpixel": self.map_subpixel}
+
+    def describe(self):
+        opts = [f"{n}={_fmt(getattr(self, n))}" for n in QUERY_OPTIONS + MAP_OPTIONS
+                if getattr(self, n) != ModelSpec.__dataclass_fields__[n].default]
+        return self.model + ("".join(f":{o}" for o in opts))
+
+
+def _fmt(v):
+    if isinstance(v, tuple):
+        return ",".join(f"{x:g}" for x in v)
+    if isinstance(v, bool):
+        return str(int(v))
+    return str(v)
+
+
+def _int(name, v, where):
+    try:
+        n = int(v)
+    except ValueError:
+        raise BadInput(f"{where}: {name} must be a positive integer, got {v!r}") from None
+    if n < 1 or str(n) != v.strip():
+        raise BadInput(f"{where}: {name} must be a positive integer, got {v!r}")
+    return n
+
+
+def _bool(name, v, where):
+    if v not in ("0", "1", "true", "false", "True", "False"):
+        raise BadInput(f"{where}: {name} must be 0 or 1, got {v!r}")
+    return v in ("1", "true", "True")
+
+
+def parse_model(text):
+    """'LABEL=MODEL[:OPTION=VALUE...]' -> ModelSpec; malformed text, an unknown option
+    or a bad value is refused naming it (the model itself is resolved later)."""
+    from asymloc_jax.deploy.extractor import check_rotations, check_scales
+
+    where = f"--models {text!r}"
+    label, eq, rest = text.partition("=")
+    if not eq or not label or not rest:
+        raise BadInput(f"{where}: expected LABEL=MODEL[:OPTION=VALUE...]")
+    model, *opts = rest.split(":")
+    if not model:
+        raise BadInput(f"{where}: no model name after {label}=")
+    kw = {}
+    for o in opts:
+        name, eq, v = o.partition("=")
+        if name not in QUERY_OPTIONS + MAP_OPTIONS or not eq:
+            raise BadInput(f"{where}: unknown option {o!r}; options are "
+                           f"{', '.join(n + '=' for n in QUERY_OPTIONS + MAP_OPTIONS)}")
+        if name in kw:
+            raise BadInput(f"{where}: option {name} given twice")
+        try:
+            if name in ("keypoints", "map_keypoints"):
+                kw[name] = _int(name, v, where)
+            elif name in ("subpixel", "map_subpixel"):
+                kw[name] = _bool(name, v, where)
+            elif name == "map_scales":
+                kw[name] = check_scales(v)
+            else:
+                kw[name] = check_rotations(v)
+        except ValueError as e:
+            if isinstance(e, BadInput):
+                raise
+            raise BadInput(f"{where}: {name}: {e}") from None
+    return ModelSpec(label, model, **kw)
+
+
+def parse_models(texts):
+    specs = [parse_model(t) for t in texts]
+    labels = [s.label for s in specs]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise BadInput(f"--models: label(s) {dup} given twice")
+    return specs
+
+
+class _Extractors:
+    """Extractors (each behind a DiskFeatureCache) by (model, options), built once."""
+
+    def __init__(self, cache_dir, teacher):
+        self.cache_dir, self.teacher = cache_dir, teacher
+        self._made = {}
+
+    def get(self, model, **options):
+        import asymloc_jax
+        from asymloc_jax.deploy.feature_cache import DiskFeatureCache
+
+        options = {k: v for k, v in options.items() if v is not None and v not in
+                   ((1.0,), (0.0,))}
+        key = (model, tuple(sorted(options.items())))
+        if key not in self._made:
+            e = asymloc_jax.load_extractor(model, **options)
+            self._made[key] = DiskFeatureCache(e, self.cache_dir)
+        return self._made[key]
+
+
+def check_models(specs, teacher):
+    """Resolves every model name (and the teacher) before anything is extracted; one
+    that does not resolve is refused naming it."""
+    from asymloc_jax.models import registry
+
+    for name, where in [(teacher, "--teacher")] + [(s.model, f"--models {s.label}")
+                                                    for s in specs]:
+        try:
+            registry.resolve(name)
+        except (KeyError, ValueError, OSError) as e:
+            msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+            raise BadInput(f"{where}: {name!r} does not resolve: {msg}") from None
+
+
+def run(specs, bench, *, shared, cache_dir=DEFAULT_CACHE, teacher="xfeat", keypoints=2048,
+        orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
+        progress=True):
+    """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
+    that `markdown` renders and --out stores (see the module docstring). `baseline`:
+    the label every model's st is also compared with, pair by pair."""
+    from tqdm import tqdm
+
+    t0 = time.time()
+    if baseline is not None and baseline not in [s.label for s in specs]:
+        raise BadInput(f"--baseline {baseline!r} is not one of the --models labels "
+                       f"{[s.label for s in specs]}")
+    for name, v in (("--keypoints", keypoints), ("--ransac-orders", orders),
+                    ("--pose-orders", pose_orders)):
+        if int(v) != v or v < 1:
+            raise BadInput(f"{name} must be a positive integer, got {v!r}")
+    if not (np.isfinite(pose_threshold) and pose_threshold > 0):
+        raise BadInput(f"--pose-threshold must be a positive number of pixels, got "
+                       f"{pose_threshold!r}")
+    check_models(specs, teacher)
+    bsets = sets.load(bench, shared, cache_dir)
+    ex = _Extractors(cache_dir, teacher)
+    tq = ex.get(teacher)
+    work = [("tt", None)] + [(p, s) for s in specs for p in ("st", "ss")]
+    total = sum(len(b.pairs) for b in bsets) * len(work)
+    bar = tqdm(total=total, desc=f"compare {bench}", disable=not progress, unit="pair")
+    records = {"tt": {}}
+    for pairing, s in work:
+        if s is None:
+            query, db = tq, tq
+        else:
+            query = ex.get(s.model, subpixel=s.subpixel)
+            db = (ex.get(teacher, **s.map_options()) if pairing == "st" else query)
+        kq = (s.keypoints if s and s.keypoints else keypoints)
+        kd = (s.map_keypoints if s and pairing == "st" and s.map_keypoints else
+              (kq if s and pairing == "ss" else keypoints))
+        recs = {}
+        for b in bsets:
+            bar.set_postfix_str(f"{s.label if s else 'teacher'} {pairing} {b.name}")
+            recs[b.name] = paired.run_set(query, db, b, query_keypoints=kq,
+                                          map_keypoints=kd, orders=orders,
+                                          pose_orders=pose_orders,
+                                          pose_threshold=pose_threshold, seed=seed,
+                                          progress=bar.update)
+        if s is None:
+            records["tt"] = recs
+        else:
+            records.setdefault(s.label, {})[pairing] = recs
+    bar.close()
+    result = {
+        "bench": bench,
+        "protocol": {"keypoints": keypoints, "ransac_orders": orders,
+                     "pose_ransac_orders": pose_orders,
+                     "homography_ransac_px": 3.0, "pose_ransac_px": pose_threshold,
+                     "assignment_seed": seed, "teacher": teacher,
+                     "resolution": "each image at its own size"},
+        "sets": {b.name: {"kind": b.kind, "pairs": len(b.pairs)} for b in bsets},
+        "models": {s.label: {"spec": s.describe(), **{
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in dataclasses.asdict(s).items()}} for s in specs},
+        "records": records,
+        "seconds": round(time.time() - t0, 1),
+    }
+    result.update(tabulate(result, baseline))
+    return result
+
+
+def groups(result):
+    """[(group name, kind, set names)]: each set, then the pooled planar sets and, for
+    pose, each scene of a pose set."""
+    out = []
+    planar = [n for n, s in result["sets"].items() if s["kind"] == "planar"]
+    for n, s in result["sets"].items():
+        out.append((n, s["kind"], [n]))
+    if len(planar) > 1:
+        out.append(("real planar, pooled", "planar", planar))
+    return out
+
+
+def _select(records_by_set, names, part=None):
+    """The records of the sets `names` (pooled), or of one scene / sequence `part`."""
+    recs = paired.pooled(records_by_set, names)
+    return [r for r in recs if part is None or r.get("scene", r.get("seq")) == part]
+
+
+def tabulate(result, baseline=None):
+    """{"summary": {group: {label: {pairing: metrics}}}, "paired": {group: {label:
+    {"vs_tt" | "vs_baseline": {metric: difference}}}}} for every group (set, pooled
+    planar, pose scene)."""
+    recs = result["records"]
+    labels = [lb for lb in recs if lb != "tt"]
+    summ, diffs = {}, {}
+    gl = []
+    for name, kind, names in groups(result):
+        gl.append((name, kind, names, None))
+        if len(names) == 1:  # each scene / sequence of a set that has several
+            field = "scene" if kind == "pose" else "seq"
+            parts = list(dict.fromkeys(r[field] for r in _select(recs["tt"], names)))
+            if 1 < len(parts) <= 12:
+                gl += [(f"{name} {sc}", kind, names, sc) for sc in parts]
+    for name, kind, names, scene in gl:
+        tt = _select(recs["tt"], names, scene)
+        metrics_ = paired.PLANAR_METRICS if kind == "planar" else paired.POSE_METRICS
+        summ[name] = {"teacher": {"tt": paired.summary(tt, kind)}}
+        diffs[name] = {}
+        for lb in labels:
+            st = _select(recs[lb]["st"], names, scene)
+            ss = _select(recs[lb]["ss"], names, scene)
+            summ[name][lb] = {"st": paired.summary(st, kind), "ss": paired.summary(ss, kind)}
+            d = {"vs_tt": {m: paired.difference(st, tt, m) for m in metrics_},
+                 "ss_vs_tt": {m: paired.difference(ss, tt, m) for m in metrics_}}
+            if baseline and baseline != lb:
+                bst = _select(recs[baseline]["st"], names, scene)
+                d["vs_baseline"] = {m: paired.difference(st, bst, m) for m in metrics_}
+            diffs[name][lb] = d
+    return {"summary": summ, "paired": diffs, "baseline": baseline}
+
+
+def markdown(result):
+    """The report: a headline table (st, share of tt, paired differences), then each
+    set's / scene's metrics for tt, st and ss."""
+    base = result.get("baseline")
+    summ, diffs = result["summary"], result["paired"]
+    labels = list(result["models"])
+    p = result["protocol"]
+    lines = [f"# compare, bench {result['bench']}",
+             "",
+             f"{p['keypoints']} keypoints per image, each image at its own size; MNN; "
+             f"homographies: OpenCV RANSAC {p['homography_ransac_px']:g} px, mean corner "
+             f"error; poses: essential matrix, RANSAC {p['pose_ransac_px']:g} px, "
+             f"max(rotation, translation angle); every metric averaged over "
+             f"{p['ransac_orders']} (homographies) / {p['pose_ransac_orders']} (poses) "
+             f"RANSAC orders of each pair's matches; the map / "
+             f"query assignment drawn per pair (seed {p['assignment_seed']}), the same "
+             f"for every model. tt = teacher on both sides; st = the model's query "
+             f"against the teacher's map (with the model's map options); ss = the model "
+             f"on both sides. d = paired difference, mean +- its standard error over "
+             f"the pairs. {result['seconds']:.0f} s.",
+             "", "Models: " + "; ".join(f"`{lb}` = `{m['spec']}`"
+                                        for lb, m in result["models"].items()), ""]
+    pooled_ = [g for g in summ if g == "real planar, pooled"]
+    head_groups = pooled_ + [g for g in summ if not _is_scene(g, summ) and (
+        _kind(summ[g]) == "pose" or not pooled_)]
+    heads = [(g, m) for g in head_groups for m in HEADLINE[_kind(summ[g])]]
+    per_set = [(g, HEADLINE[_kind(summ[g])][0]) for g in summ if g not in head_groups]
+    for title, cols in (("Headline (st, share of tt)", heads),
+                        ("Per set and scene (st, share of tt)", per_set)):
+        if not cols:
+            continue
+        lines += [f"## {title}", "",
+                  "| model | " + " | ".join(f"{g} {m}" for g, m in cols) + " |",
+                  "|---|" + "---|" * len(cols)]
+        row = ["teacher (tt)"] + [f"{summ[g]['teacher']['tt'][m]:.3f}" for g, m in cols]
+        lines.append("| " + " | ".join(row) + " |")
+        for lb in labels:
+            cells = []
+            for g, m in cols:
+                v, t = summ[g][lb]["st"][m], summ[g]["teacher"]["tt"][m]
+                cells.append(f"{v:.3f} ({100 * v / t:.0f}%)" if t > 0 else f"{v:.3f}")
+            lines.append(f"| {lb} | " + " | ".join(cells) + " |")
+        lines.append("")
+    for ref in ("vs_tt",) + (("vs_baseline",) if base else ()):
+        title = "st - tt" if ref == "vs_tt" else f"st - {base}'s st"
+        lines += [f"## Paired differences, {title}", "",
+                  "| model | " + " | ".join(f"{g} d {m}" for g, m in heads) + " |",
+                  "|---|" + "---|" * len(heads)]
+        for lb in labels:
+            if ref not in diffs[heads[0][0]][lb]:
+                continue
+            cells = [_d(diffs[g][lb][ref][m]) for g, m in heads]
+            lines.append(f"| {lb} | " + " | ".join(cells) + " |")
+        lines.append("")
+    for g in summ:
+        kind = _kind(summ[g])
+        ms = paired.PLANAR_METRICS if kind == "planar" else paired.POSE_METRICS
+        extra = ("failures",) if kind == "pose" else ()
+        n = summ[g]["teacher"]["tt"]["num_pairs"]
+        lines += [f"## {g} ({n} pairs)", "",
+                  "| model | pairing | " + " | ".join(ms + extra) + " | matches |",
+                  "|---|---|" + "---|" * (len(ms) + len(extra) + 1)]
+        for lb, by in summ[g].items():
+            for pairing, s in by.items():
+                cells = [f"{s[m]:.3f}" for m in ms + extra]
+                lines.append(f"| {lb} | {pairing} | " + " | ".join(cells)
+                             + f" | {s['matches']:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _d(d):
+    return f"{d['diff']:+.3f} +- {d['se']:.3f}"
+
+
+def _kind(group_summary):
+    return "pose" if "auc@10" in group_summary["teacher"]["tt"] else "planar"
+
+
+def _is_scene(g, summ):
+    return any(g != o and g.startswith(o + " ") for o in summ)
+
+
+def write(result, out):
+    """<out>.md and <out>.json, each written whole or not at all."""
+    md = markdown(result)
+    if out:
+        base = out[:-5] if out.endswith(".json") else out[:-3] if out.endswith(".md") \
+            else out
+        with outputs.atomic_path(base + ".md") as tmp, open(tmp, "w") as f:
+            f.write(md)
+        outputs.write_json(base + ".json", _jsonable(result))
+    return md
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not np.isfinite(x) else float(x)  # inf (a failed estimate): null
+    if isinstance(x, np.integer):
+        return int(x)
+    return x

@@ -1,0 +1,226 @@
+"""The benchmark sets `evaluate compare` runs: which pairs, with which ground truth.
+
+    sets.load("real", shared)  -> [PlanarSet(hpatches-sample), PlanarSet(oxford-affine),
+                                   PlanarSet(boat), PoseSet(strecha)]
+    sets.load("val", shared, cache_dir) -> [PlanarSet(val)]
+
+* **real planar** (homographies): `data/hpatches-sample` (2 HPatches sequences, 10 pairs),
+  `data/oxford-affine` (bark, trees, ubc, wall; 20 pairs), `data/boat` (1 pair): image 1
+  of a sequence against each image k, ground truth `H_1_k` (image-1 pixels -> image k).
+* **real pose** (Strecha fountain-P11, Herz-Jesus-P25, castle-P30; 180 pairs):
+  `data/strecha/pairs_with_gt.txt`, the SuperGlue 38-field format (name0 name1 rot0 rot1
+  K0 K1 T_0to1, T_0to1 mapping camera-0 to camera-1 coordinates).
+* **val** (the fast, low-noise check): one synthetic pair per `val` photo of
+  `data/photos` (328 pairs, 240x320 crops under homographies of scale 0.7-1.0, tilt and
+  rotation +-0.3 rad, seed 0), written once into `<cache_dir>/val-pairs`.
+
+Every image and ground-truth file is opened and checked when a set is loaded, before any
+model runs: a missing or unreadable image, a malformed pairs line or an unusable
+homography / pose is refused as `BadInput` naming the file (and line).
+Images are evaluated at their own resolution (keypoints in input pixels, the
+pixel-centre convention of `asymloc_jax.geometry`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import cv2
+import numpy as np
+
+from asymloc_jax.cli import BadInput
+from asymloc_jax.evaluation import hpatches
+
+BENCHES = ("real", "val", "planar", "pose")  # real = planar + pose
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanarPair:
+    seq: str        # sequence folder name, e.g. "v_churchill", "bark"
+    k: int          # image k of the sequence against image 1
+    path1: str
+    pathk: str
+    H: np.ndarray   # [3, 3] float64, image-1 pixels -> image-k pixels
+
+
+@dataclasses.dataclass(frozen=True)
+class PosePair:
+    scene: str      # e.g. "fountain-P11"
+    name0: str      # as in the pairs file (relative to the set's root)
+    name1: str
+    path0: str
+    path1: str
+    K0: np.ndarray  # [3, 3] intrinsics of image 0 at its stored resolution
+    K1: np.ndarray
+    T_0to1: np.ndarray  # [4, 4] camera-0 -> camera-1 coordinates
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanarSet:
+    name: str
+    pairs: tuple    # PlanarPair
+    kind: str = "planar"
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseSet:
+    name: str
+    pairs: tuple    # PosePair
+    kind: str = "pose"
+
+    def scenes(self):
+        return list(dict.fromkeys(p.scene for p in self.pairs))
+
+
+def _check_image(path, what):
+    if not os.path.isfile(path):
+        raise BadInput(f"{what}: image {path} does not exist")
+    if cv2.imread(path, cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
+        raise BadInput(f"{what}: image {path} cannot be decoded")
+
+
+def planar_set(name, root):
+    """Every (1, k) pair of the HPatches-layout sequences below `root`, ground truth read
+    and checked (hpatches.check_pairs)."""
+    try:
+        listed = hpatches.list_pairs(root)
+        hpatches.check_pairs(listed)
+    except (OSError, ValueError) as e:
+        raise BadInput(f"{name} set {root}: {e}") from None
+    pairs = []
+    for seq, k, p1, pk, hp in listed:
+        _check_image(pk, f"{name} set")
+        w, h = _size(p1)
+        pairs.append(PlanarPair(seq, k, p1, pk, hpatches.read_homography(hp, (w, h))))
+    return PlanarSet(name, tuple(pairs))
+
+
+def _size(path):
+    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise BadInput(f"image {path} cannot be decoded")
+    return img.shape[1], img.shape[0]
+
+
+def boat_set(folder):
+    """The Oxford boat pair (img1.pgm, img2.pgm, H1to2p) as a one-pair planar set."""
+    p1, p2, hp = (os.path.join(folder, f) for f in ("img1.pgm", "img2.pgm", "H1to2p"))
+    for p in (p1, p2):
+        _check_image(p, "boat set")
+    if not os.path.isfile(hp):
+        raise BadInput(f"boat set: ground truth {hp} does not exist")
+    try:
+        H = hpatches.read_homography(hp, _size(p1))
+    except ValueError as e:
+        raise BadInput(f"boat set: {e}") from None
+    return PlanarSet("boat", (PlanarPair("boat", 2, p1, p2, H),))
+
+
+def read_pose_pairs(path, root):
+    """SuperGlue 38-field pairs file -> [PosePair]; a malformed line is refused naming
+    `path:line` (field count, a non-number, non-finite values, K not an upper-triangular
+    intrinsic matrix with positive focal lengths, T_0to1 not a rigid transform)."""
+    if not os.path.isfile(path):
+        raise BadInput(f"pairs file {path} does not exist")
+    out = []
+    with open(path) as f:
+        lines = f.read().splitlines()
+    for i, line in enumerate(lines):
+        where = f"{path}:{i + 1}"
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) != 38:
+            raise BadInput(f"{where}: expected 38 fields (name0 name1 rot0 rot1 K0 K1 "
+                           f"T_0to1), got {len(fields)}")
+        try:
+            v = np.array(fields[4:], np.float64)
+            rots = int(fields[2]), int(fields[3])
+        except ValueError:
+            raise BadInput(f"{where}: fields 3-38 must be numbers") from None
+        if not np.all(np.isfinite(v)):
+            raise BadInput(f"{where}: non-finite value")
+        if rots != (0, 0):
+            raise BadInput(f"{where}: rot0 / rot1 {rots} are not supported (0 0 only)")
+        K0, K1, T = v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:].reshape(4, 4)
+        for name, K in (("K0", K0), ("K1", K1)):
+            if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[[1, 2, 2], [0, 0, 1]] != 0) \
+                    or K[2, 2] != 1:
+                raise BadInput(f"{where}: {name} is not an intrinsic matrix "
+                               f"[[fx, s, cx], [0, fy, cy], [0, 0, 1]]: {K.ravel().tolist()}")
+        R = T[:3, :3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or abs(np.linalg.det(R) - 1) > 1e-4 \
+                or np.any(T[3] != [0, 0, 0, 1]):
+            raise BadInput(f"{where}: T_0to1 is not a rigid transform (rotation not "
+                           "orthonormal or last row not 0 0 0 1)")
+        p0, p1 = os.path.join(root, fields[0]), os.path.join(root, fields[1])
+        for p in (p0, p1):
+            _check_image(p, where)
+        scene = fields[0].split("/")[0] if "/" in fields[0] else os.path.basename(root)
+        out.append(PosePair(scene, fields[0], fields[1], p0, p1, K0, K1, T))
+    if not out:
+        raise BadInput(f"pairs file {path} lists no pairs")
+    return out
+
+
+def strecha_set(folder):
+    return PoseSet("strecha", tuple(read_pose_pairs(
+        os.path.join(folder, "pairs_with_gt.txt"), folder)))
+
+
+def val_set(shared, cache_dir):
+    """The 328 synthetic validation pairs (see module docstring), written once."""
+    from asymloc_jax import data
+
+    folder = os.path.join(shared, "data", "photos")
+    manifest = os.path.join(folder, "MANIFEST.tsv")
+    if not os.path.isfile(manifest):
+        raise BadInput(f"val set: {manifest} does not exist (the shared photo corpus)")
+    root = os.path.join(cache_dir, "val-pairs")
+    done = os.path.join(root, "COMPLETE")
+    if not os.path.exists(done):
+        files = data.select_files(folder, manifest, "val", what="eval")
+        names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
+                 for i, f in enumerate(files)]
+        imgs = [data.read_image(os.path.join(folder, f)) for f in files]
+        tmp = root + f".tmp{os.getpid()}"
+        hpatches.write_synthetic(tmp, imgs, names, pairs_per_seq=1, seed=0,
+                                 size=(240, 320), seqs_per_image=1)
+        with open(os.path.join(tmp, "COMPLETE"), "w") as f:
+            f.write(f"{len(files)} pairs\n")
+        if os.path.exists(root):  # an interrupted earlier write
+            import shutil
+
+            shutil.rmtree(root)
+        os.replace(tmp, root)
+    return planar_set("val", root)
+
+
+def load(bench, shared, cache_dir=None):
+    """The sets of one bench ("real" = "planar" + "pose", or "val") from the folder
+    `shared` (the project's ../shared); a missing folder is refused by name."""
+    if bench not in BENCHES:
+        raise BadInput(f"unknown --bench {bench!r}; choose from {', '.join(BENCHES)}")
+    d = os.path.join(shared, "data")
+    if not os.path.isdir(d):
+        raise BadInput(f"--shared {shared}: no data/ folder (the real pairs live in "
+                       "../shared/data)")
+    out = []
+    if bench == "val":
+        if cache_dir is None:
+            raise BadInput("the val bench needs a cache folder for its synthetic pairs")
+        return [val_set(shared, cache_dir)]
+    if bench in ("real", "planar"):
+        for name in ("hpatches-sample", "oxford-affine"):
+            root = os.path.join(d, name)
+            if not os.path.isdir(root):
+                raise BadInput(f"real planar set {root} does not exist")
+            out.append(planar_set(name, root))
+        out.append(boat_set(os.path.join(d, "boat")))
+    if bench in ("real", "pose"):
+        root = os.path.join(d, "strecha")
+        if not os.path.isdir(root):
+            raise BadInput(f"real pose set {root} does not exist")
+        out.append(strecha_set(root))
+    return out
