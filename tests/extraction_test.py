@@ -167,6 +167,61 @@ def test_multi_scale_map_is_the_union_of_scales_mapped_back_and_cut_by_score():
     assert got["keypoints"].min() >= -0.5 and (got["keypoints"] <= [159.5, 119.5]).all()
 
 
+def test_rotated_views_map_back_to_input_pixels_exactly():
+    """A map at rotations (0, 90): the 90-degree view is XFeat run on np.rot90(image);
+    its keypoints, taken back by the independent formula (u, v) -> (W - 1 - v, u) for
+    np.rot90's counter-clockwise turn, are the merged map's (score order, budget cut);
+    and a 45-degree view (bilinear, on a larger canvas) keeps only keypoints inside the
+    image, at least 4 px from its edge."""
+    img = _boat_like(1)
+    h, w = img.shape
+    mv = asymloc_jax.load_extractor("xfeat", max_num_keypoints=300, rotations=(0, 90))
+    got = mv.extract(img)
+    single = asymloc_jax.load_extractor("xfeat", max_num_keypoints=300)
+    f0, f90 = single.extract(img), single.extract(np.rot90(img).copy())
+    uv = f90["keypoints"]
+    back = np.stack([w - 1 - uv[:, 1], uv[:, 0]], 1)
+    inside = ((back >= 4) & (back <= np.array([w - 1, h - 1]) - 4)).all(1)
+    kp = np.concatenate([f0["keypoints"], back[inside]])
+    sc = np.concatenate([f0["keypoint_scores"], f90["keypoint_scores"][inside]])
+    order = np.argsort(-sc, kind="stable")[:300]
+    np.testing.assert_allclose(got["keypoints"], kp[order], atol=1e-4)
+    r45 = asymloc_jax.load_extractor("xfeat", max_num_keypoints=300, rotations=(45,))
+    k45 = r45.extract(img)["keypoints"]
+    assert len(k45) > 50
+    assert (k45 >= 4 - 1e-3).all() and (k45 <= np.array([w - 1, h - 1]) - 4 + 1e-3).all()
+
+
+def test_rotate_view_against_opencv_and_numpy():
+    from asymloc_jax.deploy.extractor import check_rotations, rotate_view
+
+    x = np.random.default_rng(0).random((30, 50)).astype(np.float32)
+    for a in (90, 180, 270, -90):
+        xr, back = rotate_view(x, a)
+        np.testing.assert_array_equal(xr, np.rot90(x, (a // 90) % 4))
+        v, u = np.mgrid[:xr.shape[0], :xr.shape[1]]
+        p = np.stack([u.ravel(), v.ravel(), np.ones(u.size)]) .T @ back.T
+        np.testing.assert_array_equal(xr.ravel(), x[p[:, 1].round().astype(int),
+                                                    p[:, 0].round().astype(int)])
+    x = cv2.GaussianBlur(x, (0, 0), 3.0)  # smooth: bilinear twice ~ bilinear once
+    xr, back = rotate_view(x, 30)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    assert xr.shape == (int(np.ceil(30 * c + 50 * s)), int(np.ceil(50 * c + 30 * s)))
+    # the canvas centre holds the image centre; bilinear samples agree with cv2.remap
+    p = np.array([[30.0, 25.0], [35.5, 22.25], [28.0, 31.5]])  # inside the rotated image
+    src = np.c_[p, np.ones(3)] @ back.T
+    assert ((src >= 2) & (src <= [47, 27])).all()
+    ref = cv2.remap(x, src[:, :1].astype(np.float32), src[:, 1:].astype(np.float32),
+                    cv2.INTER_LINEAR)[:, 0]
+    got = cv2.remap(xr, p[:, :1].astype(np.float32), p[:, 1:].astype(np.float32),
+                    cv2.INTER_LINEAR)[:, 0]
+    np.testing.assert_allclose(got, ref, atol=5e-3)
+    with pytest.raises(ValueError, match="repeated angle"):
+        check_rotations((0, 360))
+    with pytest.raises(ValueError, match="finite"):
+        check_rotations((0, float("inf")))
+
+
 @pytest.mark.parametrize("scales, message", [
     ((1.0, 0.0), "positive and finite"), ((1.0, float("nan")), "positive and finite"),
     ((), "empty"), ((1.0, 1.0), "repeated"), ("1,x", "list of numbers")])

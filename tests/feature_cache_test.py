@@ -53,3 +53,40 @@ def test_cached_equals_uncached_on_a_shipped_student():
         for k in ref:
             np.testing.assert_array_equal(got[k], ref[k])
     assert (c.hits, c.misses) == (1, 1)
+
+
+def test_disk_cache_resumes_and_survives_a_damaged_entry(tmp_path):
+    """Entries are one .npz per image and budget: a second cache on the same folder
+    extracts nothing; a truncated entry (a crash outside the atomic write) is extracted
+    again; another fingerprint (model or options) never sees the first one's entries."""
+    a, b = np.zeros((4, 5), np.uint8), np.ones((4, 5), np.uint8)
+    first = Counting()
+    c = feature_cache.DiskFeatureCache(first, str(tmp_path), fingerprint="m1")
+    ref = c.extract_batch([a, b])
+    files = sorted((tmp_path / "m1").glob("*.npz"))
+    assert first.calls == [2] and len(files) == 2
+    again = Counting()
+    c2 = feature_cache.DiskFeatureCache(again, str(tmp_path), fingerprint="m1")
+    out = c2.extract_batch([a, b])
+    assert again.calls == [] and c2.disk_hits == 2
+    np.testing.assert_array_equal(out[1]["keypoints"], ref[1]["keypoints"])
+    files[0].write_bytes(files[0].read_bytes()[:20])
+    third = Counting()
+    feature_cache.DiskFeatureCache(third, str(tmp_path), fingerprint="m1").extract_batch([a, b])
+    assert third.calls == [1]
+    other = Counting()
+    feature_cache.DiskFeatureCache(other, str(tmp_path), fingerprint="m2").extract_batch([a])
+    assert other.calls == [1]
+    assert not list(tmp_path.rglob(".*tmp*"))  # no temporary file left behind
+
+
+def test_fingerprint_follows_weights_and_options():
+    import asymloc_jax
+
+    x = asymloc_jax.load_extractor("asymloc-xfeat-s50k")
+    fp = feature_cache.extractor_fingerprint
+    assert fp(x) == fp(asymloc_jax.load_extractor("asymloc-xfeat-s50k"))
+    assert fp(x) != fp(asymloc_jax.load_extractor("asymloc-xfeat-s50k", subpixel=False))
+    assert fp(x) != fp(asymloc_jax.load_extractor("asymloc-xfeat-s50k", scales=(1, 0.5)))
+    assert fp(x) != fp(asymloc_jax.load_extractor("asymloc-xfeat-s50k", rotations=(0, 90)))
+    assert fp(x) != fp(asymloc_jax.load_extractor("asymloc-xfeat-s100k"))

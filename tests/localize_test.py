@@ -1,6 +1,7 @@
 """Asymmetric localisation end to end on a rendered scene: a textured plane seen by
 database cameras with known poses; query poses recovered within (0.25 m, 2 deg)."""
 
+import os
 import re
 
 import cv2
@@ -108,23 +109,33 @@ def test_localize_cli_with_manifest(tmp_path):
     specs = {"db0": (-0.8, 0.0, 0.0, 0.0), "db1": (0.0, 0.2, 0.02, 0.0),
              "db2": (0.8, -0.1, 0.0, -0.03), "q0": (0.4, 0.05, 0.01, 0.02)}
     items = {}
+    (tmp_path / "scene").mkdir()
     for n, s in specs.items():
         R, t = _camera(*s)
-        cv2.imwrite(str(tmp_path / f"{n}.png"), (_render(tex, R, t, 10 / 1024) * 255)
-                    .astype(np.uint8))
-        items[n] = {"name": f"{n}.png", "K": K.tolist(), "width": 640, "height": 480,
-                    "R": R.tolist(), "t": t.tolist()}
+        cv2.imwrite(str(tmp_path / "scene" / f"{n}.png"),
+                    (_render(tex, R, t, 10 / 1024) * 255).astype(np.uint8))
+        items[n] = {"name": f"scene/{n}.png", "K": K.tolist(), "width": 640,
+                    "height": 480, "R": R.tolist(), "t": t.tolist()}
     man = {"db": [items[n] for n in ("db0", "db1", "db2")], "queries": [items["q0"]]}
     (tmp_path / "m.json").write_text(json.dumps(man))
     out, poses = tmp_path / "r.json", tmp_path / "poses.txt"
-    subprocess.run([sys.executable, "-m", "asymloc_jax.evaluate", "localize", "--query",
-                    "xfeat", "--db", "xfeat", "--data", str(tmp_path), "--manifest",
-                    str(tmp_path / "m.json"), "--out", str(out), "--poses-out", str(poses),
-                    "--max-keypoints", "2048"], check=True, capture_output=True)
-    r = json.load(open(out))
-    assert r["recall"]["(0.25m,2.0deg)"] == 100.0
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    r = subprocess.run([sys.executable, "-m", "asymloc_jax.evaluate", "localize", "--query",
+                        "xfeat", "--db", "xfeat", "--data", str(tmp_path), "--manifest",
+                        str(tmp_path / "m.json"), "--out", str(out), "--poses-out",
+                        str(poses), "--max-keypoints", "2048"], check=True,
+                       capture_output=True, text=True, env={**os.environ, "TMPDIR": str(tmp)})
+    res = json.load(open(out))
+    assert res["recall"]["(0.25m,2.0deg)"] == 100.0
+    s = res["summary"]
+    assert s["queries"] == 1 and s["localized"] == 1 and s["median_position_m"] < 0.25
+    assert set(res["errors"]["scene/q0.png"]) == {"position_m", "rotation_deg"}
+    # the printed table: recall and the medians
+    assert "recall (0.25m,2.0deg) %" in r.stdout and "median position" in r.stdout
     line = open(poses).read().split()
-    assert line[0] == "q0.png" and len(line) == 8
+    assert line[0] == "scene/q0.png" and len(line) == 8  # the full name, not the stem
+    assert not [p for p in os.listdir(tmp) if p.startswith("asymloc_map_")]  # removed
 
 
 def test_database_poses_from_an_existing_colmap_model(tmp_path):
@@ -185,3 +196,38 @@ def test_localize_cli_against_an_existing_colmap_model(tmp_path):
     assert res["num_points"] > 300
     assert res["recall"]["(0.25m,2.0deg)"] == 100.0
     assert (tmp_path / "map" / "database.db").exists()
+
+
+def test_localize_refuses_what_it_cannot_honour_and_bad_manifests(tmp_path, capsys):
+    """--resize is not a localize option (refused, exit 2); a manifest with a missing
+    key, a malformed matrix or an image that does not exist is refused naming it,
+    before any model loads."""
+    import json
+
+    from asymloc_jax import cli
+    from asymloc_jax.evaluation import cli as evaluate
+
+    with pytest.raises(SystemExit) as e:
+        evaluate.main(["localize", "--data", str(tmp_path), "--manifest", "m.json",
+                       "--resize", "none"])
+    assert e.value.code == 2
+    assert "unrecognized arguments: --resize none" in capsys.readouterr().err
+    item = {"name": "a.png", "K": K.tolist(), "width": 640, "height": 480,
+            "R": np.eye(3).tolist(), "t": [0, 0, 0]}
+    cases = [({"db": [item]}, "needs a non-empty \"queries\" list"),
+             ({"db": [{**item, "K": [[1, 0], [0, 1]]}], "queries": [item]},
+              "db[0] (a.png) 'K' must be (3, 3)"),
+             ({"db": [{k: v for k, v in item.items() if k != "R"}], "queries": [item]},
+              "db[0] (a.png) has no 'R'"),
+             ({"db": [item], "queries": [item], "retrieval": {"a.png": ["zz.png"]}},
+              "names unknown database images"),
+             ({"db": [item], "queries": [item]}, "a.png of the manifest does not exist")]
+    for i, (man, msg) in enumerate(cases):
+        p = tmp_path / f"m{i}.json"
+        p.write_text(json.dumps(man))
+        rc = cli.run(evaluate.main, ["localize", "--data", str(tmp_path), "--manifest",
+                                     str(p)])
+        err = capsys.readouterr().err
+        assert rc == 2 and msg in err, err
+        assert str(p) in err or str(tmp_path / "a.png") in err
+        assert len(err.strip().splitlines()) == 1

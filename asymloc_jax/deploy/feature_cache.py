@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zipfile
 
 import numpy as np
 
@@ -122,7 +123,7 @@ class DiskFeatureCache(CachedExtractor):
                         with np.load(path) as z:
                             self._cache[key] = {n: z[n] for n in z.files}
                         self.disk_hits += 1
-                    except (OSError, ValueError, EOFError):  # unreadable: extracted anew
+                    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # damaged: anew
                         pass
         before = set(self._cache)
         out = super().extract_batch(images, max_num_keypoints)

@@ -254,7 +254,6 @@ def main(argv=None):
             res["errors"] = {k: {"position_m": _finite(e[0]), "rotation_deg": _finite(e[1])}
                              for k, e in res["errors"].items()}
             res["summary"] = {k: _finite(v) for k, v in res["summary"].items()}
-            res["recall_percent"] = res.pop("recall")
         res.update(query=args.query, db=args.db, benchmark="localize",
                    db_scales=list(db_scales), max_keypoints=args.max_keypoints,
                    triangulation=args.triangulation)
