@@ -24,15 +24,14 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
 from asymloc_jax import matching  # noqa: E402
 from asymloc_jax.train import config_lib  # noqa: E402
 from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
 from asymloc_jax.train import validation  # noqa: E402
 from asymloc_jax.models import xfeat  # noqa: E402
-from diagnose_xfeat import hybrid, parse_students  # noqa: E402
-from results_xfeat import emit  # noqa: E402
+from asymloc_jax.evaluation.studies import hybrid, parse_students  # noqa: E402
+from asymloc_jax.evaluation.studies import emit  # noqa: E402
 
 
 def bin_counts(w, pairs, correct, edges):

@@ -3,7 +3,7 @@ r"""Which half limits student-teacher matching, the detector or the descriptor?
     python experiments/diagnose_xfeat.py asymloc=runs/w/method=asymloc \
         csd=runs/w/method=csd [--baseline asymloc] [--seqs-per-image 4] [--out F.md]
 
-On the held-out synthetic set of results_xfeat.py (`--photos val`: one pair per val
+On the held-out synthetic set of evaluation/studies.py (`--photos val`: one pair per val
 photo of the corpus), student on image 1, teacher on the others, 2048 keypoints
 (sub-pixel unless `--keypoints integer`), MNN + RANSAC 3 px, besides tt / st / ss it
 swaps one half:
@@ -13,7 +13,7 @@ swaps one half:
 st_kpT close to tt means the detector is the limit; st_descT close to tt means the
 descriptor is. Each row gives acc@1/3/5 and MMA@3 (with standard errors over pairs).
 `--baseline LABEL` adds, for every other student and swap, the paired difference with
-that student on the same pairs (paired_xfeat.compare), which tells whether a gap
+that student on the same pairs (evaluation.studies.compare), which tells whether a gap
 between two students lies in the detector or in the descriptor. A bare workdir or
 preset is labelled by its folder name.
 """
@@ -25,18 +25,20 @@ import sys
 import tempfile
 
 import cv2
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import asymloc_jax  # noqa: E402
+from asymloc_jax.evaluation.studies import hybrid, parse_students  # noqa: E402
 from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
-from asymloc_jax.models import xfeat  # noqa: E402
-from paired_xfeat import compare  # noqa: E402
-from results_xfeat import DEFAULT_SHARED, acc3_se, emit, heldout_name, heldout_set  # noqa: E402
-from tables_xfeat import add_keypoints_arg, add_ransac_orders_arg  # noqa: E402
+from asymloc_jax.evaluation.studies import compare  # noqa: E402
+from asymloc_jax.evaluation.studies import (  # noqa: E402
+    DEFAULT_SHARED,
+    acc3_se,
+    emit,
+    heldout_name,
+    heldout_set)
+from asymloc_jax.evaluation.studies import add_keypoints_arg, add_ransac_orders_arg  # noqa: E402
 
 # pairing -> (image-1 features, image-j features); "SS" = student keypoints and
 # descriptors, "TS" = teacher keypoints with student descriptors, and so on
@@ -44,47 +46,9 @@ COMBOS = {"tt": ("TT", "TT"), "st": ("SS", "TT"), "ss": ("SS", "SS"),
           "st_kpT": ("TS", "TT"), "st_descT": ("ST", "TT"), "ss_kpT": ("TS", "TS")}
 
 
-def hybrid(det, desc, k=2048, subpixel=False):
-    """jitted image [H, W] -> features with det's keypoints and desc's descriptors
-    (xfeat.sparse on the image resized to multiples of 32, keypoints mapped back to the
-    input pixels with the package's pixel-centre convention, as the extractors do)."""
-
-    def one(img):
-        x, (rh, rw) = xfeat.preprocess(img[..., None])
-        o1 = jax.tree.map(lambda a: a[0], det.net.apply(det.variables, x[None]))
-        o2 = jax.tree.map(lambda a: a[0], desc.net.apply(desc.variables, x[None]))
-        xy, _, mask, d = xfeat.sparse(o1, o2, x.shape[:2], top_k=k, threshold=0.05,
-                                      subpixel=subpixel)
-        r = jnp.array([rw, rh], jnp.float32)
-        return (xy.astype(jnp.float32) + 0.5) * r - 0.5, d, mask
-
-    fn = jax.jit(one)
-
-    def run(img):
-        xy, d, m = jax.device_get(fn(jnp.asarray(img, jnp.float32)))
-        return {"keypoints": xy[m], "descriptors": d[m]}
-
-    return run
-
-
-def parse_students(specs):
-    """['label=workdir' or 'workdir', ...] -> {label: workdir}. A bare path (an existing
-    one, or one whose text before the first '=' holds a '/': sweep folders are named
-    'method=csd') is labelled by its last folder name; repeated labels are an error."""
-    out = {}
-    for s in specs:
-        label, sep, wd = s.partition("=")
-        if not sep or "/" in label or os.path.exists(s):
-            label, wd = os.path.basename(os.path.normpath(s)), s
-        if label in out:
-            raise ValueError(f"student label {label!r} given twice; name them label=workdir")
-        out[label] = wd
-    return out
-
-
 def summary_table(records):
     """{student: {pairing: per-pair records}} -> markdown: one row per student and
-    pairing with acc@1 / acc@3 (+- s.e., acc3_se, as results_xfeat's tables) / acc@5,
+    pairing with acc@1 / acc@3 (+- s.e., acc3_se, as studies' tables) / acc@5,
     MMA@3 (+- s.e.) and the mean numbers
     of MNN matches and of correct ones (RANSAC needs many correct matches, not only a
     high fraction)."""

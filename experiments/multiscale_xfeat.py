@@ -12,7 +12,7 @@ zoom (scale 0.35-0.6: B is A magnified 1.7-2.9x; tilt and rotation +-0.3 rad), t
 real HPatches sequences and the boat pair. Rows: tt (teacher query, teacher map: the
 paper's teacher pipeline), tt with the multi-scale map, st (student query, teacher map)
 single- and multi-scale, each with the paper's random query/map assignment per pair,
-MNN, OpenCV RANSAC 3 px. Paired differences against tt on the same pairs: acc@T on the
+MNN, OpenCV RANSAC 3 studies. Paired differences against tt on the same pairs: acc@T on the
 discordant pairs, MMA@3 with its paired standard error.
 
 --subpixel adds the same four rows with sub-pixel keypoints on both sides (3x3
@@ -32,12 +32,9 @@ import os
 import sys
 import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
-import paired_xfeat as px  # noqa: E402
-import results_xfeat as rx  # noqa: E402
-import tables_xfeat as tx  # noqa: E402
+from asymloc_jax.evaluation import studies  # noqa: E402
 from asymloc_jax.deploy import multiscale  # noqa: E402
 from asymloc_jax.deploy.extractor import check_scales  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
@@ -79,7 +76,7 @@ def parse_student(token):
 
 
 def diffs(c):
-    """The three paired differences of px.compare's result as table cells."""
+    """The three paired differences of studies.compare's result as table cells."""
     return " | ".join(f"{c[m]['diff']:+.3f} +- {c[m]['se']:.3f}"
                       for m in ("acc@3", "auc@5", "mma@3"))
 
@@ -90,20 +87,20 @@ def sets(shared, tmp, which=SETS):
         raise SystemExit(f"--sets: unknown set {bad[0]!r} (known: {', '.join(SETS)})")
     out = {}
     if "val" in which or "zoom" in which:
-        imgs, names = rx.val_photos(shared)
+        imgs, names = studies.val_photos(shared)
     if "val" in which:
         out["val pairs (scale 0.7-1.0)"] = hpatches.write_synthetic(
-            os.path.join(tmp, "v"), imgs, names, pairs_per_seq=1, seed=0, size=rx.VAL_SIZE)
+            os.path.join(tmp, "v"), imgs, names, pairs_per_seq=1, seed=0, size=studies.VAL_SIZE)
     if "zoom" in which:
         out["val pairs, strong zoom (scale 0.35-0.6)"] = hpatches.write_synthetic(
-            os.path.join(tmp, "z"), imgs, names, pairs_per_seq=1, seed=1, size=rx.VAL_SIZE,
+            os.path.join(tmp, "z"), imgs, names, pairs_per_seq=1, seed=1, size=studies.VAL_SIZE,
             homography=ZOOM)
     hp = os.path.join(shared, "data", "hpatches-sample")
     if "hpatches" in which and os.path.isdir(hp):
-        out[rx.HPATCHES_SAMPLE] = hp
-    b = rx.boat_set(os.path.join(tmp, "b"), shared) if "boat" in which else None
+        out[studies.HPATCHES_SAMPLE] = hp
+    b = studies.boat_set(os.path.join(tmp, "b"), shared) if "boat" in which else None
     if b:
-        out[rx.BOAT] = b
+        out[studies.BOAT] = b
     return out
 
 
@@ -116,7 +113,7 @@ def main(argv=None):
     ap.add_argument("--subpixel-only", action="store_true",
                     help="only the sub-pixel rows (and the integer tt reference)")
     ap.add_argument("--scales", default="1,0.7071,0.5,1.4142")
-    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--shared", default=studies.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--out", default=None)
     ap.add_argument("--subpixel", action="store_true")
@@ -125,7 +122,7 @@ def main(argv=None):
     ap.add_argument("--map-keypoints", default=None,
                     help="keypoints of the multi-scale map, comma-separated for several "
                          "(default --max-keypoints)")
-    tx.add_ransac_orders_arg(ap)
+    studies.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
     kmaps = parse_map_keypoints(a.map_keypoints, a.max_keypoints)
     scales = check_scales(a.scales)
@@ -174,26 +171,26 @@ def main(argv=None):
     paired = []
     with tempfile.TemporaryDirectory() as tmp:
         for set_name, root in sets(a.shared, tmp, a.sets.split(",")).items():
-            res = {label: rx.evaluate_pairing(q, d, root, k, db_keypoints=map_k.get(label),
+            res = {label: studies.evaluate_pairing(q, d, root, k, db_keypoints=map_k.get(label),
                                               ransac_orders=a.ransac_orders)
                    for label, (q, d) in rows.items()}
             for label, m in res.items():
                 lines.append(f"| {set_name} | {label} | {m['num_pairs']} | "
                              f"{m['acc@1']:.3f} | {m['acc@3']:.3f} | {m['acc@5']:.3f} | "
                              f"{m['auc@5']:.3f} | {m['mma@3']:.3f} | "
-                             + diffs(px.compare(m["pairs"], res["tt"]["pairs"])) + " |")
+                             + diffs(studies.compare(m["pairs"], res["tt"]["pairs"])) + " |")
             print(lines[-1], flush=True)
             if a.baseline is not None:
                 b = f"st[{a.baseline}]"
                 for label in res:
                     if label.startswith("st[") and not label.startswith(b):
                         same = b + label[label.index("]") + 1:]
-                        c = px.compare(res[label]["pairs"], res[same]["pairs"])
+                        c = studies.compare(res[label]["pairs"], res[same]["pairs"])
                         paired.append(f"| {set_name} | {label} - {same} | {diffs(c)} |")
             for label, km in map_k.items():  # each other map budget against the first
                 if km != kmaps[0]:
                     same = label.replace(map_tag(km), map_tag(kmaps[0]))
-                    c = px.compare(res[label]["pairs"], res[same]["pairs"])
+                    c = studies.compare(res[label]["pairs"], res[same]["pairs"])
                     paired.append(f"| {set_name} | {label} - {same} | {diffs(c)} |")
     if paired:
         against = " and ".join(
@@ -202,7 +199,7 @@ def main(argv=None):
         lines += ["", f"Paired, {against}, in the same pairing:", "",
                   "| set | difference | d acc@3 (+- s.e.) | d AUC@5 (+- s.e.) | "
                   "d MMA@3 (+- s.e.) |", "|---|---|---|---|---|"] + paired
-    rx.emit("\n".join(lines), a.out)
+    studies.emit("\n".join(lines), a.out)
     return 0
 
 

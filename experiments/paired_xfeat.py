@@ -4,8 +4,8 @@ r"""Paired comparison of trained students on the same held-out pairs.
         asymloc=runs/w/method=asymloc [--baseline csd[:ss]] [--pairing st] [--seqs-per-image 4]
 
 Every student is evaluated on the same pairs with the same teacher/student assignment
-(`results_xfeat.py`'s protocol; evaluations are cached in each folder's
-`heldout_eval.json`, as `tables_xfeat.py` does, and redone once when they predate the
+(evaluation/studies.py's protocol; evaluations are cached in each folder's
+`heldout_eval.json`, studies.cached_eval, and redone once when they predate the
 per-pair records). Two students' per-pair outcomes are then compared pair by pair:
 acc@T differences are counted on the pairs where exactly one of them is within T px
 (the discordant pairs), MMA@3 differences carry the paired standard error. Because the
@@ -47,11 +47,10 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
-import results_xfeat as rx  # noqa: E402
-import tables_xfeat as tx  # noqa: E402
+from asymloc_jax.evaluation.studies import compare, photo_of  # noqa: E402
+from asymloc_jax.evaluation import studies  # noqa: E402
 from asymloc_jax import data, outputs  # noqa: E402
 from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
 from asymloc_jax.evaluation import report  # noqa: E402
@@ -59,31 +58,6 @@ from asymloc_jax.models import shipped  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 
 OTHER = {"st": "ss", "ss": "st"}  # a pairing's counterpart for the own-use comparison
-
-
-def photo_of(seq):
-    """'v_coffee-3' -> 'coffee' (write_synthetic's sequence names)."""
-    name = seq[2:] if seq[:2] in ("v_", "i_") else seq
-    head, _, tail = name.rpartition("-")
-    return head if head and tail.isdigit() else name
-
-
-def compare(a, b, thresholds=(3, 5)):
-    """Per-pair records a and b (same pairs, same order) -> {"acc@T" / "mma@3": paired
-    difference, "values": {metric: (a's mean, b's mean)}, "photos": {photo: mean MMA@3
-    difference}}."""
-    if [(r["seq"], r["k"]) for r in a] != [(r["seq"], r["k"]) for r in b]:
-        raise ValueError("the two evaluations are not on the same pairs; evaluate both "
-                         "with the same --seqs-per-image and --max-keypoints")
-    metrics = [f"acc@{t}" for t in thresholds] + ["mma@3", "auc@5"]
-    vals = {m: (evaluation.per_pair_values(a, m), evaluation.per_pair_values(b, m))
-            for m in metrics}
-    out = {m: evaluation.paired_difference(va, vb) for m, (va, vb) in vals.items()}
-    out["values"] = {m: (float(va.mean()), float(vb.mean())) for m, (va, vb) in vals.items()}
-    d = vals["mma@3"][0] - vals["mma@3"][1]
-    photos = np.array([photo_of(r["seq"]) for r in a])
-    out["photos"] = {p: float(d[photos == p].mean()) for p in dict.fromkeys(photos)}
-    return out
 
 
 def only_photos(records, names):
@@ -348,16 +322,16 @@ def main(argv=None):
                     help="student every student is compared with, used with --pairing "
                          "or, after a colon, the other way")
     ap.add_argument("--pairing", choices=["st", "ss"], default="st")
-    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--shared", default=studies.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
-    ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
+    ap.add_argument("--photos", choices=sorted(studies.PHOTOS), default="heldout",
                     help="synthetic pairs from the held-out photos or the training ones")
     ap.add_argument("--only-photos", nargs="+", action="extend", default=None, metavar="PHOTO",
                     help="compare on the pairs of these photos only (\"skimage\": the 16 "
                          "default training photos, those a data.builtin=skimage student "
                          "saw)")
-    ap.add_argument("--cache", default=tx.SHIPPED_CACHE,
+    ap.add_argument("--cache", default=studies.SHIPPED_CACHE,
                     help="where shipped students' evaluations are cached")
     ap.add_argument("--groups", nargs="+", action="extend", default=None, metavar="NAME=LABEL,LABEL",
                     help="methods over seeds: each group's students, one per seed, in the "
@@ -376,8 +350,8 @@ def main(argv=None):
                          "twin's recorded difference decides the verdicts; without "
                          "--students, --figure redraws it and nothing is evaluated")
     ap.add_argument("--out", default=None)
-    tx.add_keypoints_arg(ap)
-    tx.add_ransac_orders_arg(ap)
+    studies.add_keypoints_arg(ap)
+    studies.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
     if not a.students:
         if a.ablations and a.figure:
@@ -391,7 +365,7 @@ def main(argv=None):
                  "redraws a recorded ablation figure)")
     sp = a.keypoints == "subpixel"
     ro = a.ransac_orders
-    students = {label: tx.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
+    students = {label: studies.shipped_folder(src, a.cache) if shipped.has_weights(src) else src
                 for label, src in (s.split("=", 1) for s in a.students)}
     baseline, _, bpairing = (a.baseline or "").partition(":")
     if a.baseline is not None and baseline not in students:
@@ -425,14 +399,14 @@ def main(argv=None):
                  "it needs --twin (the seed noise)")
     if bpairing not in ("", "st", "ss"):
         ap.error(f"--baseline {a.baseline!r}: the pairing after ':' must be st or ss")
-    sets = rx.eval_sets(a.seqs_per_image, a.shared, a.photos)
-    name = main_set = rx.heldout_name(a.seqs_per_image, a.photos)
-    key = tx.protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp, ro)
+    sets = studies.eval_sets(a.seqs_per_image, a.shared, a.photos)
+    name = main_set = studies.heldout_name(a.seqs_per_image, a.photos)
+    key = studies.protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp, ro)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
-    tt_all = rx.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints,
+    tt_all = studies.evaluate_pairing(teacher, teacher, sets[name], a.max_keypoints,
                                  ransac_orders=ro)
     tt = tt_all["pairs"]
-    full = {label: tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, need_pairs=True,
+    full = {label: studies.cached_eval(wd, teacher, sets, key, a.max_keypoints, need_pairs=True,
                                   subpixel=sp, ransac_orders=ro)
             for label, wd in students.items()}
     evals = {label: e[name] for label, e in full.items()}
@@ -475,11 +449,11 @@ def main(argv=None):
         if a.figure:
             report.ablation_figure(arms, twin_d, a.figure, title=title,
                                    notes=notes if a.ablations else None)
-    tts = {s: (tt_all if s == main_set else rx.evaluate_pairing(
+    tts = {s: (tt_all if s == main_set else studies.evaluate_pairing(
         teacher, teacher, root, a.max_keypoints, ransac_orders=ro))
         for s, root in sets.items()}
     md += "\n\n" + summary(full, tts)
-    rx.emit(md, a.out)
+    studies.emit(md, a.out)
     return 0
 
 

@@ -3,13 +3,13 @@ r"""Figure 5 of RESULTS.md (the Pareto curves) from the shipped XFeat students.
     python experiments/pareto_xfeat.py [--cache runs/pareto] [--out docs/figures] \
         [--curve "LABEL=student,student,..." ...] [--seqs-per-image 12]
 
-Every student is evaluated with results_xfeat.py's protocol (held-out synthetic pairs
+Every student is evaluated with evaluation/studies.py's protocol (held-out synthetic pairs
 from the three held-out photos, the paper's random teacher/student assignment, MNN,
 OpenCV RANSAC 3 px, 2048 keypoints; default 12 sequences per photo = 180 pairs, the set
 of the built-in held-out photos), student-teacher (st: the asymmetric curve) and student-student (ss:
 the symmetric one), and the teacher teacher-teacher. A student is a shipped name or a
 training workdir. A shipped student's evaluation is cached in `--cache/<name>/`
-(tables_xfeat.shipped_folder: a copy of its weights, refreshed with its cache when the
+(studies.shipped_folder: a copy of its weights, refreshed with its cache when the
 shipped weights change; paired_xfeat.py shares it). Writes `pareto.png` (panels A, B: acc@3 against online GMACs
 and acc@3 per GMAC against online parameters, as the paper's Fig. 5 A-B; panels C, D:
 the same for MMA@3, in place of the paper's IMC2022 panels, whose data is not here;
@@ -28,11 +28,9 @@ import json
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
-import results_xfeat as rx  # noqa: E402
-import tables_xfeat as tx  # noqa: E402
+from asymloc_jax.evaluation import studies  # noqa: E402
 from asymloc_jax.models import presets as models  # noqa: E402
 from asymloc_jax.evaluation import report  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
@@ -80,7 +78,7 @@ def figure_row(curve, label, asym, preset, r, latency_ms=None):
     s = models.stats(preset)
     return {"method": curve, "query": label, "asym": asym, "params_online": s["params"],
             "gmacs_480x640": s["gmacs_480x640"], "hpatches_acc@3": r["acc@3"],
-            "hpatches_acc@3_se": rx.acc3_se(r), "hpatches_mma@3": r["mma@3"],
+            "hpatches_acc@3_se": studies.acc3_se(r), "hpatches_mma@3": r["mma@3"],
             "hpatches_mma@3_se": r["mma@3_se"], "latency_ms": latency_ms}
 
 
@@ -114,7 +112,7 @@ def read_latency(path, runtime, names):
 
 def markdown(entries, tt, set_name, title=None):
     """entries [(curve, name, preset, evals)] -> the table of pareto.md."""
-    lines = [f"{title or set_name}; teacher-teacher acc@3 {tt['acc@3']:.2f} +- {rx.acc3_se(tt):.2f}, "
+    lines = [f"{title or set_name}; teacher-teacher acc@3 {tt['acc@3']:.2f} +- {studies.acc3_se(tt):.2f}, "
              f"MMA@3 {tt['mma@3']:.3f}", "",
              "| curve | student | params | GMACs 480x640 | st acc@3 (+- s.e.) | st / tt acc@3 "
              "| st MMA@3 (+- s.e.) | ss acc@3 | ss MMA@3 | boat st / ss acc@3 |",
@@ -122,12 +120,12 @@ def markdown(entries, tt, set_name, title=None):
     for curve, name, preset, evals in entries:
         s = models.stats(preset)
         st, ss = evals[set_name]["st"], evals[set_name]["ss"]
-        boat = evals.get(rx.BOAT)
+        boat = evals.get(studies.BOAT)
         b = f"{boat['st']['acc@3']:.2f} / {boat['ss']['acc@3']:.2f}" if boat else "n/a"
         lines.append(
             f"| {curve} | `{name}` | {s['params']:,} | {s['gmacs_480x640']:.3f} | "
-            f"{st['acc@3']:.2f} +- {rx.acc3_se(st):.2f} | {st['acc@3'] / tt['acc@3']:.0%} | "
-            f"{rx.fmt_mma(st)} | {ss['acc@3']:.2f} | {ss['mma@3']:.3f} | {b} |")
+            f"{st['acc@3']:.2f} +- {studies.acc3_se(st):.2f} | {st['acc@3'] / tt['acc@3']:.0%} | "
+            f"{studies.fmt_mma(st)} | {ss['acc@3']:.2f} | {ss['mma@3']:.3f} | {b} |")
     return "\n".join(lines)
 
 
@@ -136,36 +134,36 @@ def main(argv=None):
     ap.add_argument("--curve", action="append", default=None, metavar="LABEL=S1,S2",
                     help="a curve of shipped students or workdirs, smallest first "
                          "(repeatable; default: every shipped XFeat student by recipe)")
-    ap.add_argument("--cache", default=tx.SHIPPED_CACHE)
+    ap.add_argument("--cache", default=studies.SHIPPED_CACHE)
     ap.add_argument("--out", default="docs/figures")
-    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--shared", default=studies.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=12)
-    ap.add_argument("--photos", choices=sorted(rx.PHOTOS), default="heldout",
+    ap.add_argument("--photos", choices=sorted(studies.PHOTOS), default="heldout",
                     help="heldout: the 180 built-in held-out pairs; val: one pair per val "
                          "photo of the shared corpus (328 pairs)")
     ap.add_argument("--latency", default=None, help="benchmarks/deployed.py --json-out "
                     "file: adds the latency panels E, F")
     ap.add_argument("--latency-runtime", default="jax forward",
                     help="which runtime's latency (e.g. 'onnxruntime 1 thread')")
-    tx.add_keypoints_arg(ap)
-    tx.add_ransac_orders_arg(ap)
+    studies.add_keypoints_arg(ap)
+    studies.add_ransac_orders_arg(ap)
     a = ap.parse_args(argv)
     sp, ro = a.keypoints == "subpixel", a.ransac_orders
     try:
         curves = [parse_curve(c) for c in a.curve] if a.curve else list(CURVES)
-        folders = {n: tx.shipped_folder(n, a.cache) for _, names in curves for n in names}
+        folders = {n: studies.shipped_folder(n, a.cache) for _, names in curves for n in names}
         lat = (read_latency(a.latency, a.latency_runtime,
                             [TEACHER] + [n for _, ns in curves for n in ns])
                if a.latency else {})
     except ValueError as e:
         ap.error(str(e))
-    sets = rx.eval_sets(a.seqs_per_image if a.photos != "val" else 4, a.shared, a.photos)
-    set_name = rx.heldout_name(a.seqs_per_image, a.photos)
-    key = tx.protocol_key(a.seqs_per_image if a.photos != "val" else 4, a.max_keypoints,
+    sets = studies.eval_sets(a.seqs_per_image if a.photos != "val" else 4, a.shared, a.photos)
+    set_name = studies.heldout_name(a.seqs_per_image, a.photos)
+    key = studies.protocol_key(a.seqs_per_image if a.photos != "val" else 4, a.max_keypoints,
                           sets, sp, ro)
     teacher = CachedExtractor(asymloc_jax.load_extractor(TEACHER, subpixel=sp))
-    tt = rx.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints,
+    tt = studies.evaluate_pairing(teacher, teacher, sets[set_name], a.max_keypoints,
                              ransac_orders=ro)
     entries, rows = [], [teacher_row(tt, lat.get(TEACHER))]
     from tqdm import tqdm
@@ -175,14 +173,14 @@ def main(argv=None):
         wd = folders[name]
         with open(os.path.join(wd, "export", "student.json")) as f:
             preset = json.load(f)["preset"]
-        evals = tx.cached_eval(wd, teacher, sets, key, a.max_keypoints, subpixel=sp,
+        evals = studies.cached_eval(wd, teacher, sets, key, a.max_keypoints, subpixel=sp,
                                ransac_orders=ro)
         entries.append((curve, name, preset, evals))
         rows += rows_for(curve, name, preset, evals, set_name, lat.get(name))
     os.makedirs(a.out, exist_ok=True)
     orders = f", homography metrics over {ro} RANSAC orders" if ro > 1 else ""
     md = markdown(entries, tt, set_name, f"{set_name}, {a.keypoints} keypoints{orders}")
-    rx.emit(md, os.path.join(a.out, "pareto.md"))
+    studies.emit(md, os.path.join(a.out, "pareto.md"))
     print("wrote", report.pareto_figure(rows, os.path.join(a.out, "pareto.png"),
                                         panels=PANELS + (LATENCY_PANELS if lat else ()),
                                         annotate=False,

@@ -12,15 +12,11 @@ pairs, for scale (RESULTS.md). `experiments/xfeat.py` is the full recipe,
 scratch first: no SiLK weights can be had without torch, see docs/training.md).
 """
 
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import xfeat  # noqa: E402
+from asymloc_jax.train import config_lib
 
 
 def get_config(arg=None):
-    c = xfeat.get_config(arg)
+    c = config_lib.xfeat_recipe(arg)
     c.name = "quickstart"
     c.train.steps = 1200
     c.train.log_every = 50

@@ -12,7 +12,7 @@ and the appendix ablations, all at one short step budget, same data, steps and s
 
 Each setting trains (through `asymloc_jax.sweep`) into its own sub-folder of --workdir
 (`method=csd`, `lambda_kd=0`, ...; a setting shared by two tables trains once, and an
-interrupted run resumes), then is evaluated with `results_xfeat.py`'s protocol: the
+interrupted run resumes), then is evaluated with evaluation/studies.py's protocol: the
 held-out set (random teacher/student assignment) and the boat pair. Evaluations are
 cached per folder in `heldout_eval.json`. `--eval-only` tabulates the finished folders
 and lists the missing ones without training. `--only method=csd method=asymloc` trains
@@ -23,19 +23,17 @@ Writes `<workdir>/table_<name>.md`.
 """
 
 import argparse
-import fcntl
-import hashlib
 import json
 import os
-import shutil
 import sys
-import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import asymloc_jax  # noqa: E402
-import results_xfeat as rx  # noqa: E402
-from asymloc_jax.models import shipped  # noqa: E402
+from asymloc_jax.evaluation.studies import (  # noqa: E402
+    add_keypoints_arg,
+    cached_eval,
+    protocol_key)
+from asymloc_jax.evaluation import studies  # noqa: E402
 from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
 
 ASYMLOC = {"loss.method": "asymloc"}  # the default setting, shared by every ablation
@@ -118,132 +116,12 @@ def finished(wd, steps):
     return True
 
 
-def protocol_key(seqs_per_image, max_keypoints, sets, subpixel=False, ransac_orders=1):
-    """The `heldout_eval.json` key of one evaluation protocol (integer keypoints keep
-    the key they had before sub-pixel keypoints were the default, and one RANSAC order
-    the key it had before ransac_orders, so those entries stay valid)."""
-    return f"seqs_per_image={seqs_per_image},max_keypoints={max_keypoints}," \
-           f"sets={'+'.join(sets)}" + (",keypoints=subpixel" if subpixel else "") + \
-           (f",ransac_orders={ransac_orders}" if ransac_orders != 1 else "")
-
-
-def add_keypoints_arg(ap):
-    """--keypoints subpixel|integer (default: sub-pixel, the XFeat family's default;
-    integer: XFeat's exact-parity keypoints, the protocol of rows before 2026-12-18)."""
-    ap.add_argument("--keypoints", choices=("subpixel", "integer"), default="subpixel",
-                    help="keypoint mode of every model (integer: the protocol of the "
-                         "rows recorded before 2026-12-18)")
-
-
-def _orders(text):
-    n = int(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
-
-
-def add_ransac_orders_arg(ap):
-    """--ransac-orders T (default 1, the protocol's single RANSAC estimate): average each
-    pair's homography metrics over T seeded orders of its matches (evaluation.pair_eval:
-    OpenCV's RANSAC draws its samples by the order, and on the val pairs that noise is
-    most of the paired AUC@5 s.e.)."""
-    ap.add_argument("--ransac-orders", type=_orders, default=1, metavar="T",
-                    help="average each pair's homography metrics over T orders of its "
-                         "matches (OpenCV RANSAC's sampling follows the order; 1 = the "
-                         "protocol's single estimate)")
-
-
-# where shipped students' evaluations are cached (experiments/pareto_xfeat.py and
-# paired_xfeat.py), one folder per shipped name
-SHIPPED_CACHE = os.path.join("runs", "shipped_eval")
-
-
-def shipped_folder(name, cache=SHIPPED_CACHE):
-    """A folder that `load_extractor` reads as a workdir holding shipped student `name`
-    (a copy of its weights and card under export/), so its evaluation can be cached
-    beside it. A workdir is returned as it is. When the shipped weights differ from the
-    copy (a student re-shipped under the same name), the folder and its cached
-    evaluations are replaced."""
-    if not shipped.has_weights(name):
-        if os.path.exists(os.path.join(name, "export", "student.json")):
-            return name
-        raise ValueError(f"{name!r} is neither a shipped student ({', '.join(shipped.names())}) "
-                         "nor a finished training workdir (no export/student.json)")
-    src = os.path.join(shipped.WEIGHTS_DIR, name)
-    with open(src + ".msgpack", "rb") as f:
-        digest = hashlib.sha256(f.read()).hexdigest()
-    wd = os.path.join(cache, name)
-    stamp = os.path.join(wd, "weights.sha256")
-    if os.path.exists(stamp) and open(stamp).read().strip() == digest:
-        return wd
-    shutil.rmtree(wd, ignore_errors=True)
-    os.makedirs(os.path.join(wd, "export"))
-    shutil.copy(src + ".msgpack", os.path.join(wd, "export", "student.msgpack"))
-    shutil.copy(src + ".json", os.path.join(wd, "export", "student.json"))
-    with open(stamp, "w") as f:
-        f.write(digest + "\n")
-    return wd
-
-
-def cached_eval(wd, teacher, sets, key, max_keypoints, need_pairs=False, subpixel=True,
-                ransac_orders=1):
-    """st/ss metrics of the student in `wd`, from `heldout_eval.json` when it holds
-    this protocol's `key` (entries written before MMA had a standard error, or before
-    per-pair records were kept when `need_pairs`, are redone). A shipped student's
-    name (no folder) is evaluated without a cache; pass it through shipped_folder
-    first to cache it (paired_xfeat.py and pareto_xfeat.py do). `subpixel` (the
-    student's keypoint mode) and `ransac_orders` must be the ones `key` names
-    (protocol_key)."""
-    if (f",ransac_orders={ransac_orders}" in key) != (ransac_orders != 1):
-        raise ValueError(f"cached_eval: key {key!r} is not the protocol of "
-                         f"ransac_orders={ransac_orders} (protocol_key)")
-    if not os.path.isdir(wd):
-        out = rx.evaluate_student(asymloc_jax.load_extractor(wd, subpixel=subpixel),
-                                  teacher, sets, max_keypoints, ransac_orders=ransac_orders)
-        rx.release_compiled()
-        return out
-    path = os.path.join(wd, "heldout_eval.json")
-    cache = json.load(open(path)) if os.path.exists(path) else {}
-    needed = ("mma@3_se", "pairs") if need_pairs else ("mma@3_se",)
-    stale = key in cache and any(n not in r for rows in cache[key].values()
-                                 for r in rows.values() for n in needed)
-    if key not in cache or stale:
-        cache[key] = rx.evaluate_student(asymloc_jax.load_extractor(wd, subpixel=subpixel),
-                                         teacher, sets, max_keypoints,
-                                         ransac_orders=ransac_orders)
-        rx.release_compiled()
-        write_cache_entry(path, key, cache[key])
-    return cache[key]
-
-
-def write_cache_entry(path, key, value):
-    """Sets cache[key] = value in the JSON file at `path`, re-read under an exclusive
-    lock so that another process evaluating a different protocol of the same student
-    meanwhile (two paired_xfeat runs side by side) keeps its entry; written through a
-    private temporary file and os.replace, so a reader never sees half a file."""
-    with open(path + ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        cache = {}
-        if os.path.exists(path):
-            with open(path) as f:
-                cache = json.load(f)
-        cache[key] = value
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(cache, f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
-
-
 def fmt_metrics(r):
-    """acc@1, acc@3 (+- s.e.: rx.acc3_se), acc@5, MMA@3 (+- s.e. over pairs; the fraction
+    """acc@1, acc@3 (+- s.e.: studies.acc3_se), acc@5, MMA@3 (+- s.e. over pairs; the fraction
     of MNN matches within 3 px, averaged over pairs: a finer signal than acc when
     budgets are short)."""
-    return [f"{r['acc@1']:.2f}", f"{r['acc@3']:.2f} +- {rx.acc3_se(r):.2f}",
-            f"{r['acc@5']:.2f}", rx.fmt_mma(r)]
+    return [f"{r['acc@1']:.2f}", f"{r['acc@3']:.2f} +- {studies.acc3_se(r):.2f}",
+            f"{r['acc@5']:.2f}", studies.fmt_mma(r)]
 
 
 def methods_table(res, tt, sets):
@@ -305,7 +183,7 @@ def main(argv=None):
                     help="folder names of the rows to train / evaluate (method=csd ...)")
     ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                     help="config overrides for every row, e.g. data.builtin=wheels")
-    ap.add_argument("--shared", default=rx.DEFAULT_SHARED)
+    ap.add_argument("--shared", default=studies.DEFAULT_SHARED)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--seqs-per-image", type=int, default=4)
     add_keypoints_arg(ap)
@@ -317,11 +195,11 @@ def main(argv=None):
     spec = f"experiments/xfeat.py:steps={a.steps}"
     if not a.eval_only:
         sweep.run(spec, settings, a.workdir, overrides=a.set)
-    sets = rx.eval_sets(a.seqs_per_image, a.shared)
+    sets = studies.eval_sets(a.seqs_per_image, a.shared)
     sp = a.keypoints == "subpixel"
     key = protocol_key(a.seqs_per_image, a.max_keypoints, sets, sp)
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat", subpixel=sp))
-    tt = {n: rx.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
+    tt = {n: studies.evaluate_pairing(teacher, teacher, root, a.max_keypoints)
           for n, root in sets.items()}
     res, missing = {}, []
     for s in settings:

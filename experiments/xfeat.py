@@ -11,21 +11,7 @@ from asymloc_jax.train import config_lib
 
 
 def get_config(arg=None):
-    a = config_lib.parse_arg(arg, smoke=False, student="xfeat-s170k", method="asymloc",
-                             steps=0)
-    c = config_lib.base_config(name="xfeat", teacher="xfeat", student=a.student,
-                               method=a.method, crop=(128, 128), batch_size=4, steps=300,
-                               stages="student")
-    # XFeat's confidence w = (1 - dustbin) x reliability has median ~0.12 and 75th
-    # percentile ~0.27 on real photos; the paper's tau_d = 0.65 (set for SiLK's sigmoid)
-    # would select almost nothing, so we keep roughly the top quarter.
-    c.loss.tau_d = 0.25
-    c.loss.temperature = 0.1
-    # XFeat's w is per 8x8 cell; the 65-way cell distribution (which pixel of the cell)
-    # and the reliability head are distilled by an extra SoftBCE-style term.
-    c.loss.cell_detector_weight = 1.0
-    c.eval.size = (384, 512)
-    return config_lib.apply_variant(c, a, smoke_crop=(64, 64))
+    return config_lib.xfeat_recipe(arg)
 
 
 def sweep():

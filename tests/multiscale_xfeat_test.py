@@ -52,9 +52,9 @@ def test_ransac_orders_reach_every_pairing_and_the_differences_average_them(monk
                         f"{name},subpixel={subpixel},scales={scales}")
     monkeypatch.setattr(m, "CachedExtractor", lambda e: e)
     monkeypatch.setattr(m, "sets", lambda shared, tmp, which: {"two pairs": "/nowhere"})
-    monkeypatch.setattr(m.rx, "evaluate_pairing", fake_pairing)
+    monkeypatch.setattr(m.studies, "evaluate_pairing", fake_pairing)
     lines = []
-    monkeypatch.setattr(m.rx, "emit", lambda md, out=None: lines.append(md))
+    monkeypatch.setattr(m.studies, "emit", lambda md, out=None: lines.append(md))
     assert m.main(["--ransac-orders", "2", "--sets", "val"]) == 0
     assert seen and set(seen) == {2}
     table = lines[0]

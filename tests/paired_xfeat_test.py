@@ -48,8 +48,7 @@ def test_compare_counts_discordant_pairs_and_splits_mma_by_photo():
 
 
 def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, monkeypatch):
-    p = load_experiment("paired_xfeat")
-    tx = p.tx
+    from asymloc_jax.evaluation import studies as tx
     wd = tmp_path / "run"
     wd.mkdir()
     old = {"H": {"st": {"acc@3": 0.5, "mma@3": 0.4, "mma@3_se": 0.1}}}
@@ -58,8 +57,8 @@ def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, m
     fresh = {"H": {"st": {"acc@3": 0.5, "mma@3": 0.4, "mma@3_se": 0.1,
                           "pairs": [_rec("v_x-0", 2, 1.0, 2, 1)]}}}
     monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
-    monkeypatch.setattr(tx.rx, "evaluate_student", lambda *a, **k: calls.append(a) or fresh)
-    monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
+    monkeypatch.setattr(tx, "evaluate_student", lambda *a, **k: calls.append(a) or fresh)
+    monkeypatch.setattr(tx, "release_compiled", lambda: None)
     # the tables do not need per-pair records: the old entry is used as it is
     assert tx.cached_eval(str(wd), "t", {}, "K", 2048) == old and not calls
     # the paired comparison does: evaluated once, then read from the cache
@@ -74,8 +73,7 @@ def test_cached_evaluations_without_per_pair_records_are_redone_once(tmp_path, m
 
 
 def test_ransac_orders_are_their_own_cache_protocol(tmp_path, monkeypatch):
-    p = load_experiment("paired_xfeat")
-    tx = p.tx
+    from asymloc_jax.evaluation import studies as tx
     k1 = tx.protocol_key(4, 2048, {"S": 0}, True)
     k16 = tx.protocol_key(4, 2048, {"S": 0}, True, ransac_orders=16)
     # one order keeps the key it had before the option, so older entries stay valid
@@ -85,9 +83,9 @@ def test_ransac_orders_are_their_own_cache_protocol(tmp_path, monkeypatch):
     wd.mkdir()
     seen = []
     monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
-    monkeypatch.setattr(tx.rx, "evaluate_student",
+    monkeypatch.setattr(tx, "evaluate_student",
                         lambda *a, **k: seen.append(k["ransac_orders"]) or {"S": {}})
-    monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
+    monkeypatch.setattr(tx, "release_compiled", lambda: None)
     tx.cached_eval(str(wd), "t", {}, k16, 2048, ransac_orders=16)
     assert seen == [16]
     # a key and an order count that disagree would cache one protocol under another
@@ -106,8 +104,7 @@ def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkey
     # two paired_xfeat runs side by side (held-out and training-photo protocols) on the
     # same student folder: each read the cache before the other wrote, and the later
     # write used to drop the earlier one's entry
-    p = load_experiment("paired_xfeat")
-    tx = p.tx
+    from asymloc_jax.evaluation import studies as tx
     wd = tmp_path / "run"
     wd.mkdir()
     path = wd / "heldout_eval.json"
@@ -120,8 +117,8 @@ def test_a_cache_entry_written_meanwhile_by_another_run_is_kept(tmp_path, monkey
         return mine
 
     monkeypatch.setattr(tx.asymloc_jax, "load_extractor", lambda w, **k: "student")
-    monkeypatch.setattr(tx.rx, "evaluate_student", evaluate)
-    monkeypatch.setattr(tx.rx, "release_compiled", lambda: None)
+    monkeypatch.setattr(tx, "evaluate_student", evaluate)
+    monkeypatch.setattr(tx, "release_compiled", lambda: None)
     assert tx.cached_eval(str(wd), "t", {}, "HELDOUT", 2048) == mine
     assert json.loads(path.read_text()) == {"TRAIN": theirs, "HELDOUT": mine}
     assert not [f.name for f in wd.iterdir() if f.suffix == ".tmp"]
@@ -183,7 +180,7 @@ def _photo_wheels_missing():
 def test_training_photo_set_holds_every_training_photo_and_no_held_out_one(tmp_path):
     import os
 
-    rx = load_experiment("results_xfeat")
+    from asymloc_jax.evaluation import studies as rx
     from asymloc_jax import data
 
     # the 23 photos of data.builtin=wheels (16 scikit-image / scikit-learn photos + 7 from
@@ -220,16 +217,16 @@ def test_shipped_students_are_evaluated_through_their_cache_folder(tmp_path, mon
     (wdir / "tiny-xfeat-s50k.msgpack").write_bytes(b"w")
     (wdir / "tiny-xfeat-s50k.json").write_text(json.dumps({"preset": "xfeat-s50k"}))
     monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(wdir))
-    name = p.rx.heldout_name(1)
+    name = p.studies.heldout_name(1)
     pairs = [_rec("v_coffee-0", 2, 1.0, 4, 3)]
     seen = []
-    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos: {name: "root"})
+    monkeypatch.setattr(p.studies, "eval_sets", lambda n, shared, photos: {name: "root"})
     m = {"num_pairs": 1, "acc@1": 1.0, "acc@3": 1.0, "acc@5": 1.0, "auc@5": 0.8,
          "mma@3": 0.75, "mma@3_se": 0.0}
-    monkeypatch.setattr(p.rx, "evaluate_pairing",
+    monkeypatch.setattr(p.studies, "evaluate_pairing",
                         lambda q, d, r, k, **kw: {"pairs": pairs, **m})
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
-    monkeypatch.setattr(p.tx, "cached_eval", lambda wd, *a, **k: seen.append(wd) or {
+    monkeypatch.setattr(p.studies, "cached_eval", lambda wd, *a, **k: seen.append(wd) or {
         name: {"st": {"pairs": pairs, **m}, "ss": {"pairs": pairs, **m}}})
     run = tmp_path / "run"
     assert p.main(["--students", "a=tiny-xfeat-s50k", f"b={run}", "--seqs-per-image", "1",
@@ -247,9 +244,9 @@ def test_the_keypoint_mode_is_part_of_the_cache_key():
     """Integer-keypoint entries (the protocol before 2026-12-18) keep their old key;
     sub-pixel evaluations never read them."""
     p = load_experiment("paired_xfeat")
-    old = p.tx.protocol_key(4, 2048, {"val": 0}, subpixel=False)
+    old = p.studies.protocol_key(4, 2048, {"val": 0}, subpixel=False)
     assert old == "seqs_per_image=4,max_keypoints=2048,sets=val"
-    assert p.tx.protocol_key(4, 2048, {"val": 0}, subpixel=True) == old + ",keypoints=subpixel"
+    assert p.studies.protocol_key(4, 2048, {"val": 0}, subpixel=True) == old + ",keypoints=subpixel"
 
 
 def test_group_table_compares_seed_means_pair_by_pair():
@@ -317,7 +314,7 @@ def test_ablation_table_applies_the_two_part_rule_against_the_reference():
 
 
 def test_acc3_se_is_the_binomial_at_one_order_and_the_spread_of_pair_means_over_several():
-    rx = load_experiment("results_xfeat")
+    from asymloc_jax.evaluation import studies as rx
     # one order: 2 of 4 pairs within 3 px -> sqrt(0.5 * 0.5 / 4) = 0.25
     one = {"acc@3": 0.5, "num_pairs": 4,
            "pairs": [{"error": e} for e in (1.0, 2.0, 4.0, 9.0)]}
@@ -335,7 +332,7 @@ def test_acc3_se_is_the_binomial_at_one_order_and_the_spread_of_pair_means_over_
 
 def test_the_ablation_record_gathers_arms_run_on_different_days(tmp_path, monkeypatch):
     p = load_experiment("paired_xfeat")
-    name = p.rx.heldout_name(1)
+    name = p.studies.heldout_name(1)
     seqs = ["v_a-0", "v_b-0", "v_c-0", "v_d-0"]
     correct = {"ref": [5, 5, 5, 5], "twin": [3, 4, 4, 3],   # MMA@3 0.5; twin -0.15
                "up": [8, 9, 8, 9],                         # +0.35 +- 0.029: above
@@ -347,11 +344,11 @@ def test_the_ablation_record_gathers_arms_run_on_different_days(tmp_path, monkey
     def ev(wd, *a, **k):
         recs = [_rec(s, 2, 1.0, 10, c) for s, c in zip(seqs, correct[wd.split("/")[-1]])]
         return {name: {"st": {"pairs": recs, **m}, "ss": {"pairs": recs, **m}}}
-    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos: {name: "root"})
-    monkeypatch.setattr(p.rx, "evaluate_pairing",
+    monkeypatch.setattr(p.studies, "eval_sets", lambda n, shared, photos: {name: "root"})
+    monkeypatch.setattr(p.studies, "evaluate_pairing",
                         lambda q, d, r, k, **kw: {"pairs": ev("x/ref")[name]["st"]["pairs"], **m})
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
-    monkeypatch.setattr(p.tx, "cached_eval", ev)
+    monkeypatch.setattr(p.studies, "cached_eval", ev)
     rec, fig = tmp_path / "ablations.json", tmp_path / "ablations.png"
     common = ["--seqs-per-image", "1", "--baseline", "ref", "--ablations", str(rec),
               "--out", str(tmp_path / "t.md")]
@@ -389,7 +386,7 @@ def test_the_ablation_record_gathers_arms_run_on_different_days(tmp_path, monkey
         run("ref", "small")
     assert json.loads(rec.read_text()) == third
     # without --students the recorded figure is redrawn and nothing is evaluated
-    monkeypatch.setattr(p.tx, "cached_eval", lambda *a, **k: pytest.fail("evaluated"))
+    monkeypatch.setattr(p.studies, "cached_eval", lambda *a, **k: pytest.fail("evaluated"))
     redrawn = tmp_path / "again.png"
     assert p.main(["--ablations", str(rec), "--figure", str(redrawn)]) == 0
     assert redrawn.exists()

@@ -37,7 +37,7 @@ def test_curve_labels_may_hold_equals_signs():
 
 
 def test_shipped_folder_copies_weights_and_drops_stale_evaluations(tmp_path, monkeypatch):
-    p = load_experiment("pareto_xfeat").tx
+    from asymloc_jax.evaluation import studies as p
     name = _fake_shipped(tmp_path, monkeypatch)
     cache = tmp_path / "cache"
     wd = p.shipped_folder(name, str(cache))
@@ -102,11 +102,11 @@ def test_main_writes_figure_and_table_from_cached_evaluations(tmp_path, monkeypa
     name = _fake_shipped(tmp_path, monkeypatch)
     ev = {SET: {"st": _metrics(0.30, 0.45), "ss": _metrics(0.25, 0.50)}}
     seen = []
-    monkeypatch.setattr(p.rx, "eval_sets", lambda n, shared, photos="heldout": {SET: "root"})
-    monkeypatch.setattr(p.rx, "evaluate_pairing",
+    monkeypatch.setattr(p.studies, "eval_sets", lambda n, shared, photos="heldout": {SET: "root"})
+    monkeypatch.setattr(p.studies, "evaluate_pairing",
                         lambda q, d, root, k, **kw: _metrics(0.42, 0.6))
     monkeypatch.setattr(p.asymloc_jax, "load_extractor", lambda n, **k: "teacher")
-    monkeypatch.setattr(p.tx, "cached_eval",
+    monkeypatch.setattr(p.studies, "cached_eval",
                         lambda wd, t, sets, key, k, **kw: seen.append((wd, key)) or ev)
     out = tmp_path / "fig"
     assert p.main(["--curve", f"Tiny={name}", "--cache", str(tmp_path / "c"),

@@ -188,3 +188,22 @@ def set_override(cfg, key, value):
     old = node[parts[-1]]
     node[parts[-1]] = _coerce(old, value) if isinstance(value, str) else type(old)(value) \
         if isinstance(old, (int, float)) and not isinstance(old, bool) else value
+
+
+def xfeat_recipe(arg=None):
+    """The XFeat family's recipe (experiments/xfeat.py and experiments/quickstart.py):
+    the official XFeat frozen as the teacher, a 0.17M student by default; `arg` is the
+    config string (`student=xfeat-s50k,method=csd`, `smoke`)."""
+    a = parse_arg(arg, smoke=False, student="xfeat-s170k", method="asymloc", steps=0)
+    c = base_config(name="xfeat", teacher="xfeat", student=a.student, method=a.method,
+                    crop=(128, 128), batch_size=4, steps=300, stages="student")
+    # XFeat's confidence w = (1 - dustbin) x reliability has median ~0.12 and 75th
+    # percentile ~0.27 on real photos; the paper's tau_d = 0.65 (set for SiLK's sigmoid)
+    # would select almost nothing, so we keep roughly the top quarter.
+    c.loss.tau_d = 0.25
+    c.loss.temperature = 0.1
+    # XFeat's w is per 8x8 cell; the 65-way cell distribution (which pixel of the cell)
+    # and the reliability head are distilled by an extra SoftBCE-style term.
+    c.loss.cell_detector_weight = 1.0
+    c.eval.size = (384, 512)
+    return apply_variant(c, a, smoke_crop=(64, 64))
