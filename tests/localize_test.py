@@ -231,3 +231,19 @@ def test_localize_refuses_what_it_cannot_honour_and_bad_manifests(tmp_path, caps
         assert rc == 2 and msg in err, err
         assert str(p) in err or str(tmp_path / "a.png") in err
         assert len(err.strip().splitlines()) == 1
+
+
+def test_the_documented_manifest_example_loads():
+    """docs/evaluation.md's manifest example is a valid manifest (its images aside)."""
+    import json
+
+    doc = open(os.path.join(os.path.dirname(__file__), "..", "docs", "evaluation.md")).read()
+    block = doc.split("```json", 1)[1].split("```", 1)[0]
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(json.loads(block), f)
+    db_cams, db_poses, pairs, q_cams, retrieval, q_poses = localize.load_manifest(f.name)
+    os.remove(f.name)
+    assert list(db_cams) == ["scene/0000.jpg", "scene/0001.jpg"] and list(q_cams) == ["scene/0005.jpg"]
+    assert q_poses["scene/0005.jpg"][1].tolist() == [1.6, 0, 0.2]

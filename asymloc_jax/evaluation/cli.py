@@ -192,9 +192,7 @@ def _compare_main(args):
     from asymloc_jax.evaluation import compare
 
     specs = compare.parse_models(args.models)
-    cache = args.cache or os.path.join(
-        os.environ.get("ASYMLOC_CACHE_DIR") or os.path.join(
-            os.path.expanduser("~"), ".cache", "asymloc_jax"), "compare")
+    cache = args.cache or compare.default_cache()
     if args.out and os.path.isdir(args.out):
         raise BadInput(f"--out {args.out} is a folder; give a file stem (OUT.md, OUT.json)")
     res = compare.run(specs, args.bench, shared=args.shared or default_shared(),

@@ -44,7 +44,12 @@ from asymloc_jax.evaluation import paired, sets
 QUERY_OPTIONS = ("keypoints", "subpixel")
 MAP_OPTIONS = ("map_scales", "map_rotations", "map_keypoints", "map_subpixel")
 HEADLINE = {"planar": ("auc@5", "acc@3", "mma@3"), "pose": ("auc@10",)}
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "asymloc_jax", "compare")
+
+
+def default_cache():
+    """$ASYMLOC_CACHE_DIR/compare, else ~/.cache/asymloc_jax/compare."""
+    return os.path.join(os.environ.get("ASYMLOC_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "asymloc_jax"), "compare")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,7 +176,7 @@ def check_models(specs, teacher):
             raise BadInput(f"{where}: {name!r} does not resolve: {msg}") from None
 
 
-def run(specs, bench, *, shared, cache_dir=DEFAULT_CACHE, teacher="xfeat", keypoints=2048,
+def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048,
         orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
         progress=True):
     """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
@@ -180,6 +185,7 @@ def run(specs, bench, *, shared, cache_dir=DEFAULT_CACHE, teacher="xfeat", keypo
     from tqdm import tqdm
 
     t0 = time.time()
+    cache_dir = cache_dir or default_cache()
     if baseline is not None and baseline not in [s.label for s in specs]:
         raise BadInput(f"--baseline {baseline!r} is not one of the --models labels "
                        f"{[s.label for s in specs]}")
