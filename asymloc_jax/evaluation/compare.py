@@ -400,3 +400,19 @@ def _jsonable(x):
     if isinstance(x, np.integer):
         return int(x)
     return x
+
+
+def load(path):
+    """A result written by `write` (OUT.json), with failed estimates (null) restored to
+    inf, ready for `tabulate` (e.g. against another baseline) and `markdown`."""
+    import json
+
+    with open(path) as f:
+        res = json.load(f)
+    for by in res["records"].values():
+        for recs_by_set in ([by] if "st" not in by else by.values()):
+            for recs in recs_by_set.values():
+                for r in recs:
+                    r["errors"] = [np.inf if e is None else e for e in r["errors"]]
+                    r["error"] = np.inf if r["error"] is None else r["error"]
+    return res
