@@ -5,6 +5,17 @@ pipeline's pairs/s (it must be at least 3x what the step consumes).
                                            #     (the Table-1 chain's first phase)
                                            # (b) the same at 256x256, batch 8
                                            # (c) silk -> silk-s130k, 164x164 crops, batch 1
+    python benchmarks/train_step.py --breakdown [--rounds 10]
+
+`--breakdown`: one step of the Table-1 chain (the 0.17M latency stem `xfeat-s170k-s2d`,
+128x128 batch 4 and 256x256 batch 2; AsymLoc with `tau_desc = 0` and CSD) cut into its
+parts, each jitted alone on the step's own inputs and timed in interleaved rounds
+(medians): the pairs made from the crops (input), the teacher's forward, the student's
+forward (train mode), its forward and backward (a vjp with a fixed cotangent), the loss
+and its gradient with respect to the student's outputs, the optimiser update, and the
+whole step. GFLOP/s come from XLA's cost analysis of the same part built with plain XLA
+ops (a custom call's FLOPs are invisible to it), beside the teacher forward's and a
+1024^3 matmul's in the same run.
 """
 
 import os
@@ -70,7 +81,169 @@ def run_case(name, steps=6):
     return step_rate, pipe_rate, peak_rss_mb()
 
 
+def _flops(fn, *args):
+    try:
+        ca = jax.jit(fn).lower(*args).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return float(ca.get("flops", float("nan")))
+    except Exception:  # noqa: BLE001 (a backend without cost analysis)
+        return float("nan")
+
+
+def breakdown_case(crop, bs, method, rounds):
+    """{part: (median seconds, GFLOP)} for one step of the chain (see the docstring)."""
+    import statistics
+
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+
+    from asymloc_jax import objectives, pairs
+    from asymloc_jax.extraction import split_dense
+    from asymloc_jax.models import xfeat
+
+    cfg = config_lib.xfeat_recipe(f"student=xfeat-s170k-s2d,method={method}")
+    with cfg.unlocked():
+        cfg.data.crop, cfg.data.batch_size = crop, bs
+        if method == "asymloc":
+            cfg.loss.tau_desc = 0.0
+    net, fam = models.build("xfeat-s170k-s2d")
+    tnet, _ = models.build("xfeat")
+    plain = {"native_convs": "xla", "fast_glue": False}
+    net_x, tnet_x = net.clone(**plain), tnet.clone(**plain)
+    tvars = xfeat.pretrained_variables()
+    tx = ts.make_optimizer(cfg.opt)
+    state = ts.create_train_state(models.init_variables("xfeat-s170k-s2d"), tx, 0)
+    src = data.ImageSource(None, "train")
+    crops = jnp.asarray(data.make_crops(src, 0, 0, bs, crop)["crop"])
+    key = jax.random.wrap_key_data(state.rng)
+    batch = pairs.make_batch(key, state.step, crops, cfg.data)
+    images = jnp.concatenate([batch["image_a"], batch["image_b"]], 0)
+
+    def teacher(tv, im, n=tnet):
+        return split_dense(fam.dense(n, n.apply(tv, im, train=False)))[0]
+
+    def student(params, im, n=net):
+        out, _ = n.apply({"params": params, "batch_stats": state.batch_stats}, im,
+                         train=True, mutable=["batch_stats"])
+        return split_dense(fam.dense(n, out))[0]
+
+    t_arr = jax.jit(teacher)(tvars, images)
+    s_arr = jax.jit(student)(state.params, images)
+    consts = split_dense(fam.dense(net, net.apply(
+        {"params": state.params, "batch_stats": state.batch_stats}, images[:1],
+        train=False)))[1]
+    ct = jax.tree.map(lambda a: jnp.asarray(np.random.default_rng(0).normal(
+        size=a.shape), a.dtype), s_arr)
+    keys = jax.random.split(key, bs)
+
+    def loss(s_arr):
+        sa, sb = ts._split_ab(s_arr, bs)
+        ta, tb = ts._split_ab(t_arr, bs)
+
+        def one(k, ta, tb, sa, sb, H, vb):
+            return objectives.pair_loss(k, {**ta, **consts}, {**tb, **consts},
+                                        {**sa, **consts}, {**sb, **consts}, H, vb,
+                                        cfg=cfg.loss)["total"]
+        return jnp.mean(jax.vmap(one)(keys, ta, tb, sa, sb, batch["H_ab"],
+                                      batch["valid_b"]))
+
+    grads = jax.tree.map(jnp.zeros_like, state.params)
+
+    def opt(g, o, p):
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o
+
+    def fwd_bwd(p, c, n=net):
+        return jax.vjp(lambda q: student(q, images, n), p)[1](c)
+
+    mesh = sharding.make_mesh()
+    step, rep = ts.jit_train_step(student_net=net, teacher_net=tnet, family=fam, tx=tx,
+                                  loss_cfg=cfg.loss, mesh=mesh, data_cfg=cfg.data)
+    st = jax.device_put(state, rep)
+    tv = jax.device_put(tvars, rep)
+    b0 = sharding.shard_batch({"crop": np.asarray(crops)}, mesh)
+    holder = {"state": st}
+
+    def full():
+        holder["state"], m = step(holder["state"], tv, b0)
+        return m
+
+    parts = {
+        "input (pairs from crops)": (jax.jit(lambda c: pairs.make_batch(key, 0, c, cfg.data)),
+                                     (crops,), None),
+        "teacher forward": (jax.jit(teacher), (tvars, images),
+                            _flops(lambda v, i: teacher(v, i, tnet_x), tvars, images)),
+        "student forward (train)": (jax.jit(student), (state.params, images),
+                                    _flops(lambda p, i: student(p, i, net_x),
+                                           state.params, images)),
+        "student forward + backward": (jax.jit(fwd_bwd), (state.params, ct),
+                                       _flops(lambda p, c: fwd_bwd(p, c, net_x),
+                                              state.params, ct)),
+        "loss + its gradient": (jax.jit(jax.value_and_grad(loss)), (s_arr,),
+                                _flops(jax.value_and_grad(loss), s_arr)),
+        "optimiser update": (jax.jit(opt), (grads, state.opt_state, state.params),
+                             _flops(opt, grads, state.opt_state, state.params)),
+    }
+    parts["input (pairs from crops)"] = parts["input (pairs from crops)"][:2] + (
+        _flops(lambda c: pairs.make_batch(key, 0, c, cfg.data), crops),)
+    for fn, args, _ in parts.values():
+        jax.block_until_ready(fn(*args))
+        jax.block_until_ready(fn(*args))
+    jax.block_until_ready(full())
+    jax.block_until_ready(full())
+    times = {k: [] for k in list(parts) + ["whole step"]}
+    for _ in range(rounds):
+        for k, (fn, args, _) in parts.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[k].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(full())
+        times["whole step"].append(time.perf_counter() - t)
+    out = {k: (statistics.median(v), (parts[k][2] if k in parts else float("nan")) / 1e9)
+           for k, v in times.items()}
+    return out
+
+
+def matmul_gflops(n=1024, rounds=10):
+    import jax.numpy as jnp
+
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    jax.block_until_ready(f(a))
+    ts_ = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        jax.block_until_ready(f(a))
+        ts_.append(time.perf_counter() - t)
+    return 2 * n ** 3 / sorted(ts_)[len(ts_) // 2] / 1e9
+
+
+def breakdown(rounds):
+    print(header())
+    mm = matmul_gflops()
+    print(f"1024^3 matmul: {mm:.1f} GFLOP/s")
+    for crop, bs in (((128, 128), 4), ((256, 256), 2)):
+        for method in ("asymloc", "csd"):
+            res = breakdown_case(crop, bs, method, rounds)
+            whole = res["whole step"][0]
+            tf = res["teacher forward"]
+            print(f"\n{crop[0]}x{crop[1]} batch {bs}, {method}: whole step {1000 * whole:.1f} "
+                  f"ms ({bs / whole:.1f} pairs/s)\n")
+            print("| part | ms | share of the step | GFLOP | GFLOP/s | / teacher forward's "
+                  "| / matmul's |\n|---|---|---|---|---|---|---|")
+            for k, (sec, gf) in res.items():
+                rate = gf / sec if gf == gf else float("nan")
+                print(f"| {k} | {1000 * sec:.1f} | {sec / whole:.2f} | {gf:.3f} | "
+                      f"{rate:.1f} | {rate / (tf[1] / tf[0]):.2f} | {rate / mm:.2f} |")
+
+
 if __name__ == "__main__":
+    if "--breakdown" in sys.argv:
+        r = sys.argv[sys.argv.index("--rounds") + 1] if "--rounds" in sys.argv else 10
+        breakdown(int(r))
+        sys.exit(0)
     if len(sys.argv) > 2 and sys.argv[1] == "--child":
         print(*run_case(sys.argv[2]))
         sys.exit(0)

@@ -313,18 +313,23 @@ def rotate_view(x, degrees):
     return xr, cv2.invertAffineTransform(fwd)
 
 
+def _numbers(values, name, what):
+    """'1,0.5' or a sequence -> a non-empty tuple of floats; else ValueError naming it."""
+    if isinstance(values, str):
+        values = [t for t in values.replace(" ", "").split(",") if t]
+    try:
+        vals = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a list of {what}, got {values!r}") from None
+    if not vals:
+        raise ValueError(f"{name} is empty")
+    return vals
+
+
 def check_rotations(rotations):
     """A tuple of finite angles in degrees, no two equal modulo 360; anything else is
     refused naming the value."""
-    if isinstance(rotations, str):
-        rotations = [t for t in rotations.replace(" ", "").split(",") if t]
-    try:
-        vals = tuple(float(r) for r in rotations)
-    except (TypeError, ValueError):
-        raise ValueError(f"rotations must be a list of angles in degrees, got "
-                         f"{rotations!r}") from None
-    if not vals:
-        raise ValueError("rotations is empty")
+    vals = _numbers(rotations, "rotations", "angles in degrees")
     if not all(np.isfinite(v) for v in vals):
         raise ValueError(f"rotations must be finite, got {list(vals)}")
     if len({v % 360.0 for v in vals}) != len(vals):
@@ -335,14 +340,7 @@ def check_rotations(rotations):
 def check_scales(scales):
     """A tuple of positive finite floats (the first need not be 1); anything else is
     refused naming the value."""
-    if isinstance(scales, str):
-        scales = [t for t in scales.replace(" ", "").split(",") if t]
-    try:
-        vals = tuple(float(s) for s in scales)
-    except (TypeError, ValueError):
-        raise ValueError(f"scales must be a list of numbers, got {scales!r}") from None
-    if not vals:
-        raise ValueError("scales is empty")
+    vals = _numbers(scales, "scales", "numbers")
     bad = [v for v in vals if not (np.isfinite(v) and v > 0)]
     if bad:
         raise ValueError(f"scales must be positive and finite, got {bad[0]!r} in "
