@@ -389,6 +389,24 @@ def test_extract_scales_are_checked_recorded_and_a_change_refused(tmp_path, caps
     assert rc == 2 and "'scales': [1.0, 0.5]" in err[0]
 
 
+def test_extract_rotations_are_checked_recorded_and_a_change_refused(tmp_path, capsys):
+    import h5py
+
+    from asymloc_jax.deploy import extract, hloc_io
+
+    imgs, out = _one_image_folder(tmp_path)
+    base = ["--model", MODEL, "--images", str(imgs), "--out", out, "--max-keypoints", "64"]
+    rc, err = _run(extract.main, base + ["--rotations", "0,360"], capsys)
+    assert rc == 2 and "--rotations" in err[0] and "repeated angle" in err[0]
+    assert not os.path.exists(out)
+    rc, _ = _run(extract.main, base + ["--rotations", "0,90"], capsys)
+    assert rc == 0
+    with h5py.File(out) as f:
+        assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])["rotations"] == [0.0, 90.0]
+    rc, err = _run(extract.main, base, capsys)  # no rotations now: refused, file kept
+    assert rc == 2 and "'rotations': [0.0, 90.0]" in err[0]
+
+
 def test_extract_merge_and_subpixel_options_are_checked_and_recorded(tmp_path, capsys):
     import h5py
 

@@ -30,14 +30,16 @@ from asymloc_jax.deploy import hloc_io
 
 
 def settings_record(model, max_keypoints, resize_max, scales=(1.0,), *,
-                    scale_budget="score", scale_nms=0.0, subpixel=None):
+                    scale_budget="score", scale_nms=0.0, subpixel=None, rotations=(0.0,)):
     """What the file's features depend on (stored in its `asymloc_settings` attribute;
-    `scales`, `scale_budget`, `scale_nms` and `subpixel` only when they differ from the
-    defaults, so older files still match)."""
+    `scales`, `rotations`, `scale_budget`, `scale_nms` and `subpixel` only when they
+    differ from the defaults, so older files still match)."""
     rec = {"model": str(model), "max_keypoints": int(max_keypoints),
            "resize_max": None if resize_max is None else int(resize_max)}
     if tuple(scales) != (1.0,):
         rec["scales"] = [float(s) for s in scales]
+    if tuple(rotations) != (0.0,):
+        rec["rotations"] = [float(r) for r in rotations]
     if scale_budget != "score":
         rec["scale_budget"] = str(scale_budget)
     if float(scale_nms) != 0.0:
@@ -61,7 +63,8 @@ def _existing_settings(out):
 
 
 def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=False,
-         scales=(1.0,), scale_budget="score", scale_nms=0.0, subpixel=None):
+         scales=(1.0,), scale_budget="score", scale_nms=0.0, subpixel=None,
+         rotations=(0.0,)):
     """Everything checked before any image is read: (names, paths, done set, settings).
 
     Refuses a missing image folder, an empty one, an output that is a folder, and an
@@ -76,7 +79,7 @@ def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=F
     names = [os.path.relpath(p, images).replace(os.sep, "/") for p in paths]
     settings = settings_record(model, max_keypoints, resize_max, scales,
                                scale_budget=scale_budget, scale_nms=scale_nms,
-                               subpixel=subpixel)
+                               subpixel=subpixel, rotations=rotations)
     done = set()
     if os.path.exists(out) and not overwrite:
         have = _existing_settings(out)
@@ -89,14 +92,15 @@ def plan(model, images, out, *, max_keypoints=4096, resize_max=None, overwrite=F
 
 def run(model, images, out, *, resize_max=None, max_keypoints=4096, batch_size=8,
         progress=True, strict=False, overwrite=False, scales=(1.0,), scale_budget="score",
-        scale_nms=0.0, subpixel=None):
+        scale_nms=0.0, subpixel=None, rotations=(0.0,)):
     """Returns {"written": [names], "skipped": {name: reason}, "kept": n already done}.
     scales: a multi-scale map (Extractor._multi_scale), e.g. (1, 0.7071, 0.5, 1.4142),
+    rotations: in-plane rotations in degrees of every scale, e.g. (0, 90, 180, 270),
     merged by scale_budget / scale_nms (deploy/multiscale.py); subpixel: None for the
     family's default, True / False to choose."""
     import asymloc_jax
     from asymloc_jax.deploy import multiscale
-    from asymloc_jax.deploy.extractor import check_scales
+    from asymloc_jax.deploy.extractor import check_rotations, check_scales
     from tqdm import tqdm
 
     def checked(flag, fn, value):
@@ -106,18 +110,20 @@ def run(model, images, out, *, resize_max=None, max_keypoints=4096, batch_size=8
             raise BadInput(f"{flag}: {e}") from None
 
     scales = checked("--scales", check_scales, scales)
+    rotations = checked("--rotations", check_rotations, rotations)
     scale_budget = checked("--scale-budget", multiscale.check_budget, scale_budget)
     scale_nms = checked("--scale-nms", multiscale.check_radius, scale_nms)
     names, paths, done, settings = plan(model, images, out, max_keypoints=max_keypoints,
                                         resize_max=resize_max, overwrite=overwrite,
                                         scales=scales, scale_budget=scale_budget,
-                                        scale_nms=scale_nms, subpixel=subpixel)
+                                        scale_nms=scale_nms, subpixel=subpixel,
+                                        rotations=rotations)
     if batch_size < 1:
         raise BadInput(f"--batch-size must be at least 1, got {batch_size}")
     ext = asymloc_jax.load_extractor(model, max_num_keypoints=max_keypoints,
                                      resize_max=resize_max, scales=scales,
                                      scale_budget=scale_budget, scale_nms=scale_nms,
-                                     subpixel=subpixel)
+                                     subpixel=subpixel, rotations=rotations)
     spaced = [n for n in names if any(c.isspace() for c in n)]
     if spaced:
         warnings.warn(f"{len(spaced)} image name(s) hold whitespace, which hloc's pairs "
@@ -172,6 +178,10 @@ def main(argv=None):
     ap.add_argument("--scales", default="1",
                     help="comma-separated image scales for a multi-scale map, e.g. "
                          "1,0.7071,0.5,1.4142 (keypoints in input pixels)")
+    ap.add_argument("--rotations", default="0",
+                    help="comma-separated in-plane rotations in degrees, one view per "
+                         "scale and rotation, e.g. 0,90,180,270 (keypoints in input "
+                         "pixels)")
     ap.add_argument("--scale-budget", default="score", choices=("score", "equal"),
                     help="multi-scale keypoint budget: 'score' (every scale competes for "
                          "--max-keypoints by score) or 'equal' (each scale its share)")
@@ -189,7 +199,7 @@ def main(argv=None):
     r = run(a.model, a.images, a.out, resize_max=a.resize_max,
             max_keypoints=a.max_keypoints, batch_size=a.batch_size, strict=a.strict,
             overwrite=a.overwrite, scales=a.scales, scale_budget=a.scale_budget,
-            scale_nms=a.scale_nms,
+            scale_nms=a.scale_nms, rotations=a.rotations,
             subpixel={"default": None, "on": True, "off": False}[a.subpixel])
     sk = r["skipped"]
     print(f"written {len(r['written'])}, skipped {len(sk)}"
