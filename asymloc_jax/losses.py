@@ -39,6 +39,28 @@ def _log_mutual_parts(desc0, desc1, w0, w1, temperature, mask0, mask1):
     return lw, log_r + log_c, valid
 
 
+def _diagonal_log_mutual_parts(desc0, desc1, w0, w1, temperature, mask):
+    """The diagonal of `_log_mutual_parts` without forming its [N, N] factors: for
+    position i (row i of A against column i of B, the ground-truth pair) -> (log w0_i +
+    log w1_i, log softmax_row(S)_ii + log softmax_col(S)_ii), each [N]. S is masked as
+    there, so the row and column normalisers are the same; only the N GT entries of the
+    N x N matrices are ever read by L_match."""
+    valid = mask[:, None] & mask[None, :]
+    S = jnp.where(valid, desc0 @ desc1.T / temperature, NEG)
+    d = jnp.diagonal(S)
+    ld = 2.0 * d - jax.nn.logsumexp(S, axis=1) - jax.nn.logsumexp(S, axis=0)
+    eps = 1e-12
+    lw = jnp.log(jnp.maximum(w0, eps)) + jnp.log(jnp.maximum(w1, eps))
+    return lw, ld
+
+
+def _mean_selected(x, sel):
+    """Mean of x [N] over sel [N] (0 when nothing is selected), as match_nll_from_log
+    averages over its selected GT entries."""
+    n = jnp.sum(sel)
+    return jnp.where(n > 0, jnp.sum(jnp.where(sel, x, 0.0)) / jnp.maximum(n, 1), 0.0)
+
+
 def log_mutual_matching_matrix(desc0, desc1, w0, w1, temperature, mask0=None, mask1=None):
     """log P [N, M] (see `mutual_matching_matrix`); masked entries are NEG."""
     lw, ld, valid = _log_mutual_parts(desc0, desc1, w0, w1, temperature, mask0, mask1)
@@ -133,23 +155,20 @@ def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperatur
     Returns:
       dict with "total", "match_ts", "match_st", "kd_st", "kd_ts".
     """
-    n = mask.shape[0]
-    gt = jnp.eye(n, dtype=bool) & mask[:, None] & mask[None, :]
-
-    def nll(a, b, conf, transpose):  # L_match with rows from a, columns from b
-        lw, ld, valid = _log_mutual_parts(a["desc"], b["desc"], a["w"], b["w"],
-                                          temperature, mask, mask)
-        t = (lambda x: x.T) if transpose else (lambda x: x)
+    def nll(a, b, conf):  # L_match with rows from a, columns from b
+        lw, ld = _diagonal_log_mutual_parts(a["desc"], b["desc"], a["w"], b["w"],
+                                            temperature, mask)
         if tau_desc is None:
-            return match_nll_from_log(t(jnp.where(valid, lw + ld, NEG)), gt, conf, tau_d)
-        return (match_nll_from_log(t(jnp.where(valid, lw, NEG)), gt, conf, tau_d)
-                + match_nll_from_log(t(jnp.where(valid, ld, NEG)), gt, conf, tau_desc))
+            return _mean_selected(-(lw + ld), mask & (conf > tau_d))
+        return (_mean_selected(-lw, mask & (conf > tau_d))
+                + _mean_selected(-ld, mask & (conf > tau_desc)))
 
     zero = jnp.zeros((), jnp.float32)
     # TS: teacher on A (rows), student on B; threshold on the teacher's w(a).
-    match_ts = nll(teacher_a, student_b, teacher_a["w"], False)
-    # ST: student on A, teacher on B; threshold on the teacher's w(b) -> transpose.
-    match_st = zero if one_sided else nll(student_a, teacher_b, teacher_b["w"], True)
+    match_ts = nll(teacher_a, student_b, teacher_a["w"])
+    # ST: student on A, teacher on B; threshold on the teacher's w(b) (the GT pairs are
+    # the diagonal, so rows or columns name the same positions).
+    match_st = zero if one_sided else nll(student_a, teacher_b, teacher_b["w"])
 
     def kd(s_rows, t_rows, t_cols):
         sim_st = s_rows["desc"] @ t_cols["desc"].T / temperature

@@ -8,7 +8,8 @@ pipeline's pairs/s (it must be at least 3x what the step consumes).
     python benchmarks/train_step.py --breakdown [--rounds 10]
 
 `--breakdown`: one step of the Table-1 chain (the 0.17M latency stem `xfeat-s170k-s2d`,
-128x128 batch 4 and 256x256 batch 2; AsymLoc with `tau_desc = 0` and CSD) cut into its
+128x128 batch 4 with 512 loss positions and 256x256 batch 2 with 1,024, as
+chain_xfeat.py runs them; AsymLoc with `tau_desc = 0` and CSD) cut into its
 parts, each jitted alone on the step's own inputs and timed in interleaved rounds
 (medians): the pairs made from the crops (input), the teacher's forward, the student's
 forward (train mode), its forward and backward (a vjp with a fixed cotangent), the loss
@@ -105,6 +106,8 @@ def breakdown_case(crop, bs, method, rounds):
     cfg = config_lib.xfeat_recipe(f"student=xfeat-s170k-s2d,method={method}")
     with cfg.unlocked():
         cfg.data.crop, cfg.data.batch_size = crop, bs
+        if crop[0] >= 256:  # the chain's 256x256 phase (experiments/chain_xfeat.py)
+            cfg.loss.num_positions = 1024
         if method == "asymloc":
             cfg.loss.tau_desc = 0.0
     net, fam = models.build("xfeat-s170k-s2d")
@@ -160,7 +163,7 @@ def breakdown_case(crop, bs, method, rounds):
     mesh = sharding.make_mesh()
     step, rep = ts.jit_train_step(student_net=net, teacher_net=tnet, family=fam, tx=tx,
                                   loss_cfg=cfg.loss, mesh=mesh, data_cfg=cfg.data)
-    st = jax.device_put(state, rep)
+    st = jax.device_put(jax.tree.map(jnp.copy, state), rep)  # donated: its own buffers
     tv = jax.device_put(tvars, rep)
     b0 = sharding.shard_batch({"crop": np.asarray(crops)}, mesh)
     holder = {"state": st}
