@@ -316,3 +316,31 @@ def test_csd_weight_adds_same_image_csd_to_the_asymloc_loss():
     cfg.method = "naive"  # silently ignoring the weight would mislabel a run
     with pytest.raises(ValueError, match="csd_weight"):
         objectives.pair_loss(key, ta, tb, sa, sb, H, valid, cfg=cfg)
+
+
+def test_match_terms_from_the_diagonal_equal_the_full_matrix_in_value_and_gradient():
+    """asymloc_loss's L_match reads only the ground-truth diagonal of log P; the full
+    [N, N] log mutual matching matrix (with masks) gives the same value and gradient."""
+    rng = np.random.default_rng(7)
+    ta, tb, sa, sb = _features(rng, 24)
+    mask = jnp.asarray(rng.random(24) > 0.25)
+    n = 24
+    gt = jnp.eye(n, dtype=bool) & mask[:, None] & mask[None, :]
+
+    def full(s_b, s_a):
+        lp_ts = losses.log_mutual_matching_matrix(ta["desc"], s_b["desc"], ta["w"],
+                                                  s_b["w"], 0.1, mask, mask)
+        lp_st = losses.log_mutual_matching_matrix(s_a["desc"], tb["desc"], s_a["w"],
+                                                  tb["w"], 0.1, mask, mask)
+        return (losses.match_nll_from_log(lp_ts, gt, ta["w"], 0.5)
+                + losses.match_nll_from_log(lp_st.T, gt, tb["w"], 0.5))
+
+    def ours(s_b, s_a):
+        out = losses.asymloc_loss(ta, tb, s_a, s_b, mask, temperature=0.1, tau_d=0.5,
+                                  use_kd=False)
+        return out["total"]
+
+    v0, g0 = jax.value_and_grad(full, argnums=(0, 1))(sb, sa)
+    v1, g1 = jax.value_and_grad(ours, argnums=(0, 1))(sb, sa)
+    assert float(v1) == pytest.approx(float(v0), rel=1e-6)
+    chex.assert_trees_all_close(g1, g0, atol=1e-6)
