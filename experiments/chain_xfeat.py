@@ -29,65 +29,8 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from asymloc_jax import data  # noqa: E402
-DEFAULT_PHOTOS = os.path.join(os.path.dirname(ROOT), "shared", "data", "photos")
-CONFIG = os.path.relpath(os.path.join(ROOT, "experiments", "xfeat.py"))
-# every phase: the shipped recipe's descriptor threshold, no validation while training
-COMMON = {"loss.tau_desc": "0.0", "train.eval_every": "0", "eval.num_pairs": "0"}
-# the second phase only: larger crops, smaller batches
-PHASE2 = {"data.crop": "256,256", "data.batch_size": "2", "loss.num_positions": "1024"}
-
-
-def phase_dir(workdir, total_steps):
-    """`runs/x`, 12000 -> `runs/x_12k` (`runs/x_12500` off the thousands)."""
-    tag = f"{total_steps // 1000}k" if total_steps % 1000 == 0 else str(total_steps)
-    return f"{workdir}_{tag}"
-
-
-def parse_sets(items):
-    """['loss.lambda_kd=0', ...] -> {'loss.lambda_kd': '0', ...}; a malformed item or a
-    key given twice is refused."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key or not value:
-            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
-        if key in out:
-            raise ValueError(f"--set gives {key} twice ({out[key]!r} and {value!r})")
-        out[key] = value
-    return out
-
-
-def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12000, 2000),
-             photos=DEFAULT_PHOTOS, split="train", sets=None, python=sys.executable):
-    """The chain's two `asymloc_jax.train` argument lists, phase 1 then phase 2."""
-    if len(steps) != 2 or any(int(s) <= 0 for s in steps):
-        raise ValueError(f"--steps takes two positive step counts, got {steps}")
-    s1, s2 = (int(s) for s in steps)
-    d1, d2 = phase_dir(workdir, s1), phase_dir(workdir, s1 + s2)
-    corpus = {"data.folder": photos, "data.list": os.path.join(photos, "MANIFEST.tsv"),
-              "data.split": split, "seed": str(seed)}
-    sets = dict(sets or {})
-    cmds = []
-    for n, wd, extra in ((s1, d1, {}), (s2, d2, {"student.init": d1, **PHASE2})):
-        keys = {**corpus, **COMMON, **extra, **sets}
-        spec = f"{CONFIG}:steps={n},method={method},student={student}"
-        cmd = [python, "-m", "asymloc_jax.train", "--config", spec, "--workdir", wd]
-        cmd += [f"--config.{k}={v}" for k, v in keys.items()]
-        cmds.append(cmd)
-    return cmds
-
-
-def check_keys(cmds):
-    """Builds each phase's config as the trainer will, so an unknown key or a value of the
-    wrong type fails before phase 1 starts (not after it, for a phase-2 key)."""
-    from asymloc_jax.train import config_lib
-
-    for cmd in cmds:
-        cfg, _ = config_lib.load_config(cmd[cmd.index("--config") + 1])
-        for arg in cmd:
-            if arg.startswith("--config."):
-                key, _, value = arg[len("--config."):].partition("=")
-                config_lib.set_override(cfg, key, value)
+from asymloc_jax.train.chain import (  # noqa: E402, F401 (CONFIG, phase_dir: for tests)
+    CONFIG, DEFAULT_PHOTOS, check_keys, commands, parse_sets, phase_dir)
 
 
 def main(argv=None):

@@ -101,3 +101,20 @@ def test_a_repeated_set_adds_its_overrides_and_a_key_given_twice_is_refused(tmp_
     with pytest.raises(SystemExit) as e:
         c.main([*base, "--set", "loss.tau_s=0.1", "--set", "loss.tau_s=0.5"])
     assert e.value.code == 2 and "loss.tau_s twice" in capsys.readouterr().err
+
+
+def test_the_curve_extends_one_first_phase_and_runs_each_point_s_second_phase(tmp_path):
+    """experiments/curve_xfeat.py's plan: multiple m trains phase 1 to m x 12k steps in
+    <w>_<12m>k, started from the previous multiple's phase-1 workdir, then phase 2 for
+    m x 2k steps from it into <w>_<14m>k."""
+    cv = load_experiment("curve_xfeat")
+    steps = cv.plan("w", [1, 2, 4], photos="P", python="py")
+    assert [(m, src, d1) for m, src, d1, _ in steps] == [
+        (1, None, "w_12k"), (2, "w_12k", "w_24k"), (4, "w_24k", "w_48k")]
+    p1, p2 = steps[2][3]
+    assert p1[p1.index("--workdir") + 1] == "w_48k" and "steps=48000" in p1[4]
+    assert p2[p2.index("--workdir") + 1] == "w_56k" and "steps=8000" in p2[4]
+    assert "--config.student.init=w_48k" in p2
+    for bad in ([2, 1], [], [0, 1]):
+        with pytest.raises(ValueError, match="increasing positive"):
+            cv.plan("w", bad)

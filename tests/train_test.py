@@ -498,3 +498,27 @@ def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh(tmp_path):
         train.init_from(w, "silk-s20k", models.init_variables("silk-s20k"), partial=True)
     with pytest.raises(ValueError, match="init_partial=True"):
         train.init_from(w, "xfeat-s170k-s2d", like)
+
+
+def test_an_extended_first_phase_equals_the_run_trained_for_the_longer_budget(tmp_path):
+    """chain.extend (experiments/curve_xfeat.py): a finished 2-step run copied and
+    resumed with 4 steps is, bit for bit, the run started for 4 steps (same optimiser
+    state, same batch stream); the source keeps its own student."""
+    from asymloc_jax.train import chain
+
+    def cfg(steps):
+        c = _std_cfg()
+        with c.unlocked():
+            c.train.steps = steps
+        return c
+
+    full, _ = _run(cfg(4), tmp_path / "full")
+    _run(cfg(2), tmp_path / "w_2")
+    before = open(tmp_path / "w_2" / "export" / "student.msgpack", "rb").read()
+    assert chain.extend(str(tmp_path / "w_2"), str(tmp_path / "w_4"))
+    assert not chain.extend(str(tmp_path / "w_2"), str(tmp_path / "w_4"))  # kept as is
+    extended, _ = _run(cfg(4), tmp_path / "w_4")
+    chex.assert_trees_all_equal(jax.device_get(full), jax.device_get(extended))
+    assert open(tmp_path / "w_2" / "export" / "student.msgpack", "rb").read() == before
+    with pytest.raises(ValueError, match="no checkpoints"):
+        chain.extend(str(tmp_path / "nothing"), str(tmp_path / "x"))
