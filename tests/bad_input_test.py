@@ -369,42 +369,27 @@ def _one_image_folder(tmp_path):
     return imgs, str(tmp_path / "f.h5")
 
 
-def test_extract_scales_are_checked_recorded_and_a_change_refused(tmp_path, capsys):
-    import h5py
-
-    from asymloc_jax.deploy import extract, hloc_io
-
-    imgs, out = _one_image_folder(tmp_path)
-    rc, err = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
-                                  "--scales", "1,-0.5"], capsys)
-    assert rc == 2 and "--scales" in err[0] and "-0.5" in err[0]
-    assert not os.path.exists(out)
-    rc, _ = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
-                                "--scales", "1,0.5", "--max-keypoints", "64"], capsys)
-    assert rc == 0
-    with h5py.File(out) as f:
-        assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])["scales"] == [1.0, 0.5]
-    rc, err = _run(extract.main, ["--model", MODEL, "--images", str(imgs), "--out", out,
-                                  "--max-keypoints", "64"], capsys)  # single scale now
-    assert rc == 2 and "'scales': [1.0, 0.5]" in err[0]
-
-
-def test_extract_rotations_are_checked_recorded_and_a_change_refused(tmp_path, capsys):
+@pytest.mark.parametrize("flag,bad,message,good,key,recorded", [
+    ("--scales", "1,-0.5", "-0.5", "1,0.5", "scales", [1.0, 0.5]),
+    ("--rotations", "0,360", "repeated angle", "0,90", "rotations", [0.0, 90.0])])
+def test_extract_views_are_checked_recorded_and_a_change_refused(tmp_path, capsys, flag,
+                                                                 bad, message, good, key,
+                                                                 recorded):
     import h5py
 
     from asymloc_jax.deploy import extract, hloc_io
 
     imgs, out = _one_image_folder(tmp_path)
     base = ["--model", MODEL, "--images", str(imgs), "--out", out, "--max-keypoints", "64"]
-    rc, err = _run(extract.main, base + ["--rotations", "0,360"], capsys)
-    assert rc == 2 and "--rotations" in err[0] and "repeated angle" in err[0]
+    rc, err = _run(extract.main, base + [flag, bad], capsys)
+    assert rc == 2 and flag in err[0] and message in err[0]
     assert not os.path.exists(out)
-    rc, _ = _run(extract.main, base + ["--rotations", "0,90"], capsys)
+    rc, _ = _run(extract.main, base + [flag, good], capsys)
     assert rc == 0
     with h5py.File(out) as f:
-        assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])["rotations"] == [0.0, 90.0]
-    rc, err = _run(extract.main, base, capsys)  # no rotations now: refused, file kept
-    assert rc == 2 and "'rotations': [0.0, 90.0]" in err[0]
+        assert json.loads(f.attrs[hloc_io.SETTINGS_ATTR])[key] == recorded
+    rc, err = _run(extract.main, base, capsys)  # one view now: refused, the file kept
+    assert rc == 2 and f"'{key}': {recorded}" in err[0]
 
 
 def test_extract_merge_and_subpixel_options_are_checked_and_recorded(tmp_path, capsys):
