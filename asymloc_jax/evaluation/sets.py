@@ -169,26 +169,41 @@ def strecha_set(folder):
         os.path.join(folder, "pairs_with_gt.txt"), folder)))
 
 
-def val_set(shared, cache_dir):
-    """The 328 synthetic validation pairs (see module docstring), written once."""
+VAL_SIZE = (240, 320)
+
+
+def val_photos(shared):
+    """(grey float images, unique names) of the `val` split of shared/data/photos."""
     from asymloc_jax import data
 
     folder = os.path.join(shared, "data", "photos")
-    manifest = os.path.join(folder, "MANIFEST.tsv")
+    files = data.select_files(folder, os.path.join(folder, "MANIFEST.tsv"), "val",
+                              what="eval")
+    names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
+             for i, f in enumerate(files)]
+    return [data.read_image(os.path.join(folder, f)) for f in files], names
+
+
+def write_val_pairs(root, shared, seed=0):
+    """One synthetic HPatches-format pair per `val` photo below `root` (the protocol of
+    the validation tables: 240x320 crops, scale 0.7-1.0, tilt and rotation +-0.3 rad)."""
+    imgs, names = val_photos(shared)
+    return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=1, seed=seed,
+                                    size=VAL_SIZE, seqs_per_image=1)
+
+
+def val_set(shared, cache_dir):
+    """The 328 synthetic validation pairs (see module docstring), written once."""
+    manifest = os.path.join(shared, "data", "photos", "MANIFEST.tsv")
     if not os.path.isfile(manifest):
         raise BadInput(f"val set: {manifest} does not exist (the shared photo corpus)")
     root = os.path.join(cache_dir, "val-pairs")
     done = os.path.join(root, "COMPLETE")
     if not os.path.exists(done):
-        files = data.select_files(folder, manifest, "val", what="eval")
-        names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
-                 for i, f in enumerate(files)]
-        imgs = [data.read_image(os.path.join(folder, f)) for f in files]
         tmp = root + f".tmp{os.getpid()}"
-        hpatches.write_synthetic(tmp, imgs, names, pairs_per_seq=1, seed=0,
-                                 size=(240, 320), seqs_per_image=1)
+        write_val_pairs(tmp, shared)
         with open(os.path.join(tmp, "COMPLETE"), "w") as f:
-            f.write(f"{len(files)} pairs\n")
+            f.write("complete\n")
         if os.path.exists(root):  # an interrupted earlier write
             import shutil
 

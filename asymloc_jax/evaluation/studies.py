@@ -31,7 +31,8 @@ import numpy as np
 import asymloc_jax
 from asymloc_jax import data
 from asymloc_jax.deploy.feature_cache import CachedExtractor
-from asymloc_jax.evaluation import hpatches, metrics
+from asymloc_jax.evaluation import hpatches, metrics, sets
+from asymloc_jax.evaluation.sets import VAL_SIZE, val_photos  # noqa: F401 (scripts)
 from asymloc_jax.evaluation import metrics as evaluation
 from asymloc_jax.evaluation.cli import hpatches_eval
 from asymloc_jax.models import shipped, xfeat
@@ -58,25 +59,10 @@ PHOTOS = {"heldout": ("held-out synthetic", None), "train": ("training-photo syn
           "val": ("validation-photo synthetic", "val")}
 
 
-VAL_SIZE = (240, 320)
-
-
-def val_photos(shared):
-    """(grey float images, unique names) of the `val` split of shared/data/photos."""
-    folder = os.path.join(shared, "data", "photos")
-    files = data.select_files(folder, os.path.join(folder, "MANIFEST.tsv"), "val",
-                              what="eval")
-    names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
-             for i, f in enumerate(files)]
-    return [data.read_image(os.path.join(folder, f)) for f in files], names
-
-
 def heldout_set(root, seqs_per_image, seed=0, photos="heldout", shared=DEFAULT_SHARED):
     label, builtin = PHOTOS[photos]
     if photos == "val":  # one pair per photo, whatever seqs_per_image says
-        imgs, names = val_photos(shared)
-        return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=1, seed=seed,
-                                        size=VAL_SIZE, seqs_per_image=1)
+        return sets.write_val_pairs(root, shared, seed)
     imgs, names = (data.builtin_images("heldout") if builtin is None
                    else data.builtin_images("train", builtin))
     return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=5, seed=seed,
