@@ -39,16 +39,41 @@ def _log_mutual_parts(desc0, desc1, w0, w1, temperature, mask0, mask1):
     return lw, log_r + log_c, valid
 
 
+# One exp pass serves both normalisers of S when every entry lies within
+# _SHARED_RANGE of S's maximum: then no row or column sum of exp(S - max S) can fall
+# below exp(-_SHARED_RANGE) = 1.8e-35, a normal float32, and each sum is as exact as
+# with its own shift. With unit-norm (or shorter) descriptors |S| <= 1 / temperature,
+# so the range is at most 2 / temperature: temperatures above 0.025 (SiLK's 0.05)
+# take the shared pass, smaller ones two logsumexps.
+_SHARED_RANGE = 80.0
+
+
+def _row_col_logsumexp(S, valid, temperature):
+    """(logsumexp over each row [N], over each column [M]) of S [N, M] restricted to
+    valid [N, M]; rows / columns with no valid entry get a finite value that callers
+    never select. S must come from descriptors of norm <= 1 at `temperature`."""
+    Sm = jnp.where(valid, S, NEG)
+    if 2.0 / temperature > _SHARED_RANGE:
+        return jax.nn.logsumexp(Sm, axis=1), jax.nn.logsumexp(Sm, axis=0)
+    top = jax.lax.stop_gradient(jnp.max(Sm))
+    top = jnp.where(top > 0.5 * NEG, top, 0.0)  # nothing valid: any finite shift
+    e = jnp.exp(Sm - top)  # masked entries -> exactly 0
+    tiny = jnp.finfo(S.dtype).tiny  # an empty row's sum: log stays finite, grad 0
+    return (top + jnp.log(jnp.maximum(jnp.sum(e, axis=1), tiny)),
+            top + jnp.log(jnp.maximum(jnp.sum(e, axis=0), tiny)))
+
+
 def _diagonal_log_mutual_parts(desc0, desc1, w0, w1, temperature, mask):
     """The diagonal of `_log_mutual_parts` without forming its [N, N] factors: for
     position i (row i of A against column i of B, the ground-truth pair) -> (log w0_i +
     log w1_i, log softmax_row(S)_ii + log softmax_col(S)_ii), each [N]. S is masked as
     there, so the row and column normalisers are the same; only the N GT entries of the
-    N x N matrices are ever read by L_match."""
+    N x N matrices are ever read by L_match, and both normalisers come from one pass of
+    exp (`_row_col_logsumexp`). Entries of masked positions are not meaningful."""
     valid = mask[:, None] & mask[None, :]
-    S = jnp.where(valid, desc0 @ desc1.T / temperature, NEG)
-    d = jnp.diagonal(S)
-    ld = 2.0 * d - jax.nn.logsumexp(S, axis=1) - jax.nn.logsumexp(S, axis=0)
+    S = desc0 @ desc1.T / temperature
+    lse_rows, lse_cols = _row_col_logsumexp(S, valid, temperature)
+    ld = 2.0 * jnp.diagonal(S) - lse_rows - lse_cols
     eps = 1e-12
     lw = jnp.log(jnp.maximum(w0, eps)) + jnp.log(jnp.maximum(w1, eps))
     return lw, ld
@@ -98,13 +123,44 @@ def match_nll(P, gt, teacher_conf, tau_d):
     return match_nll_from_log(log_p, gt, teacher_conf, tau_d)
 
 
-def _kl_rows(logits_t, logits_s, valid, row_mask):
-    """Mean over valid rows of KL(softmax(t) || softmax(s)) along axis 1."""
-    lt = jax.nn.log_softmax(jnp.where(valid, logits_t, NEG), axis=1)
-    ls = jax.nn.log_softmax(jnp.where(valid, logits_s, NEG), axis=1)
-    kl = jnp.sum(jnp.where(valid, jnp.exp(lt) * (lt - ls), 0.0), axis=1)
-    n = jnp.sum(row_mask)
-    return jnp.sum(jnp.where(row_mask, kl, 0.0)) / jnp.maximum(n, 1)
+def _teacher_softmax(logits, valid, axis):
+    """(p, log p) [N, M] of the masked softmax along `axis` from one exp pass (the
+    teacher's side of a KL: no gradient flows through it)."""
+    x = jnp.where(valid, logits, NEG)
+    shifted = x - jnp.max(x, axis=axis, keepdims=True)
+    e = jnp.exp(shifted)
+    total = jnp.sum(e, axis=axis, keepdims=True)
+    return e / total, shifted - jnp.log(total)
+
+
+def _teacher_parts(logits_t, valid):
+    """The teacher's row and column softmaxes of one joint space, computed once and
+    read by every KL against it: ((p_row, log p_row), (p_col, log p_col))."""
+    logits_t = jax.lax.stop_gradient(logits_t)
+    return _teacher_softmax(logits_t, valid, 1), _teacher_softmax(logits_t, valid, 0)
+
+
+def _kl_lines(teacher, logits_s, valid, line_mask, axis):
+    """Mean over the valid lines along `axis` (rows: 1, columns: 0) of
+    KL(teacher || softmax(logits_s)); teacher = (p, log p) from `_teacher_softmax`."""
+    p_t, lp_t = teacher
+    ls = jax.nn.log_softmax(jnp.where(valid, logits_s, NEG), axis=axis)
+    kl = jnp.sum(jnp.where(valid, p_t * (lp_t - ls), 0.0), axis=axis)
+    n = jnp.sum(line_mask)
+    return jnp.sum(jnp.where(line_mask, kl, 0.0)) / jnp.maximum(n, 1)
+
+
+def _joint_kl(teacher_parts, sb_st, valid, mask_rows, mask_cols):
+    """Row + column KL of the student's joint space sb_st [N, M] against the teacher's,
+    given as `_teacher_parts` of the same [N, M] orientation."""
+    rows, cols = teacher_parts
+    return (_kl_lines(rows, sb_st, valid, mask_rows, 1)
+            + _kl_lines(cols, sb_st, valid, mask_cols, 0))
+
+
+def _joint_space(w_rows, sim, w_cols):
+    """S_bar [N, M] = w_rows_i sim_ij w_cols_j (the weights already divided by tau)."""
+    return w_rows[:, None] * sim * w_cols[None, :]
 
 
 def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
@@ -115,6 +171,7 @@ def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
     S_bar_tt = (w_t_rows / tau_t)_i sim_tt_ij (w_t_cols / tau_t)_j;
     returns mean_rows KL(row_softmax(S_bar_tt) || row_softmax(S_bar_st))
           + mean_cols KL(col_softmax(S_bar_tt) || col_softmax(S_bar_st)).
+    The teacher's side is constant (no gradient flows into sim_tt or its weights).
 
     Args:
       sim_st, sim_tt: [N, M]; w_s, w_t_rows: [N]; w_t_cols: [M]; tau_s, tau_t: scalars.
@@ -123,12 +180,10 @@ def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
     n, m = sim_st.shape
     mask_rows, mask_cols = _masks(n, m, mask_rows, mask_cols)
     valid = mask_rows[:, None] & mask_cols[None, :]
-    col = (w_t_cols / tau_t)[None, :]
-    sb_st = (w_s / tau_s)[:, None] * sim_st * col
-    sb_tt = (w_t_rows / tau_t)[:, None] * sim_tt * col
-    rows = _kl_rows(sb_tt, sb_st, valid, mask_rows)
-    cols = _kl_rows(sb_tt.T, sb_st.T, valid.T, mask_cols)
-    return rows + cols
+    col = w_t_cols / tau_t
+    sb_st = _joint_space(w_s / tau_s, sim_st, col)
+    sb_tt = _joint_space(w_t_rows / tau_t, sim_tt, col)
+    return _joint_kl(_teacher_parts(sb_tt, valid), sb_st, valid, mask_rows, mask_cols)
 
 
 def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperature=0.05,
@@ -170,15 +225,21 @@ def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperatur
     # the diagonal, so rows or columns name the same positions).
     match_st = zero if one_sided else nll(student_a, teacher_b, teacher_b["w"])
 
-    def kd(s_rows, t_rows, t_cols):
-        sim_st = s_rows["desc"] @ t_cols["desc"].T / temperature
-        sim_tt = jax.lax.stop_gradient(t_rows["desc"] @ t_cols["desc"].T / temperature)
-        w_s, w_tr, w_tc = (x["w"] ** kd_conf_power for x in (s_rows, t_rows, t_cols))
-        return joint_distillation_kl(sim_st, w_s, sim_tt, w_tr, w_tc, tau_s, tau_t, mask,
-                                     mask)
-
-    kd_st = zero if one_sided else kd(student_a, teacher_a, teacher_b)
-    kd_ts = kd(student_b, teacher_b, teacher_a)
+    # L_KD. Both directions distil the same teacher joint space: ST's S_bar_tt (rows
+    # teacher A, columns teacher B) is the transpose of TS's, so its row and column
+    # softmaxes are computed once, and TS's KL is taken in ST's orientation (its rows
+    # KL is the column KL there and vice versa; the sum is the same).
+    w_ta, w_tb, w_sa, w_sb = (x["w"] ** kd_conf_power
+                              for x in (teacher_a, teacher_b, student_a, student_b))
+    valid = mask[:, None] & mask[None, :]
+    sim_tt = teacher_a["desc"] @ teacher_b["desc"].T / temperature
+    teacher = _teacher_parts(_joint_space(w_ta / tau_t, sim_tt, w_tb / tau_t), valid)
+    kd_st = zero if one_sided else _joint_kl(
+        teacher, _joint_space(w_sa / tau_s, student_a["desc"] @ teacher_b["desc"].T
+                              / temperature, w_tb / tau_t), valid, mask, mask)
+    kd_ts = _joint_kl(
+        teacher, _joint_space(w_ta / tau_t, teacher_a["desc"] @ student_b["desc"].T
+                              / temperature, w_sb / tau_s), valid, mask, mask)
     l_match = (match_ts + match_st) if use_match else zero
     l_kd = (kd_st + kd_ts) if use_kd else zero
     total = l_match + lambda_kd * l_kd

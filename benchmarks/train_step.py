@@ -6,6 +6,7 @@ pipeline's pairs/s (it must be at least 3x what the step consumes).
                                            # (b) the same at 256x256, batch 8
                                            # (c) silk -> silk-s130k, 164x164 crops, batch 1
     python benchmarks/train_step.py --breakdown [--rounds 10]
+    python benchmarks/train_step.py --against REV [--repeats 3] [--rounds 5]
 
 `--breakdown`: one step of the Table-1 chain (the 0.17M latency stem `xfeat-s170k-s2d`,
 128x128 batch 4 with 512 loss positions and 256x256 batch 2 with 1,024, as
@@ -17,6 +18,12 @@ and its gradient with respect to the student's outputs, the optimiser update, an
 whole step. GFLOP/s come from XLA's cost analysis of the same part built with plain XLA
 ops (a custom call's FLOPs are invisible to it), beside the teacher forward's and a
 1024^3 matmul's in the same run.
+
+`--against REV`: the same breakdown of the chain's step at REV (a git revision, exported
+with `git archive` to a temporary folder) and at the working tree, in alternating child
+processes within one run (`--repeats` of each, medians), and each part's speed-up as a
+ratio (REV's time / the working tree's): the before and after of a change to the step,
+measured side by side on the same machine.
 """
 
 import os
@@ -242,7 +249,77 @@ def breakdown(rounds):
                       f"{rate:.1f} | {rate / (tf[1] / tf[0]):.2f} | {rate / mm:.2f} |")
 
 
+_CHILD = """
+import json, sys
+sys.path.insert(0, {root!r})
+from benchmarks import train_step as b
+print("RESULT " + json.dumps({{f"{{c[0]}}x{{c[1]}} b{{bs}} {{m}}": {{k: v[0] for k, v in
+      b.breakdown_case(c, bs, m, {rounds}).items()}} for c, bs, m in {cases!r}}}))
+"""
+CHAIN_CASES = [((128, 128), 4, "asymloc"), ((128, 128), 4, "csd"),
+               ((256, 256), 2, "asymloc"), ((256, 256), 2, "csd")]
+
+
+def _child(root, rounds, cases):
+    import json
+
+    env = dict(os.environ, PYTHONPATH=root)
+    out = subprocess.run([sys.executable, "-c", _CHILD.format(root=root, rounds=rounds,
+                                                              cases=cases)],
+                         capture_output=True, text=True, env=env, cwd=root)
+    if out.returncode:
+        raise RuntimeError(f"benchmark child in {root} failed:\n{out.stderr[-2000:]}")
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def against(rev, repeats=3, rounds=5, cases=CHAIN_CASES):
+    """{case: {part: (REV's median s, the working tree's median s)}}, children alternating."""
+    import statistics
+    import tempfile
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sha = subprocess.run(["git", "rev-parse", "--short", rev], cwd=here, check=True,
+                         capture_output=True, text=True).stdout.strip()
+    with tempfile.TemporaryDirectory() as tmp:
+        arch = subprocess.run(["git", "archive", sha], cwd=here, check=True,
+                              capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=arch, check=True)
+        runs = {"base": [], "head": []}
+        for _ in range(repeats):
+            runs["base"].append(_child(tmp, rounds, cases))
+            runs["head"].append(_child(here, rounds, cases))
+    out = {}
+    for case in runs["head"][0]:
+        out[case] = {part: tuple(statistics.median(r[case][part] for r in runs[k])
+                                 for k in ("base", "head"))
+                     for part in runs["head"][0][case]}
+    return sha, out
+
+
+def print_against(rev, repeats, rounds):
+    print(header())
+    sha, res = against(rev, repeats, rounds)
+    print(f"REV {sha} against the working tree, {repeats} alternating child runs each, "
+          f"{rounds} rounds per run (medians)\n")
+    print("| case | part | REV ms | tree ms | speed-up |\n|---|---|---|---|---|")
+    for case, parts in res.items():
+        for part, (b, h) in parts.items():
+            print(f"| {case} | {part} | {1000 * b:.1f} | {1000 * h:.1f} | {b / h:.2f}x |")
+    for case, parts in res.items():
+        b, h = parts["whole step"]
+        bs = int(case.split()[1][1:])
+        print(f"{case}: whole step {bs / b:.1f} -> {bs / h:.1f} pairs/s ({b / h:.2f}x)")
+
+
+def _opt(name, default):
+    return type(default)(sys.argv[sys.argv.index(name) + 1]) if name in sys.argv else default
+
+
 if __name__ == "__main__":
+    if "--against" in sys.argv:
+        print_against(_opt("--against", ""), _opt("--repeats", 3), _opt("--rounds", 5))
+        sys.exit(0)
     if "--breakdown" in sys.argv:
         r = sys.argv[sys.argv.index("--rounds") + 1] if "--rounds" in sys.argv else 10
         breakdown(int(r))

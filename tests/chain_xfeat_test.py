@@ -44,6 +44,8 @@ def test_set_overrides_a_default_in_both_phases_and_names_follow_the_steps():
         assert k["loss.tau_desc"] == "-1" and k["loss.lambda_kd"] == "0" and k["seed"] == "1"
         assert ",method=csd," in cmd[4]
     assert p1[6] == "runs/k_500" and p2[6] == "runs/k_750"
+    # AsymLoc's descriptor threshold is AsymLoc's alone: never passed to another method
+    assert all("loss.tau_desc" not in _keys(cmd) for cmd in c.commands("r", method="csd"))
     assert _keys(p2)["student.init"] == "runs/k_500"
     assert c.phase_dir("w", 14000) == "w_14k"
     with pytest.raises(ValueError, match="KEY=VALUE"):

@@ -93,3 +93,57 @@ def sampled_pair_descriptors(key, views, shape, H, valid, num_positions):
     m = np.asarray(mask & f["ta"]["inside"] & f["tb"]["inside"] & f["sa"]["inside"]
                    & f["sb"]["inside"])
     return {n: np.asarray(v["desc"], np.float64) for n, v in f.items()}, m
+
+
+def textbook_asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *,
+                          temperature=0.05, tau_d=0.65, tau_s=0.5, tau_t=0.5,
+                          lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
+                          kd_conf_power=1.0, tau_desc=None):
+    """L_AsymLoc written term by term from the paper's equations with plain jax.nn
+    softmaxes (full [N, N] log P, one log-softmax per direction and per KL, nothing
+    shared): the independent reference for losses.asymloc_loss, which computes the
+    same value with fewer passes over its [N, N] matrices."""
+    import jax
+    import jax.numpy as jnp
+
+    neg = -1e30
+    valid = mask[:, None] & mask[None, :]
+    gt = jnp.eye(mask.shape[0], dtype=bool) & valid
+
+    def mean_over(x, sel):
+        return jnp.sum(jnp.where(sel, x, 0.0)) / jnp.maximum(jnp.sum(sel), 1)
+
+    def nll(a, b, conf):
+        S = jnp.where(valid, a["desc"] @ b["desc"].T / temperature, neg)
+        ld = jax.nn.log_softmax(S, axis=1) + jax.nn.log_softmax(S, axis=0)
+        lw = (jnp.log(jnp.maximum(a["w"], 1e-12))[:, None]
+              + jnp.log(jnp.maximum(b["w"], 1e-12))[None, :])
+        sel_d = gt & (conf[:, None] > tau_d)
+        if tau_desc is None:
+            return mean_over(-(lw + ld), sel_d)
+        return mean_over(-lw, sel_d) + mean_over(-ld, gt & (conf[:, None] > tau_desc))
+
+    def kl_rows(t, s):
+        lt = jax.nn.log_softmax(jnp.where(valid, t, neg), axis=1)
+        ls = jax.nn.log_softmax(jnp.where(valid, s, neg), axis=1)
+        kl = jnp.sum(jnp.where(valid, jax.nn.softmax(jnp.where(valid, t, neg), axis=1)
+                               * (lt - ls), 0.0), axis=1)
+        return mean_over(kl, mask)
+
+    def kd(s_rows, t_rows, t_cols):
+        w = [x["w"] ** kd_conf_power for x in (s_rows, t_rows, t_cols)]
+        col = (w[2] / tau_t)[None, :]
+        st = (w[0] / tau_s)[:, None] * (s_rows["desc"] @ t_cols["desc"].T / temperature) * col
+        tt = jax.lax.stop_gradient(
+            (w[1] / tau_t)[:, None] * (t_rows["desc"] @ t_cols["desc"].T / temperature) * col)
+        return kl_rows(tt, st) + kl_rows(tt.T, st.T)
+
+    zero = jnp.zeros(())
+    match_ts = nll(teacher_a, student_b, teacher_a["w"])
+    match_st = zero if one_sided else nll(student_a, teacher_b, teacher_b["w"])
+    kd_st = zero if one_sided else kd(student_a, teacher_a, teacher_b)
+    kd_ts = kd(student_b, teacher_b, teacher_a)
+    l_match = (match_ts + match_st) if use_match else zero
+    l_kd = (kd_st + kd_ts) if use_kd else zero
+    return {"total": l_match + lambda_kd * l_kd, "match_ts": match_ts,
+            "match_st": match_st, "kd_st": kd_st, "kd_ts": kd_ts}

@@ -344,3 +344,59 @@ def test_match_terms_from_the_diagonal_equal_the_full_matrix_in_value_and_gradie
     v1, g1 = jax.value_and_grad(ours, argnums=(0, 1))(sb, sa)
     assert float(v1) == pytest.approx(float(v0), rel=1e-6)
     chex.assert_trees_all_close(g1, g0, atol=1e-6)
+
+
+@pytest.mark.parametrize("temperature", [0.05, 0.02])  # one shared exp pass / two
+@pytest.mark.parametrize("variant", [dict(tau_desc=0.0), dict(), dict(one_sided=True),
+                                     dict(kd_conf_power=0.5, tau_desc=0.3)])
+def test_asymloc_loss_equals_the_textbook_terms_in_value_and_gradient(temperature, variant):
+    """asymloc_loss shares its exp passes (both normalisers of each L_match matrix from
+    one exp; the teacher's joint space softmaxed once for both KD directions); the
+    term-by-term reference (conftest.textbook_asymloc_loss) gives the same terms and the
+    same gradient with respect to the student's descriptors and confidences."""
+    from conftest import textbook_asymloc_loss
+
+    rng = np.random.default_rng(11)
+    ta, tb, sa, sb = _features(rng, 40, d=16)
+    sa["w"] = jnp.asarray(rng.uniform(0.01, 0.99, 40), jnp.float32)  # the full range
+    mask = jnp.asarray(rng.random(40) > 0.3)
+    kw = dict(temperature=temperature, tau_d=0.5, **variant)
+
+    def total(fn):
+        return lambda s_a, s_b: fn(ta, tb, s_a, s_b, mask, **kw)["total"]
+
+    got = losses.asymloc_loss(ta, tb, sa, sb, mask, **kw)
+    ref = textbook_asymloc_loss(ta, tb, sa, sb, mask, **kw)
+    for k in ("match_ts", "match_st", "kd_st", "kd_ts", "total"):
+        assert float(got[k]) == pytest.approx(float(ref[k]), rel=2e-6, abs=1e-6), k
+    g1 = jax.grad(total(losses.asymloc_loss), argnums=(0, 1))(sa, sb)
+    g0 = jax.grad(total(textbook_asymloc_loss), argnums=(0, 1))(sa, sb)
+    chex.assert_trees_all_close(g1, g0, atol=2e-5, rtol=1e-5)  # |g| up to ~10
+
+
+def test_shared_normalisers_are_exact_at_the_extremes_and_finite_when_empty():
+    """Cosines of +1 on the diagonal and -1 elsewhere put S at +-1/T, the widest range
+    the shared exp pass admits; the logsumexps still equal NumPy's
+    (float64), and a mask with nothing valid leaves the loss and its gradient finite."""
+    n, T = 6, 0.05
+    S = np.where(np.eye(n, dtype=bool), 1.0, -1.0) / T  # cosines of +-1
+    valid = np.ones((n, n), bool)
+    valid[2, 3] = valid[4, :] = False
+    rows, cols = losses._row_col_logsumexp(jnp.asarray(S, jnp.float32), jnp.asarray(valid), T)
+
+    def np_lse(x, axis):
+        x = np.where(valid, x, -np.inf)
+        m = np.max(x, axis=axis, keepdims=True)
+        return np.squeeze(m + np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True)), axis)
+
+    ok_rows = valid.any(1)
+    np.testing.assert_allclose(np.asarray(rows)[ok_rows], np_lse(S, 1)[ok_rows], rtol=1e-6)
+    np.testing.assert_allclose(cols, np_lse(S, 0), rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(rows)))
+
+    rng = np.random.default_rng(12)
+    ta, tb, sa, sb = _features(rng, 8)
+    none = jnp.zeros(8, bool)
+    g = jax.grad(lambda s: losses.asymloc_loss(ta, tb, s, sb, none, tau_desc=0.0)["total"])(sa)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
+    assert float(losses.asymloc_loss(ta, tb, sa, sb, none, tau_desc=0.0)["total"]) == 0.0

@@ -522,3 +522,36 @@ def test_an_extended_first_phase_equals_the_run_trained_for_the_longer_budget(tm
     assert open(tmp_path / "w_2" / "export" / "student.msgpack", "rb").read() == before
     with pytest.raises(ValueError, match="no checkpoints"):
         chain.extend(str(tmp_path / "nothing"), str(tmp_path / "x"))
+
+
+def test_training_with_the_shared_pass_loss_equals_training_with_the_textbook_loss(
+        monkeypatch):
+    """The step's AsymLoc loss shares its exp passes (losses.py); five steps on a fixed
+    seed give the same student as five steps with the term-by-term reference
+    (conftest.textbook_asymloc_loss), within float32 tolerance. Plain SGD, so a
+    parameter's change is its gradient times the rate: Adam would turn the float noise
+    of a zero gradient (a bias ahead of a normalisation) into a full step."""
+    from conftest import textbook_asymloc_loss
+    from asymloc_jax import losses
+
+    c = _cfg("smoke,stages=student,student=silk-s5k,method=asymloc")
+    with c.unlocked():
+        c.loss.tau_desc = 0.0
+        c.opt.update(name="sgd", b1=0.0, lr=0.005)  # (0.05: chaotic steps)
+
+    def train5():
+        fn, state, tv, batch, _ = _setup(c, sharding.make_mesh(1))
+        for _ in range(5):
+            state, m = fn(state, tv, batch)
+        return jax.device_get(state.params), float(m["loss"])
+
+    ours, loss_ours = train5()
+    monkeypatch.setattr(losses, "asymloc_loss", textbook_asymloc_loss)
+    ref, loss_ref = train5()
+    assert loss_ours == pytest.approx(loss_ref, rel=1e-5)
+    chex.assert_trees_all_close(ours, ref, atol=1e-5, rtol=1e-4)
+    moved = max(float(np.max(np.abs(a - b))) for a, b in zip(
+        jax.tree.leaves(ours), jax.tree.leaves(jax.device_get(
+            ts.create_train_state(models.init_variables(c.student.preset), ts.make_optimizer(
+                c.opt), 0).params))))
+    assert moved > 1e-3  # the five steps did train

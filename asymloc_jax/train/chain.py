@@ -18,8 +18,10 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 DEFAULT_PHOTOS = os.path.join(os.path.dirname(ROOT), "shared", "data", "photos")
 CONFIG = os.path.relpath(os.path.join(ROOT, "experiments", "xfeat.py"))
-# every phase: the shipped recipe's descriptor threshold, no validation while training
-COMMON = {"loss.tau_desc": "0.0", "train.eval_every": "0", "eval.num_pairs": "0"}
+# every phase: no validation while training; AsymLoc's: the shipped recipe's descriptor
+# threshold (the other methods have no such setting, so it is not passed to them)
+COMMON = {"train.eval_every": "0", "eval.num_pairs": "0"}
+ASYMLOC = {"loss.tau_desc": "0.0"}
 # the second phase only: larger crops, smaller batches
 PHASE2 = {"data.crop": "256,256", "data.batch_size": "2", "loss.num_positions": "1024"}
 
@@ -56,7 +58,8 @@ def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12
     sets = dict(sets or {})
     cmds = []
     for n, wd, extra in ((s1, d1, {}), (s2, d2, {"student.init": d1, **PHASE2})):
-        keys = {**corpus, **COMMON, **extra, **sets}
+        own = ASYMLOC if method == "asymloc" else {}
+        keys = {**corpus, **own, **COMMON, **extra, **sets}
         spec = f"{CONFIG}:steps={n},method={method},student={student}"
         cmd = [python, "-m", "asymloc_jax.train", "--config", spec, "--workdir", wd]
         cmd += [f"--config.{k}={v}" for k, v in keys.items()]

@@ -1,0 +1,296 @@
+r"""Learning curves from `evaluate compare` results: each point's share of the teacher,
+the paired change between neighbouring points, the slope per doubling of the training
+pairs, and the figure (RESULTS.md, "Is the gap the budget?").
+
+    python -m asymloc_jax.evaluation.curves --real real.json --val val.json \
+        --curve asymloc=52000:a1,104000:a2 --marker "CSD shipped=60000:csd" \
+        --out docs/figures/learning_curve
+
+real.json / val.json: `evaluate compare --bench real|val --out ...` results holding every
+label named here; several files per bench (separate compare runs, e.g. a new point
+judged later against the cached teacher) are merged when their protocol, sets and
+teacher records agree, and a label may appear in only one of them. A curve is METHOD=PAIRS:LABEL,... in increasing PAIRS (training
+pairs the student saw); a marker is one labelled point drawn alone. Writes OUT.png
+(share of tt against pairs seen, log scale, one panel per headline metric, the paper's
+budget and 95% of tt marked), OUT.json (every number plotted, with standard errors) and
+OUT.md (the table), and prints the table.
+
+Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
+same pairs); its standard error is the paired difference's over tt. The change between
+neighbouring points is the paired difference of their st records (same pairs, same
+order), so its error is far smaller than either share's. Slope per doubling: the least
+squares slope of share against log2(pairs); with two points it is their paired change,
+with more its error is propagated from the neighbours' paired changes (independent
+pairs assumed), a plain estimate to read with the points, not a fit of a model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+from asymloc_jax import cli, outputs
+from asymloc_jax.evaluation import compare, paired
+
+PAPER_PAIRS = 6_000_000  # the paper's training budget (RESULTS.md: about 6M pairs)
+# (panel title, result: "real" | "val", group, metric); the first three are drawn
+HEADLINE = (("real planar AUC@5", "real", "real planar, pooled", "auc@5"),
+            ("Strecha pose AUC@10", "real", "strecha", "auc@10"),
+            ("val AUC@5", "val", "val", "auc@5"),
+            ("real planar acc@3", "real", "real planar, pooled", "acc@3"),
+            ("real planar MMA@3", "real", "real planar, pooled", "mma@3"),
+            ("val MMA@3", "val", "val", "mma@3"))
+DRAWN = 3
+
+
+def _records(result, group):
+    """{label or "tt": st records of the group}, the group a set or the pooled planar
+    sets (as compare.tabulate names them)."""
+    names = dict((g, n) for g, _, n in compare.groups(result))
+    if group not in names:
+        raise KeyError(f"no group {group!r} in the {result['bench']} result; groups: "
+                       f"{sorted(names)}")
+    recs = result["records"]
+    out = {"tt": compare._select(recs["tt"], names[group])}
+    for lb, by in recs.items():
+        if lb != "tt":
+            out[lb] = compare._select(by["st"], names[group])
+    return out
+
+
+def merge(results):
+    """One compare result from several of the same bench and protocol (their teacher
+    records must be the same pairs with the same errors); labels must not repeat."""
+    first = results[0]
+    out = {**first, "records": dict(first["records"]), "models": dict(first["models"])}
+    for r in results[1:]:
+        for key in ("bench", "protocol", "sets"):
+            if r[key] != first[key]:
+                raise ValueError(f"cannot merge compare results with different {key}: "
+                                 f"{first[key]!r} and {r[key]!r}")
+        if _errors(r["records"]["tt"]) != _errors(first["records"]["tt"]):
+            raise ValueError("cannot merge compare results whose teacher (tt) records "
+                             "differ: not the same protocol, cache or code")
+        for lb, by in r["records"].items():
+            if lb == "tt":
+                continue
+            if lb in out["records"]:
+                raise ValueError(f"label {lb!r} is in more than one {first['bench']} result")
+            out["records"][lb] = by
+            out["models"][lb] = r["models"].get(lb)
+    return out
+
+
+def _errors(records_by_set):
+    return {n: [(paired._pair_key(x), list(x["errors"])) for x in recs]
+            for n, recs in records_by_set.items()}
+
+
+def share(results, label):
+    """{title: {"st", "tt", "share", "se"}} of one label on every HEADLINE metric."""
+    out = {}
+    for title, which, group, metric in HEADLINE:
+        recs = _records(results[which], group)
+        if label not in recs:
+            raise KeyError(f"label {label!r} is not in the {which} result (labels: "
+                           f"{[k for k in recs if k != 'tt']})")
+        d = paired.difference(recs[label], recs["tt"], metric)
+        tt = d["b"]
+        out[title] = {"st": d["a"], "tt": tt, "share": d["a"] / tt if tt else math.nan,
+                      "se": d["se"] / tt if tt else math.nan}
+    return out
+
+
+def change(results, a, b):
+    """{title: paired difference of b's st over a's, in shares of tt (diff, se)}."""
+    out = {}
+    for title, which, group, metric in HEADLINE:
+        recs = _records(results[which], group)
+        d = paired.difference(recs[b], recs[a], metric)
+        tt = float(np.mean(paired.values(recs["tt"], metric)))
+        out[title] = {"diff": d["diff"] / tt, "se": d["se"] / tt}
+    return out
+
+
+def slope(pairs, shares, neighbour_changes):
+    """(slope per doubling, its s.e.) of shares [K] against log2(pairs) [K], the error
+    from the K - 1 neighbours' paired changes (each (diff, se))."""
+    x = np.log2(np.asarray(pairs, float))
+    y = np.asarray(shares, float)
+    if len(x) < 2:
+        return math.nan, math.nan
+    if len(x) == 2:
+        d, se = neighbour_changes[0]
+        return d / (x[1] - x[0]), se / (x[1] - x[0])
+    # y_k = y_0 + sum of the first k changes: the slope is linear in the changes
+    xc = x - x.mean()
+    w = xc / np.sum(xc ** 2)  # slope = w . y
+    cw = np.cumsum(w[::-1])[::-1][1:]  # weight of change j (it enters y_{j+1..K-1})
+    ses = np.array([se for _, se in neighbour_changes])
+    return float(w @ y), float(np.sqrt(np.sum((cw * ses) ** 2)))
+
+
+def budget_for(target, pairs, share_now, per_doubling):
+    """Training pairs at which the share would reach target, extrapolating the slope
+    from the last point; None when the slope is not positive."""
+    if not per_doubling > 0:
+        return None
+    return float(pairs * 2.0 ** ((target - share_now) / per_doubling))
+
+
+def build(results, curves, markers=()):
+    """The record written to OUT.json: per curve its points (pairs, label, shares),
+    neighbour changes and slopes; per marker its shares."""
+    rec = {"headline": [h[0] for h in HEADLINE], "paper_pairs": PAPER_PAIRS,
+           "curves": {}, "markers": {}}
+    for method, pts in curves.items():
+        pts = sorted(pts)
+        shares = [share(results, lb) for _, lb in pts]
+        changes = [change(results, pts[i][1], pts[i + 1][1]) for i in range(len(pts) - 1)]
+        slopes = {}
+        for title in rec["headline"]:
+            s, se = slope([p for p, _ in pts], [sh[title]["share"] for sh in shares],
+                          [(c[title]["diff"], c[title]["se"]) for c in changes])
+            last = shares[-1][title]["share"]
+            slopes[title] = {"per_doubling": s, "se": se,
+                             "pairs_for_95": budget_for(0.95, pts[-1][0], last, s)
+                             if last < 0.95 else pts[-1][0]}
+        rec["curves"][method] = {
+            "points": [{"pairs": p, "label": lb, "shares": sh}
+                       for (p, lb), sh in zip(pts, shares)],
+            "changes": [{"from": pts[i][1], "to": pts[i + 1][1], **{"shares": c}}
+                        for i, c in enumerate(changes)],
+            "slopes": slopes}
+    for name, (p, lb) in dict(markers).items():
+        rec["markers"][name] = {"pairs": p, "label": lb, "shares": share(results, lb)}
+    return rec
+
+
+def markdown(rec):
+    lines = ["| curve | pairs | label | " + " | ".join(rec["headline"]) + " |",
+             "|---|---|---|" + "---|" * len(rec["headline"])]
+
+    def row(name, p, lb, sh):
+        cells = [f"{sh[t]['share']:.1%} +- {sh[t]['se']:.1%}" for t in rec["headline"]]
+        lines.append(f"| {name} | {p:,} | {lb} | " + " | ".join(cells) + " |")
+
+    for method, c in rec["curves"].items():
+        for pt in c["points"]:
+            row(method, pt["pairs"], pt["label"], pt["shares"])
+    for name, m in rec["markers"].items():
+        row(name, m["pairs"], m["label"], m["shares"])
+    for method, c in rec["curves"].items():
+        for ch in c["changes"]:
+            cells = [f"{ch['shares'][t]['diff']:+.1%} +- {ch['shares'][t]['se']:.1%}"
+                     for t in rec["headline"]]
+            lines.append(f"| {method}: {ch['to']} - {ch['from']} (paired) | | | "
+                         + " | ".join(cells) + " |")
+        cells = []
+        for t in rec["headline"]:
+            s = c["slopes"][t]
+            b = s["pairs_for_95"]
+            cells.append(f"{s['per_doubling']:+.1%} +- {s['se']:.1%} per doubling"
+                         + (f"; 95% at ~{b:,.0f}" if b else "; no 95% (slope <= 0)"))
+        lines.append(f"| {method}: slope | | | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def figure(rec, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    titles = rec["headline"][:DRAWN]
+    fig, axes = plt.subplots(1, len(titles), figsize=(4.2 * len(titles), 3.6), sharey=True)
+    colours = {"asymloc": "tab:blue", "csd": "tab:orange"}
+    for ax, title in zip(np.atleast_1d(axes), titles):
+        for method, c in rec["curves"].items():
+            p = [pt["pairs"] for pt in c["points"]]
+            y = [pt["shares"][title]["share"] for pt in c["points"]]
+            e = [pt["shares"][title]["se"] for pt in c["points"]]
+            ax.errorbar(p, y, yerr=e, marker="o", capsize=3, label=method,
+                        color=colours.get(method))
+        for name, m in rec["markers"].items():
+            ax.errorbar([m["pairs"]], [m["shares"][title]["share"]],
+                        yerr=[m["shares"][title]["se"]], marker="s", ls="none", capsize=3,
+                        label=name, color=colours.get(name.split()[0].lower(), "grey"))
+        ax.axvline(rec["paper_pairs"], color="k", ls=":", lw=1)
+        ax.text(rec["paper_pairs"], 0.62, " paper's\n budget", fontsize=8, va="bottom")
+        ax.axhline(0.95, color="grey", ls="--", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlim(2e4, 1.2e7)
+        ax.set_ylim(0.6, 1.15)
+        ax.set_title(title)
+        ax.set_xlabel("training pairs seen")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].set_ylabel("student / teacher (st / tt)")
+    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    with outputs.atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+
+
+def _points(text, what):
+    try:
+        pts = []
+        for item in text.split(","):
+            p, lb = item.split(":", 1)
+            pts.append((int(p), lb))
+    except ValueError:
+        raise ValueError(f"{what} wants PAIRS:LABEL[,PAIRS:LABEL...], got {text!r}") from None
+    if [p for p, _ in pts] != sorted(set(p for p, _ in pts)):
+        raise ValueError(f"{what}: the pairs must increase, got {text!r}")
+    return pts
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--real", required=True, nargs="+",
+                    help="`evaluate compare --bench real` OUT.json (one or more)")
+    ap.add_argument("--val", required=True, nargs="+",
+                    help="`evaluate compare --bench val` OUT.json (one or more)")
+    ap.add_argument("--curve", action="append", default=[], metavar="METHOD=PAIRS:LABEL,..")
+    ap.add_argument("--marker", action="append", default=[], metavar="NAME=PAIRS:LABEL")
+    ap.add_argument("--out", required=True, help="path prefix of OUT.png / .json / .md")
+    a = ap.parse_args(argv)
+    try:
+        curves, markers = {}, {}
+        for c in a.curve:
+            method, _, pts = c.partition("=")
+            curves[method] = _points(pts, f"--curve {c!r}")
+        for m in a.marker:
+            name, _, pt = m.partition("=")
+            (markers[name],) = _points(pt, f"--marker {m!r}")
+        if not curves:
+            raise ValueError("give at least one --curve")
+        results = {}
+        for which, paths in (("real", a.real), ("val", a.val)):
+            for path in paths:
+                if not os.path.exists(path):
+                    raise FileNotFoundError(f"--{which} {path}: no such file")
+            results[which] = merge([compare.load(p) for p in paths])
+            if results[which]["bench"] != which:
+                raise ValueError(f"--{which} got a {results[which]['bench']!r} result")
+        rec = build(results, curves, markers)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        ap.error(str(e.args[0] if isinstance(e, KeyError) else e))
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)) or ".", exist_ok=True)
+    md = markdown(rec)
+    with outputs.atomic_path(a.out + ".json") as tmp, open(tmp, "w") as f:
+        json.dump(rec, f, indent=1)
+    with outputs.atomic_path(a.out + ".md") as tmp, open(tmp, "w") as f:
+        f.write(md + "\n")
+    figure(rec, a.out + ".png")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli.run(main))

@@ -1,0 +1,122 @@
+import json
+
+import numpy as np
+import pytest
+
+from asymloc_jax.evaluation import curves
+
+
+def _planar(errors, correct=5, matches=10):
+    return [{"seq": "s", "k": i + 2, "db_image": 1, "error": e, "errors": [e, e],
+             "correct": correct, "matches": matches} for i, e in enumerate(errors)]
+
+
+def _pose(errors):
+    return [{"scene": "x", "name0": f"a{i}", "name1": f"b{i}", "db_image": 0, "error": e,
+             "errors": [e], "matches": 9} for i, e in enumerate(errors)]
+
+
+def _results(planar, pose, val):
+    """Fake compare results: {label: errors} per group (tt's under "tt")."""
+    def real(label):
+        return {"p": _planar(planar[label][:2]), "q": _planar(planar[label][2:]),
+                "strecha": _pose(pose[label])}
+
+    rr = {"bench": "real", "sets": {"p": {"kind": "planar"}, "q": {"kind": "planar"},
+                                    "strecha": {"kind": "pose"}},
+          "records": {"tt": real("tt")}, "protocol": {"keypoints": 2048}, "models": {}}
+    rv = {"bench": "val", "sets": {"val": {"kind": "planar"}},
+          "records": {"tt": {"val": _planar(val["tt"])}}, "protocol": {"keypoints": 2048},
+          "models": {}}
+    for lb in planar:
+        if lb != "tt":
+            rr["models"][lb] = rv["models"][lb] = {"spec": lb}
+            rr["records"][lb] = {"st": real(lb), "ss": real(lb)}
+            rv["records"][lb] = {"st": {"val": _planar(val[lb])},
+                                 "ss": {"val": _planar(val[lb])}}
+    return {"real": rr, "val": rv}
+
+
+PLANAR = {"tt": [0.0, 1.0, 2.0, 10.0], "a": [1.0, 2.0, 4.0, 10.0], "b": [0.5, 1.0, 3.0, 10.0]}
+POSE = {"tt": [0.0, 5.0, 20.0], "a": [5.0, 5.0, 20.0], "b": [2.5, 5.0, 20.0]}
+VAL = {"tt": [0.0, 0.0, 2.5, 2.5], "a": [2.5, 2.5, 2.5, 5.0], "b": [0.0, 2.5, 2.5, 5.0]}
+
+
+def test_shares_and_changes_are_the_hand_computed_ratios():
+    res = _results(PLANAR, POSE, VAL)
+    sh = curves.share(res, "a")
+    # planar AUC@5 per pair 1 - e / 5 clipped: tt (1, .8, .6, 0) -> .6; a (.8, .6, .2, 0) -> .4
+    assert sh["real planar AUC@5"]["share"] == pytest.approx(0.4 / 0.6)
+    d = np.array([-0.2, -0.2, -0.4, 0.0])
+    assert sh["real planar AUC@5"]["se"] == pytest.approx(d.std(ddof=1) / 2 / 0.6)
+    # Strecha AUC@10: tt (1, .5, 0) -> .5; a (.5, .5, 0) -> 1/3
+    assert sh["Strecha pose AUC@10"]["share"] == pytest.approx((1 / 3) / 0.5)
+    # val AUC@5: tt (1, 1, .5, .5) -> .75; a (.5, .5, .5, 0) -> .375
+    assert sh["val AUC@5"]["share"] == pytest.approx(0.5)
+    assert sh["real planar MMA@3"]["share"] == pytest.approx(1.0)
+    ch = curves.change(res, "a", "b")
+    # b - a on planar AUC@5: (.1, .2, .2, 0) / 4 = .125, over tt's .6
+    assert ch["real planar AUC@5"]["diff"] == pytest.approx(0.125 / 0.6)
+    assert ch["real planar AUC@5"]["se"] == pytest.approx(
+        np.std([0.1, 0.2, 0.2, 0.0], ddof=1) / 2 / 0.6)
+    with pytest.raises(KeyError, match="zz"):
+        curves.share(res, "zz")
+
+
+def test_slope_per_doubling_and_its_error():
+    # two points: the paired change over the doublings between them
+    assert curves.slope([1, 4], [0.8, 0.9], [(0.1, 0.02)]) == pytest.approx((0.05, 0.01))
+    # three points a doubling apart: least squares slope (y2 - y0) / 2 = (c0 + c1) / 2,
+    # so its error is sqrt(se0^2 + se1^2) / 2
+    y = [0.80, 0.84, 0.86]
+    s, se = curves.slope([1, 2, 4], y, [(0.04, 0.01), (0.02, 0.02)])
+    assert s == pytest.approx(np.polyfit([0, 1, 2], y, 1)[0])
+    assert se == pytest.approx(np.sqrt(0.01 ** 2 + 0.02 ** 2) / 2)
+    # 95% from 85% at 100k pairs, 5 points per doubling: two doublings -> 400k
+    assert curves.budget_for(0.95, 100_000, 0.85, 0.05) == pytest.approx(400_000)
+    assert curves.budget_for(0.95, 100_000, 0.85, -0.01) is None
+
+
+def test_cli_writes_the_figure_record_and_table_and_rejects_bad_points(tmp_path, capsys):
+    res = _results(PLANAR, POSE, VAL)
+    for k, r in res.items():
+        (tmp_path / f"{k}.json").write_text(json.dumps(r))
+    out = tmp_path / "fig" / "curve"
+    args = ["--real", str(tmp_path / "real.json"), "--val", str(tmp_path / "val.json"),
+            "--out", str(out)]
+    assert curves.main(args + ["--curve", "asymloc=1000:a,2000:b",
+                               "--marker", "CSD shipped=1500:b"]) == 0
+    rec = json.loads((tmp_path / "fig" / "curve.json").read_text())
+    pts = rec["curves"]["asymloc"]["points"]
+    assert [p["pairs"] for p in pts] == [1000, 2000]
+    slope = rec["curves"]["asymloc"]["slopes"]["real planar AUC@5"]
+    assert slope["per_doubling"] == pytest.approx(0.125 / 0.6)
+    assert (tmp_path / "fig" / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert "per doubling" in (tmp_path / "fig" / "curve.md").read_text()
+    for bad in (["--curve", "asymloc=2000:a,1000:b"], ["--curve", "asymloc=a,b"], []):
+        with pytest.raises(SystemExit):
+            curves.main(args + bad)
+    assert "must increase" in capsys.readouterr().err
+
+
+def test_results_of_separate_runs_merge_when_their_teacher_records_agree(tmp_path):
+    res = _results(PLANAR, POSE, VAL)
+    a = json.loads(json.dumps(res["real"]))
+    b = json.loads(json.dumps(res["real"]))
+    a["records"].pop("b")
+    b["records"].pop("a")
+    merged = curves.merge([a, b])
+    assert sorted(merged["records"]) == ["a", "b", "tt"]
+    whole = {"real": res["real"], "val": res["val"]}
+    parts = {"real": merged, "val": res["val"]}
+    assert curves.change(parts, "a", "b") == curves.change(whole, "a", "b")
+    with pytest.raises(ValueError, match="more than one"):
+        curves.merge([a, a])
+    c = json.loads(json.dumps(b))
+    c["records"]["tt"]["p"][0]["errors"] = [9.0, 9.0]
+    with pytest.raises(ValueError, match="teacher"):
+        curves.merge([a, c])
+    c = json.loads(json.dumps(b))
+    c["protocol"] = {"keypoints": 1024}
+    with pytest.raises(ValueError, match="protocol"):
+        curves.merge([a, c])
