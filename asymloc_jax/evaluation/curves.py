@@ -12,7 +12,8 @@ judged later against the cached teacher) are merged when their protocol, sets an
 teacher records agree, and a label may appear in only one of them. A curve is METHOD=PAIRS:LABEL,... in increasing PAIRS (training
 pairs the student saw); a marker is one labelled point drawn alone. Writes OUT.png
 (share of tt against pairs seen, log scale, one panel per headline metric, the paper's
-budget and 95% of tt marked), OUT.json (every number plotted, with standard errors) and
+budget and 95% of tt marked, each curve's last local slope extrapolated as a dotted
+line), OUT.json (every number plotted, with standard errors) and
 OUT.md (the table), and prints the table.
 
 Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
@@ -194,8 +195,10 @@ def markdown(rec):
         for t in rec["headline"]:
             s = c["slopes"][t]
             b = s["pairs_for_95"]
-            cells.append(f"{s['per_doubling']:+.1%} +- {s['se']:.1%} per doubling"
-                         + (f"; 95% at ~{b:,.0f}" if b else "; no 95% (slope <= 0)"))
+            reached = c["points"][-1]["shares"][t]["share"] >= 0.95
+            cells.append(f"{s['per_doubling']:+.1%} +- {s['se']:.1%} per doubling" + (
+                "; at or above 95% already" if reached else
+                f"; 95% at ~{b:,.0f} pairs" if b else "; no 95% (slope <= 0)"))
         lines.append(f"| {method}: slope | | | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -216,13 +219,22 @@ def figure(rec, path):
             e = [pt["shares"][title]["se"] for pt in c["points"]]
             ax.errorbar(p, y, yerr=e, marker="o", capsize=3, label=method,
                         color=colours.get(method))
+        for method, c in rec["curves"].items():  # the local slope, extrapolated
+            last, sl = c["points"][-1], c["slopes"][title]["per_doubling"]
+            if len(c["points"]) > 1 and sl == sl:
+                x = np.geomspace(last["pairs"], rec["paper_pairs"], 20)
+                y = last["shares"][title]["share"] + sl * np.log2(x / last["pairs"])
+                ax.plot(x, y, ":", color=colours.get(method), lw=1)
         for name, m in rec["markers"].items():
             ax.errorbar([m["pairs"]], [m["shares"][title]["share"]],
                         yerr=[m["shares"][title]["se"]], marker="s", ls="none", capsize=3,
-                        label=name, color=colours.get(name.split()[0].lower(), "grey"))
+                        mfc="none", label=name,
+                        color=colours.get(name.split()[0].lower(), "grey"))
         ax.axvline(rec["paper_pairs"], color="k", ls=":", lw=1)
-        ax.text(rec["paper_pairs"], 0.62, " paper's\n budget", fontsize=8, va="bottom")
+        ax.text(rec["paper_pairs"], 1.13, "paper's budget ", fontsize=8, va="top",
+                ha="right")
         ax.axhline(0.95, color="grey", ls="--", lw=1)
+        ax.text(2.2e4, 0.955, "95% of tt", fontsize=8, color="grey")
         ax.set_xscale("log")
         ax.set_xlim(2e4, 1.2e7)
         ax.set_ylim(0.6, 1.15)
@@ -230,7 +242,7 @@ def figure(rec, path):
         ax.set_xlabel("training pairs seen")
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].set_ylabel("student / teacher (st / tt)")
-    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower right")
+    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     with outputs.atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
