@@ -93,6 +93,10 @@ def test_cli_writes_the_figure_record_and_table_and_rejects_bad_points(tmp_path,
     assert slope["per_doubling"] == pytest.approx(0.125 / 0.6)
     assert (tmp_path / "fig" / "curve.png").read_bytes()[:4] == b"\x89PNG"
     assert "per doubling" in (tmp_path / "fig" / "curve.md").read_text()
+    assert curves.main(args + ["--curve", "asymloc=1000:b", "--curve", "csd=1000:a"]) == 0
+    (bt,) = json.loads((tmp_path / "fig" / "curve.json").read_text())["between"]
+    assert (bt["a"], bt["b"]) == ("b", "a")  # b - a: (.1, .2, .2, 0) / 4 over tt's .6
+    assert bt["shares"]["real planar AUC@5"]["diff"] == pytest.approx(0.125 / 0.6)
     for bad in (["--curve", "asymloc=2000:a,1000:b"], ["--curve", "asymloc=a,b"], []):
         with pytest.raises(SystemExit):
             curves.main(args + bad)

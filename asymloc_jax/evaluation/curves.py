@@ -16,7 +16,8 @@ budget and 95% of tt marked, each curve's last local slope extrapolated as a dot
 line), OUT.json (every number plotted, with standard errors) and
 OUT.md (the table), and prints the table.
 
-Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
+Two curves' points at the same PAIRS are also compared pair by pair (the first curve's
+minus the other's, in shares of tt). Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
 same pairs); its standard error is the paired difference's over tt. The change between
 neighbouring points is the paired difference of their st records (same pairs, same
 order), so its error is far smaller than either share's. Slope per doubling: the least
@@ -169,6 +170,16 @@ def build(results, curves, markers=()):
             "slopes": slopes}
     for name, (p, lb) in dict(markers).items():
         rec["markers"][name] = {"pairs": p, "label": lb, "shares": share(results, lb)}
+    # two methods at the same budget, pair by pair (the first curve minus the other)
+    rec["between"] = []
+    names = list(curves)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            at_b = dict(curves[b])
+            for p, lb in sorted(curves[a]):
+                if p in at_b:
+                    rec["between"].append({"pairs": p, "a": lb, "b": at_b[p],
+                                           "shares": change(results, at_b[p], lb)})
     return rec
 
 
@@ -200,6 +211,11 @@ def markdown(rec):
                 "; at or above 95% already" if reached else
                 f"; 95% at ~{b:,.0f} pairs" if b else "; no 95% (slope <= 0)"))
         lines.append(f"| {method}: slope | | | " + " | ".join(cells) + " |")
+    for bt in rec.get("between", []):
+        cells = [f"{bt['shares'][t]['diff']:+.1%} +- {bt['shares'][t]['se']:.1%}"
+                 for t in rec["headline"]]
+        lines.append(f"| {bt['a']} - {bt['b']} (paired, same budget) | {bt['pairs']:,} | | "
+                     + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
