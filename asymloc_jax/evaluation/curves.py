@@ -207,6 +207,9 @@ def markdown(rec):
             s = c["slopes"][t]
             b = s["pairs_for_95"]
             reached = c["points"][-1]["shares"][t]["share"] >= 0.95
+            if len(c["points"]) < 2:
+                cells.append("one point: no slope")
+                continue
             cells.append(f"{s['per_doubling']:+.1%} +- {s['se']:.1%} per doubling" + (
                 "; at or above 95% already" if reached else
                 f"; 95% at ~{b:,.0f} pairs" if b else "; no 95% (slope <= 0)"))
