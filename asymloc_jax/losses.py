@@ -53,7 +53,11 @@ def _row_col_logsumexp(S, valid, temperature):
     valid [N, M]; rows / columns with no valid entry get a finite value that callers
     never select. S must come from descriptors of norm <= 1 at `temperature`."""
     Sm = jnp.where(valid, S, NEG)
-    if 2.0 / temperature > _SHARED_RANGE:
+    try:
+        shared = 2.0 / float(temperature) <= _SHARED_RANGE
+    except (TypeError, jax.errors.ConcretizationTypeError):  # a traced temperature
+        shared = False
+    if not shared:
         return jax.nn.logsumexp(Sm, axis=1), jax.nn.logsumexp(Sm, axis=0)
     top = jax.lax.stop_gradient(jnp.max(Sm))
     top = jnp.where(top > 0.5 * NEG, top, 0.0)  # nothing valid: any finite shift

@@ -400,3 +400,16 @@ def test_shared_normalisers_are_exact_at_the_extremes_and_finite_when_empty():
     g = jax.grad(lambda s: losses.asymloc_loss(ta, tb, s, sb, none, tau_desc=0.0)["total"])(sa)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
     assert float(losses.asymloc_loss(ta, tb, sa, sb, none, tau_desc=0.0)["total"]) == 0.0
+
+
+def test_a_traced_temperature_takes_the_two_pass_normalisers():
+    """The shared pass is chosen from a concrete temperature; one traced under jit (a
+    sweep vmapped over temperatures) takes two logsumexps and gives the same loss."""
+    rng = np.random.default_rng(13)
+    ta, tb, sa, sb = _features(rng, 16)
+    mask = jnp.ones(16, bool)
+    f = jax.jit(lambda t: losses.asymloc_loss(ta, tb, sa, sb, mask, temperature=t,
+                                              tau_desc=0.0)["total"])
+    for t in (0.05, 0.02):
+        want = losses.asymloc_loss(ta, tb, sa, sb, mask, temperature=t, tau_desc=0.0)
+        assert float(f(jnp.float32(t))) == pytest.approx(float(want["total"]), rel=1e-5)
