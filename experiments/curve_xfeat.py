@@ -13,6 +13,9 @@ then phase 2 runs m x 2,000 steps at 256x256 from it into `<workdir>_<14m>k`, a 
 student (`export/`) that has seen m x 52k training pairs. The student preset defaults to
 the latency stem `xfeat-s170k-s2d`. Rerunning the same command resumes wherever it
 stopped (finished phases are skipped by the trainer). `--dry-run` prints the commands.
+`--multiples 4,8` trains the 4x first phase from step 0 (the same run, by the test of
+`chain.extend`). Judge each point with `python -m asymloc_jax.evaluate compare`, then
+draw the curve with `python -m asymloc_jax.evaluation.curves` (docs/training.md).
 """
 
 import argparse
