@@ -12,8 +12,8 @@ judged later against the cached teacher) are merged when their protocol, sets an
 teacher records agree, and a label may appear in only one of them. A curve is METHOD=PAIRS:LABEL,... in increasing PAIRS (training
 pairs the student saw); a marker is one labelled point drawn alone. Writes OUT.png
 (share of tt against pairs seen, log scale, one panel per headline metric, the paper's
-budget and 95% of tt marked, each curve's last local slope extrapolated as a dotted
-line), OUT.json (every number plotted, with standard errors) and
+budget and 95% of tt marked, each curve's slope per doubling extrapolated from its
+last point as a dotted line), OUT.json (every number plotted, with standard errors) and
 OUT.md (the table), and prints the table.
 
 Two curves' points at the same PAIRS are also compared pair by pair (the first curve's
