@@ -256,7 +256,7 @@ def groups(result):
     return out
 
 
-def _select(records_by_set, names, part=None):
+def select(records_by_set, names, part=None):
     """The records of the sets `names` (pooled), or of one scene / sequence `part`."""
     recs = paired.pooled(records_by_set, names)
     return [r for r in recs if part is None or r.get("scene", r.get("seq")) == part]
@@ -274,22 +274,22 @@ def tabulate(result, baseline=None):
         gl.append((name, kind, names, None))
         if len(names) == 1:  # each scene / sequence of a set that has several
             field = "scene" if kind == "pose" else "seq"
-            parts = list(dict.fromkeys(r[field] for r in _select(recs["tt"], names)))
+            parts = list(dict.fromkeys(r[field] for r in select(recs["tt"], names)))
             if 1 < len(parts) <= 12:
                 gl += [(f"{name} {sc}", kind, names, sc) for sc in parts]
     for name, kind, names, scene in gl:
-        tt = _select(recs["tt"], names, scene)
+        tt = select(recs["tt"], names, scene)
         metrics_ = paired.PLANAR_METRICS if kind == "planar" else paired.POSE_METRICS
         summ[name] = {"teacher": {"tt": paired.summary(tt, kind)}}
         diffs[name] = {}
         for lb in labels:
-            st = _select(recs[lb]["st"], names, scene)
-            ss = _select(recs[lb]["ss"], names, scene)
+            st = select(recs[lb]["st"], names, scene)
+            ss = select(recs[lb]["ss"], names, scene)
             summ[name][lb] = {"st": paired.summary(st, kind), "ss": paired.summary(ss, kind)}
             d = {"vs_tt": {m: paired.difference(st, tt, m) for m in metrics_},
                  "ss_vs_tt": {m: paired.difference(ss, tt, m) for m in metrics_}}
             if baseline and baseline != lb:
-                bst = _select(recs[baseline]["st"], names, scene)
+                bst = select(recs[baseline]["st"], names, scene)
                 d["vs_baseline"] = {m: paired.difference(st, bst, m) for m in metrics_}
             diffs[name][lb] = d
     return {"summary": summ, "paired": diffs, "baseline": baseline}

@@ -58,10 +58,10 @@ def _records(result, group):
         raise KeyError(f"no group {group!r} in the {result['bench']} result; groups: "
                        f"{sorted(names)}")
     recs = result["records"]
-    out = {"tt": compare._select(recs["tt"], names[group])}
+    out = {"tt": compare.select(recs["tt"], names[group])}
     for lb, by in recs.items():
         if lb != "tt":
-            out[lb] = compare._select(by["st"], names[group])
+            out[lb] = compare.select(by["st"], names[group])
     return out
 
 
@@ -89,7 +89,7 @@ def merge(results):
 
 
 def _errors(records_by_set):
-    return {n: [(paired._pair_key(x), list(x["errors"])) for x in recs]
+    return {n: [(paired.pair_key(x), list(x["errors"])) for x in recs]
             for n, recs in records_by_set.items()}
 
 

@@ -136,15 +136,17 @@ def summary(records, kind):
 def difference(a, b, metric):
     """Paired difference of records a and b (same pairs, same order) on `metric` ->
     {"diff", "se", "a_better", "b_better", "n", "a", "b"} (a / b: the two means)."""
-    ka = [_pair_key(r) for r in a]
-    if ka != [_pair_key(r) for r in b]:
+    ka = [pair_key(r) for r in a]
+    if ka != [pair_key(r) for r in b]:
         raise ValueError("paired difference of records of different pairs")
     va, vb = values(a, metric), values(b, metric)
     return {**metrics.paired_difference(va, vb), "a": float(va.mean()) if len(va) else 0.0,
             "b": float(vb.mean()) if len(vb) else 0.0}
 
 
-def _pair_key(r):
+def pair_key(r):
+    """The identity of one pair's record (sequence, k, image names, database image):
+    records of two runs pair up when their keys agree in order."""
     return (r.get("seq"), r.get("k"), r.get("name0"), r.get("name1"), r.get("db_image"))
 
 
