@@ -14,7 +14,7 @@ student (`export/`) that has seen m x 52k training pairs. The student preset def
 the latency stem `xfeat-s170k-s2d`. Rerunning the same command resumes wherever it
 stopped (finished phases are skipped by the trainer). `--dry-run` prints the commands.
 `--multiples 4,8` trains the 4x first phase from step 0 (the same run, by the test of
-`chain.extend`). Judge each point with `python -m asymloc_jax.evaluate compare`, then
+`chain.extend`); `--multiples 2,4` extends a finished 2x first phase to 4x instead. Judge each point with `python -m asymloc_jax.evaluate compare`, then
 draw the curve with `python -m asymloc_jax.evaluation.curves` (docs/training.md).
 """
 
