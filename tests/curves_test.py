@@ -124,3 +124,32 @@ def test_results_of_separate_runs_merge_when_their_teacher_records_agree(tmp_pat
     c["protocol"] = {"keypoints": 1024}
     with pytest.raises(ValueError, match="protocol"):
         curves.merge([a, c])
+
+
+def test_the_gap_change_between_two_budgets_is_the_per_pair_double_difference(tmp_path):
+    # tt's AUC is 1 on every pair; a0 = a1 = 1 everywhere, b0 = 0 everywhere, b1 = (1, 1,
+    # 0, 0) on the planar pairs: the gap a - b goes from 1 to (0, 0, 1, 1), a change of
+    # (-1, -1, 0, 0) per pair -> -0.5 +- std / 2 (not the sum of two independent s.e.)
+    zero, five = [0.0] * 4, [5.0] * 4
+    planar = {"tt": zero, "a0": zero, "a1": zero, "b0": five, "b1": [0.0, 0.0, 5.0, 5.0]}
+    pose = {"tt": [0.0] * 3, "a0": [0.0] * 3, "a1": [0.0] * 3, "b0": [10.0] * 3,
+            "b1": [0.0, 10.0, 10.0]}
+    val = {"tt": zero, "a0": zero, "a1": zero, "b0": five, "b1": [5.0, 5.0, 5.0, 0.0]}
+    res = _results(planar, pose, val)
+    g = curves.gap_change(res, "a0", "b0", "a1", "b1")
+    assert g["real planar AUC@5"]["diff"] == pytest.approx(-0.5)
+    assert g["real planar AUC@5"]["se"] == pytest.approx(np.std([-1, -1, 0, 0], ddof=1) / 2)
+    assert g["Strecha pose AUC@10"]["diff"] == pytest.approx(-1 / 3)
+    assert g["val AUC@5"]["diff"] == pytest.approx(-0.25)
+    for k, r in res.items():
+        (tmp_path / f"{k}.json").write_text(json.dumps(r))
+    out = tmp_path / "c"
+    assert curves.main(["--real", str(tmp_path / "real.json"), "--val",
+                        str(tmp_path / "val.json"), "--out", str(out),
+                        "--curve", "x=1000:a0,4000:a1", "--curve", "y=1000:b0,4000:b1"]) == 0
+    (gc,) = json.loads((tmp_path / "c.json").read_text())["gap_changes"]
+    assert (gc["from"], gc["to"], gc["from_pairs"], gc["to_pairs"]) == (
+        ["a0", "b0"], ["a1", "b1"], 1000, 4000)
+    assert gc["shares"]["real planar AUC@5"]["diff"] == pytest.approx(-0.5)
+    assert "(a1 - b1) - (a0 - b0) (paired, the gap's change) | 1,000 -> 4,000" in (
+        tmp_path / "c.md").read_text()

@@ -17,7 +17,9 @@ last point as a dotted line), OUT.json (every number plotted, with standard erro
 OUT.md (the table), and prints the table.
 
 Two curves' points at the same PAIRS are also compared pair by pair (the first curve's
-minus the other's, in shares of tt). Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
+minus the other's, in shares of tt), and where they share two budgets or more, the
+gap's change from the first shared budget to the last, (a1 - b1) - (a0 - b0) pair by
+pair. Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
 same pairs); its standard error is the paired difference's over tt. The change between
 neighbouring points is the paired difference of their st records (same pairs, same
 order), so its error is far smaller than either share's. Slope per doubling: the least
@@ -119,6 +121,26 @@ def change(results, a, b):
     return out
 
 
+def gap_change(results, a0, b0, a1, b1):
+    """{title: (a1 - b1) - (a0 - b0), pair by pair, in shares of tt (diff, se)}: how the
+    gap between two methods moved from one budget (a0, b0) to another (a1, b1). The
+    per-pair combination keeps the correlation the shared pairs carry, which treating
+    the two same-budget differences as independent would not."""
+    out = {}
+    for title, which, group, metric in HEADLINE:
+        recs = _records(results[which], group)
+        keys = [paired.pair_key(r) for r in recs["tt"]]
+        for lb in (a0, b0, a1, b1):
+            if [paired.pair_key(r) for r in recs[lb]] != keys:
+                raise ValueError(f"{lb!r}'s {group} records are not tt's pairs")
+        v = {lb: paired.values(recs[lb], metric) for lb in (a0, b0, a1, b1)}
+        d = (v[a1] - v[b1]) - (v[a0] - v[b0])
+        tt = float(np.mean(paired.values(recs["tt"], metric)))
+        se = float(np.std(d, ddof=1) / np.sqrt(len(d))) if len(d) > 1 else math.nan
+        out[title] = {"diff": float(np.mean(d)) / tt, "se": se / tt}
+    return out
+
+
 def slope(pairs, shares, neighbour_changes):
     """(slope per doubling, its s.e.) of shares [K] against log2(pairs) [K], the error
     from the K - 1 neighbours' paired changes (each (diff, se))."""
@@ -180,6 +202,18 @@ def build(results, curves, markers=()):
                 if p in at_b:
                     rec["between"].append({"pairs": p, "a": lb, "b": at_b[p],
                                            "shares": change(results, at_b[p], lb)})
+    # how each same-budget gap moved from the first shared budget to the last
+    rec["gap_changes"] = []
+    for a in names:
+        for b in names[names.index(a) + 1:]:
+            common = [bt for bt in rec["between"] if bt["a"] in dict(curves[a]).values()
+                      and bt["b"] in dict(curves[b]).values()]
+            if len(common) >= 2:
+                f, t = common[0], common[-1]
+                rec["gap_changes"].append({
+                    "from_pairs": f["pairs"], "to_pairs": t["pairs"],
+                    "from": [f["a"], f["b"]], "to": [t["a"], t["b"]],
+                    "shares": gap_change(results, f["a"], f["b"], t["a"], t["b"])})
     return rec
 
 
@@ -219,6 +253,12 @@ def markdown(rec):
                  for t in rec["headline"]]
         lines.append(f"| {bt['a']} - {bt['b']} (paired, same budget) | {bt['pairs']:,} | | "
                      + " | ".join(cells) + " |")
+    for g in rec.get("gap_changes", []):
+        cells = [f"{g['shares'][t]['diff']:+.1%} +- {g['shares'][t]['se']:.1%}"
+                 for t in rec["headline"]]
+        lines.append(f"| ({g['to'][0]} - {g['to'][1]}) - ({g['from'][0]} - {g['from'][1]}) "
+                     f"(paired, the gap's change) | {g['from_pairs']:,} -> {g['to_pairs']:,} "
+                     "| | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
