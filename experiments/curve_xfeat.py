@@ -13,8 +13,12 @@ then phase 2 runs m x 2,000 steps at 256x256 from it into `<workdir>_<14m>k`, a 
 student (`export/`) that has seen m x 52k training pairs. The student preset defaults to
 the latency stem `xfeat-s170k-s2d`. Rerunning the same command resumes wherever it
 stopped (finished phases are skipped by the trainer). `--dry-run` prints the commands.
-`--multiples 4,8` trains the 4x first phase from step 0 (the same run, by the test of
-`chain.extend`); `--multiples 2,4` extends a finished 2x first phase to 4x instead. Judge each point with `python -m asymloc_jax.evaluate compare`, then
+`--multiples 4,8` extends the largest earlier first phase it finds (say `<workdir>_24k`,
+left by an earlier `--multiples 1,2`) and trains from step 0 only when there is none or
+with `--from-scratch` (the same run either way, by the test of `chain.extend`, so
+extending saves the steps already trained). Extending needs a learning rate that does
+not decay over each run's own steps: a decaying `opt.schedule` is refused unless
+`opt.decay_steps` fixes where it ends. Judge each point with `python -m asymloc_jax.evaluate compare`, then
 draw the curve with `python -m asymloc_jax.evaluation.curves` (docs/training.md).
 """
 
@@ -30,11 +34,35 @@ from asymloc_jax import data  # noqa: E402
 from asymloc_jax.train import chain  # noqa: E402
 
 
-def plan(workdir, multiples, base=(12000, 2000), **kw):
-    """[(m, source of phase 1 or None, phase-1 workdir, [phase-1 cmd, phase-2 cmd])]."""
+def earlier_first_phase(workdir, first, base=12000):
+    """The phase-1 workdir of the largest multiple below `first` that holds checkpoints
+    (`<workdir>_<12k>k` ...), or None: where the first planned multiple can extend from."""
+    for k in range(first - 1, 0, -1):
+        d = chain.phase_dir(workdir, k * base)
+        if os.path.isdir(os.path.join(d, "ckpt")):
+            return d
+    return None
+
+
+def check_schedule(sets):
+    """Refuses `--set` overrides whose learning rate decays over each run's own steps
+    (opt.schedule cosine / linear with opt.decay_steps 0): a first phase extended from
+    multiple to multiple would then not be the run trained for the longer budget."""
+    kind = sets.get("opt.schedule", "constant")
+    if kind != "constant" and int(sets.get("opt.decay_steps", "0")) == 0:
+        raise ValueError(
+            f"opt.schedule={kind} decays over each run's own steps, so an extended first "
+            "phase would not be the run trained for the longer budget; set "
+            "opt.decay_steps (e.g. the largest multiple's phase-1 steps) or keep "
+            "opt.schedule=constant")
+
+
+def plan(workdir, multiples, base=(12000, 2000), source=None, **kw):
+    """[(m, source of phase 1 or None, phase-1 workdir, [phase-1 cmd, phase-2 cmd])];
+    `source`: a phase-1 workdir the first multiple extends (see earlier_first_phase)."""
     if sorted(set(multiples)) != list(multiples) or not multiples or multiples[0] < 1:
         raise ValueError(f"--multiples must be increasing positive integers, got {multiples}")
-    out, prev = [], None
+    out, prev = [], source
     for m in multiples:
         cmds = chain.commands(workdir, steps=(m * base[0], m * base[1]), **kw)
         d1 = chain.phase_dir(workdir, m * base[0])
@@ -53,14 +81,21 @@ def main(argv=None):
     ap.add_argument("--photos", default=os.path.relpath(chain.DEFAULT_PHOTOS))
     ap.add_argument("--split", default="train")
     ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--from-scratch", action="store_true",
+                    help="train the first multiple's phase 1 from step 0 even when an "
+                         "earlier multiple's phase-1 workdir exists")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     a = ap.parse_args(argv)
     try:
         multiples = [int(m) for m in a.multiples.split(",")]
         data.select_files(a.photos, os.path.join(a.photos, "MANIFEST.tsv"), a.split)
-        steps = plan(a.workdir, multiples, method=a.method, student=a.student,
-                     seed=a.seed, photos=a.photos, split=a.split,
-                     sets=chain.parse_sets(a.set))
+        sets = chain.parse_sets(a.set)
+        check_schedule(sets)
+        source = None if a.from_scratch or not multiples else earlier_first_phase(
+            a.workdir, multiples[0])
+        steps = plan(a.workdir, multiples, source=source, method=a.method,
+                     student=a.student, seed=a.seed, photos=a.photos, split=a.split,
+                     sets=sets)
         for _, _, _, cmds in steps:
             chain.check_keys(cmds)
     except (ValueError, KeyError, FileNotFoundError) as e:

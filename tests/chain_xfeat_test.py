@@ -120,3 +120,43 @@ def test_the_curve_extends_one_first_phase_and_runs_each_point_s_second_phase(tm
     for bad in ([2, 1], [], [0, 1]):
         with pytest.raises(ValueError, match="increasing positive"):
             cv.plan("w", bad)
+
+
+def test_a_later_multiple_extends_the_largest_earlier_first_phase_unless_told_not_to(
+        tmp_path, capsys):
+    """`--multiples 4,8` after a finished `--multiples 1,2` extends <w>_24k (not <w>_12k,
+    not step 0); `--from-scratch` or no earlier checkpoints train from step 0; a first
+    phase left without checkpoints is not a source."""
+    cv = load_experiment("curve_xfeat")
+    w = str(tmp_path / "w")
+    _manifest(tmp_path / "p", [("a.jpg", "train")])
+    base = ["--workdir", w, "--dry-run", "--photos", str(tmp_path / "p"), "--method", "csd"]
+    assert cv.earlier_first_phase(w, 4) is None
+    assert cv.main([*base, "--multiples", "4,8"]) == 0
+    assert "4x: phase 1 extends" not in capsys.readouterr().out
+    (tmp_path / "w_36k").mkdir()  # no ckpt/: not a source
+    for k in (12, 24):
+        (tmp_path / f"w_{k}k" / "ckpt").mkdir(parents=True)
+    assert cv.earlier_first_phase(w, 4) == f"{w}_24k"
+    assert cv.earlier_first_phase(w, 2) == f"{w}_12k"
+    assert cv.main([*base, "--multiples", "4,8"]) == 0
+    out = capsys.readouterr().out
+    assert f"4x: phase 1 extends {w}_24k -> {w}_48k" in out
+    assert f"8x: phase 1 extends {w}_48k -> {w}_96k" in out
+    assert not (tmp_path / "w_48k").exists()  # a dry run copies nothing
+    assert cv.main([*base, "--multiples", "4,8", "--from-scratch"]) == 0
+    assert "4x: phase 1 extends" not in capsys.readouterr().out
+    steps = cv.plan(w, [4], source=f"{w}_24k", photos="P", python="py")
+    assert [(m, src, d1) for m, src, d1, _ in steps] == [(4, f"{w}_24k", f"{w}_48k")]
+
+
+def test_the_curve_refuses_a_schedule_that_decays_over_each_run_s_own_steps(tmp_path, capsys):
+    cv = load_experiment("curve_xfeat")
+    _manifest(tmp_path / "p", [("a.jpg", "train")])
+    base = ["--workdir", str(tmp_path / "w"), "--dry-run", "--photos", str(tmp_path / "p")]
+    with pytest.raises(SystemExit) as e:
+        cv.main([*base, "--set", "opt.schedule=cosine"])
+    assert e.value.code == 2 and "opt.decay_steps" in capsys.readouterr().err
+    # a fixed end (the longest run's steps) or the constant rate is one run throughout
+    assert cv.main([*base, "--set", "opt.schedule=cosine", "--set", "opt.decay_steps=96000"]) == 0
+    assert cv.main([*base, "--set", "opt.schedule=constant"]) == 0
