@@ -18,8 +18,8 @@ left by an earlier `--multiples 1,2`) and trains from step 0 only when there is 
 with `--from-scratch` (the same run either way, by the test of `chain.extend`, so
 extending saves the steps already trained). Extending needs a learning rate that does
 not decay over each run's own steps: a decaying `opt.schedule` is refused unless
-`opt.decay_steps` fixes where it ends. Judge each point with `python -m asymloc_jax.evaluate compare`, then
-draw the curve with `python -m asymloc_jax.evaluation.curves` (docs/training.md).
+`opt.decay_steps` fixes where it ends. Judge each point with `python -m
+asymloc_jax.evaluate compare`, then draw the curve with `python -m asymloc_jax.evaluation.curves` (docs/training.md).
 """
 
 import argparse
