@@ -19,7 +19,8 @@ with `--from-scratch` (the same run either way, by the test of `chain.extend`, s
 extending saves the steps already trained). Extending needs a learning rate that does
 not decay over each run's own steps: a decaying `opt.schedule` is refused unless
 `opt.decay_steps` fixes where it ends. Judge each point with `python -m
-asymloc_jax.evaluate compare`, then draw the curve with `python -m asymloc_jax.evaluation.curves` (docs/training.md).
+asymloc_jax.evaluate compare`, then draw the curve with `python -m
+asymloc_jax.evaluation.curves` (docs/training.md).
 """
 
 import argparse
