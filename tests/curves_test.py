@@ -37,6 +37,14 @@ def _results(planar, pose, val):
     return {"real": rr, "val": rv}
 
 
+def _write(tmp_path, res, suffix=""):
+    """Writes fake results as real{suffix}.json / val{suffix}.json; the CLI's args."""
+    for k, r in res.items():
+        (tmp_path / f"{k}{suffix}.json").write_text(json.dumps(r))
+    return ["--real", str(tmp_path / f"real{suffix}.json"),
+            "--val", str(tmp_path / f"val{suffix}.json")]
+
+
 PLANAR = {"tt": [0.0, 1.0, 2.0, 10.0], "a": [1.0, 2.0, 4.0, 10.0], "b": [0.5, 1.0, 3.0, 10.0]}
 POSE = {"tt": [0.0, 5.0, 20.0], "a": [5.0, 5.0, 20.0], "b": [2.5, 5.0, 20.0]}
 VAL = {"tt": [0.0, 0.0, 2.5, 2.5], "a": [2.5, 2.5, 2.5, 5.0], "b": [0.0, 2.5, 2.5, 5.0]}
@@ -141,15 +149,63 @@ def test_the_gap_change_between_two_budgets_is_the_per_pair_double_difference(tm
     assert g["real planar AUC@5"]["se"] == pytest.approx(np.std([-1, -1, 0, 0], ddof=1) / 2)
     assert g["Strecha pose AUC@10"]["diff"] == pytest.approx(-1 / 3)
     assert g["val AUC@5"]["diff"] == pytest.approx(-0.25)
-    for k, r in res.items():
-        (tmp_path / f"{k}.json").write_text(json.dumps(r))
     out = tmp_path / "c"
-    assert curves.main(["--real", str(tmp_path / "real.json"), "--val",
-                        str(tmp_path / "val.json"), "--out", str(out),
-                        "--curve", "x=1000:a0,4000:a1", "--curve", "y=1000:b0,4000:b1"]) == 0
+    assert curves.main(_write(tmp_path, res) + [
+        "--out", str(out), "--curve", "x=1000:a0,4000:a1", "--curve", "y=1000:b0,4000:b1"]) == 0
     (gc,) = json.loads((tmp_path / "c.json").read_text())["gap_changes"]
     assert (gc["from"], gc["to"], gc["from_pairs"], gc["to_pairs"]) == (
         ["a0", "b0"], ["a1", "b1"], 1000, 4000)
     assert gc["shares"]["real planar AUC@5"]["diff"] == pytest.approx(-0.5)
     assert "(a1 - b1) - (a0 - b0) (paired, the gap's change) | 1,000 -> 4,000" in (
         tmp_path / "c.md").read_text()
+
+
+def test_a_recorded_curve_is_extended_with_newly_judged_points(tmp_path, capsys):
+    # the record: curve x = a (1000), b (2000), judged together
+    assert curves.main(_write(tmp_path, _results(PLANAR, POSE, VAL)) + [
+        "--out", str(tmp_path / "rec"), "--curve", "x=1000:a,2000:b",
+        "--curve", "y=1000:b"]) == 0
+    recorded = json.loads((tmp_path / "rec.json").read_text())
+    # later, a's students are gone: b is judged again beside a new point c (a's errors)
+    later = _results({"tt": PLANAR["tt"], "b": PLANAR["b"], "c": PLANAR["a"]},
+                     {"tt": POSE["tt"], "b": POSE["b"], "c": POSE["a"]},
+                     {"tt": VAL["tt"], "b": VAL["b"], "c": VAL["a"]})
+    args = _write(tmp_path, later, "2") + [
+        "--base", str(tmp_path / "rec.json"), "--out", str(tmp_path / "ext")]
+    assert curves.main(args + ["--curve", "x=1000:a,2000:b,4000:c"]) == 0
+    rec = json.loads((tmp_path / "ext.json").read_text())
+    pts = rec["curves"]["x"]["points"]
+    assert [p["source"] for p in pts] == ["record", "judged", "judged"]
+    assert pts[0]["shares"] == recorded["curves"]["x"]["points"][0]["shares"]
+    # c carries a's errors: its share is a's hand-computed 0.4 / 0.6 on planar AUC@5
+    assert pts[2]["shares"]["real planar AUC@5"]["share"] == pytest.approx(0.4 / 0.6)
+    ch = rec["curves"]["x"]["changes"]
+    assert [c["source"] for c in ch] == ["record", "judged"]
+    assert ch[0]["shares"] == recorded["curves"]["x"]["changes"][0]["shares"]
+    # c - b = a - b: minus the hand-computed b - a of 0.125 over tt's 0.6
+    assert ch[1]["shares"]["real planar AUC@5"]["diff"] == pytest.approx(-0.125 / 0.6)
+    md = (tmp_path / "ext.md").read_text()
+    assert "| x | 1,000 | a (recorded) |" in md and "x: b - a (paired) (recorded)" in md
+    # a same-budget difference neither judged nor recorded is listed, not invented
+    assert curves.main(args + ["--curve", "x=1000:a", "--curve", "y=1000:c"]) == 0
+    rec = json.loads((tmp_path / "ext.json").read_text())
+    assert rec["between"] == [] and rec["not_paired"][0]["labels"] == ["a", "c"]
+    assert "not paired (no per-pair records of ['a'])" in (tmp_path / "ext.md").read_text()
+    # a neighbour change that cannot be paired is an error
+    with pytest.raises(SystemExit):
+        curves.main(args + ["--curve", "x=1000:a,4000:c"])
+    assert "cannot be paired" in capsys.readouterr().err
+    # a record judged against another teacher is refused
+    other = json.loads(json.dumps(later))
+    for r in other["real"]["records"]["tt"]["p"]:
+        r["errors"] = [0.0, 0.0]
+        r["error"] = 0.0
+    (tmp_path / "real3.json").write_text(json.dumps(other["real"]))
+    with pytest.raises(SystemExit):
+        curves.main(["--real", str(tmp_path / "real3.json")] + args[2:]
+                    + ["--curve", "x=1000:a,2000:b"])
+    assert "teacher differs" in capsys.readouterr().err
+    bad = json.loads(json.dumps(recorded))
+    bad["protocol"]["val"] = {"keypoints": 1024}
+    with pytest.raises(ValueError, match="protocol"):
+        curves.check_base(later, bad)

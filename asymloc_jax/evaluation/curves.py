@@ -19,7 +19,18 @@ OUT.md (the table), and prints the table.
 Two curves' points at the same PAIRS are also compared pair by pair (the first curve's
 minus the other's, in shares of tt), and where they share two budgets or more, the
 gap's change from the first shared budget to the last, (a1 - b1) - (a0 - b0) pair by
-pair. Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
+pair.
+
+`--base OUT.json` extends a curve recorded earlier (this tool's OUT.json) whose students
+or compare results are gone: a label the new compare results hold is judged anew, any
+other keeps its recorded shares; a neighbour change, same-budget difference or gap
+change is paired when the new results hold all its labels, else kept from the record
+when it holds it (measured with the recorded points, even when one of them has been
+judged again since), else listed under "not_paired" and in the table. The record's
+teacher (tt) means must agree with the new results' within `--base-tolerance` (relative,
+default 1%: RANSAC on another machine moves them by about 0.5%), and its protocol must
+be the same where it records one. Points and changes carry "source": "judged" or
+"record". Share of tt: the student's mean on the group over the teacher's (st / tt, both on the
 same pairs); its standard error is the paired difference's over tt. The change between
 neighbouring points is the paired difference of their st records (same pairs, same
 order), so its error is far smaller than either share's. Slope per doubling: the least
@@ -167,15 +178,107 @@ def budget_for(target, pairs, share_now, per_doubling):
     return float(pairs * 2.0 ** ((target - share_now) / per_doubling))
 
 
-def build(results, curves, markers=()):
+def _tt_means(results):
+    """{title: tt's mean} of the compare results on every HEADLINE metric."""
+    out = {}
+    for title, which, group, metric in HEADLINE:
+        recs = _records(results[which], group)
+        out[title] = float(np.mean(paired.values(recs["tt"], metric)))
+    return out
+
+
+def check_base(results, base, tolerance=0.01):
+    """Raises ValueError unless the recorded curve `base` (an OUT.json) was judged
+    against the same teacher: every recorded tt mean within `tolerance` (relative) of
+    the new results' and, where the record names them, the same protocols. Returns
+    {title: (recorded tt, judged tt)}."""
+    for which, proto in base.get("protocol", {}).items():
+        if which in results and results[which]["protocol"] != proto:
+            raise ValueError(f"the --base record's {which} protocol {proto!r} is not the "
+                             f"new results' {results[which]['protocol']!r}")
+    new = _tt_means(results)
+    out = {}
+    entries = [pt for c in base.get("curves", {}).values() for pt in c["points"]]
+    entries += list(base.get("markers", {}).values())
+    for e in entries:
+        for title, sh in e["shares"].items():
+            if title not in new:
+                continue
+            old = sh["tt"]
+            if abs(old - new[title]) > tolerance * max(abs(old), 1e-12):
+                raise ValueError(
+                    f"the --base record's teacher differs from the judged one on {title}: "
+                    f"tt {old:.4f} recorded, {new[title]:.4f} now (more than "
+                    f"{tolerance:.1%}): not the same pairs, teacher or protocol")
+            out[title] = (old, new[title])
+    return out
+
+
+def _index(base):
+    """A recorded OUT.json's points (by label), changes, same-budget differences and
+    gap changes, for `build`'s base."""
+    idx = {"points": {}, "changes": {}, "between": {}, "gap_changes": {}}
+    for c in (base or {}).get("curves", {}).values():
+        for pt in c["points"]:
+            idx["points"].setdefault(pt["label"], pt["shares"])
+        for ch in c["changes"]:
+            idx["changes"][(ch["from"], ch["to"])] = ch["shares"]
+    for m in (base or {}).get("markers", {}).values():
+        idx["points"].setdefault(m["label"], m["shares"])
+    for bt in (base or {}).get("between", []):
+        idx["between"][(bt["a"], bt["b"])] = bt["shares"]
+    for g in (base or {}).get("gap_changes", []):
+        idx["gap_changes"][(tuple(g["from"]), tuple(g["to"]))] = g["shares"]
+    return idx
+
+
+def build(results, curves, markers=(), base=None):
     """The record written to OUT.json: per curve its points (pairs, label, shares),
-    neighbour changes and slopes; per marker its shares."""
+    neighbour changes and slopes; per marker its shares. `base`: an earlier OUT.json
+    whose points and changes stand in for labels the results do not hold (module
+    docstring; check it with `check_base` first)."""
     rec = {"headline": [h[0] for h in HEADLINE], "paper_pairs": PAPER_PAIRS,
-           "curves": {}, "markers": {}}
+           "protocol": {w: r["protocol"] for w, r in results.items()},
+           "curves": {}, "markers": {}, "not_paired": []}
+    idx = _index(base)
+
+    def judged(*labels):
+        return all(lb in r["records"] for r in results.values() for lb in labels)
+
+    def point(lb):
+        if base is None or judged(lb):
+            return share(results, lb), "judged"
+        if lb in idx["points"]:
+            return idx["points"][lb], "record"
+        raise KeyError(f"label {lb!r} is neither in the compare results nor in the "
+                       "--base record")
+
+    def paired_or_recorded(kind, key, labels, compute, what):
+        if base is None or judged(*labels):
+            return compute(), "judged"
+        if key in idx[kind]:
+            return idx[kind][key], "record"
+        missing = [lb for lb in labels if not judged(lb)]
+        rec["not_paired"].append({"what": what, "labels": list(labels),
+                                  "reason": f"no per-pair records of {missing}"})
+        return None, None
+
     for method, pts in curves.items():
         pts = sorted(pts)
-        shares = [share(results, lb) for _, lb in pts]
-        changes = [change(results, pts[i][1], pts[i + 1][1]) for i in range(len(pts) - 1)]
+        got = [point(lb) for _, lb in pts]
+        shares = [sh for sh, _ in got]
+        changes, sources = [], []
+        for i in range(len(pts) - 1):
+            a, b = pts[i][1], pts[i + 1][1]
+            c, src = paired_or_recorded("changes", (a, b), (a, b),
+                                        lambda a=a, b=b: change(results, a, b),
+                                        f"{method}: {b} - {a}")
+            if c is None:
+                raise ValueError(f"{method}: the change {a} -> {b} cannot be paired "
+                                 f"({rec['not_paired'][-1]['reason']}) and the --base "
+                                 "record does not hold it: judge both in one compare run")
+            changes.append(c)
+            sources.append(src)
         slopes = {}
         for title in rec["headline"]:
             s, se = slope([p for p, _ in pts], [sh[title]["share"] for sh in shares],
@@ -185,13 +288,14 @@ def build(results, curves, markers=()):
                              "pairs_for_95": budget_for(0.95, pts[-1][0], last, s)
                              if last < 0.95 else pts[-1][0]}
         rec["curves"][method] = {
-            "points": [{"pairs": p, "label": lb, "shares": sh}
-                       for (p, lb), sh in zip(pts, shares)],
-            "changes": [{"from": pts[i][1], "to": pts[i + 1][1], **{"shares": c}}
-                        for i, c in enumerate(changes)],
+            "points": [{"pairs": p, "label": lb, "shares": sh, "source": src}
+                       for (p, lb), (sh, src) in zip(pts, got)],
+            "changes": [{"from": pts[i][1], "to": pts[i + 1][1], "shares": c,
+                         "source": sources[i]} for i, c in enumerate(changes)],
             "slopes": slopes}
     for name, (p, lb) in dict(markers).items():
-        rec["markers"][name] = {"pairs": p, "label": lb, "shares": share(results, lb)}
+        sh, src = point(lb)
+        rec["markers"][name] = {"pairs": p, "label": lb, "shares": sh, "source": src}
     # two methods at the same budget, pair by pair (the first curve minus the other)
     rec["between"] = []
     names = list(curves)
@@ -200,8 +304,14 @@ def build(results, curves, markers=()):
             at_b = dict(curves[b])
             for p, lb in sorted(curves[a]):
                 if p in at_b:
-                    rec["between"].append({"pairs": p, "a": lb, "b": at_b[p],
-                                           "shares": change(results, at_b[p], lb)})
+                    bl = at_b[p]
+                    sh, src = paired_or_recorded(
+                        "between", (lb, bl), (lb, bl),
+                        lambda lb=lb, bl=bl: change(results, bl, lb),
+                        f"{lb} - {bl} at {p:,}")
+                    if sh is not None:
+                        rec["between"].append({"pairs": p, "a": lb, "b": bl,
+                                               "shares": sh, "source": src})
     # how each same-budget gap moved from the first shared budget to the last
     rec["gap_changes"] = []
     for a in names:
@@ -210,10 +320,16 @@ def build(results, curves, markers=()):
                       and bt["b"] in dict(curves[b]).values()]
             if len(common) >= 2:
                 f, t = common[0], common[-1]
-                rec["gap_changes"].append({
-                    "from_pairs": f["pairs"], "to_pairs": t["pairs"],
-                    "from": [f["a"], f["b"]], "to": [t["a"], t["b"]],
-                    "shares": gap_change(results, f["a"], f["b"], t["a"], t["b"])})
+                labels = (f["a"], f["b"], t["a"], t["b"])
+                sh, src = paired_or_recorded(
+                    "gap_changes", ((f["a"], f["b"]), (t["a"], t["b"])), labels,
+                    lambda: gap_change(results, *labels),
+                    f"({t['a']} - {t['b']}) - ({f['a']} - {f['b']})")
+                if sh is not None:
+                    rec["gap_changes"].append({
+                        "from_pairs": f["pairs"], "to_pairs": t["pairs"],
+                        "from": [f["a"], f["b"]], "to": [t["a"], t["b"]],
+                        "shares": sh, "source": src})
     return rec
 
 
@@ -221,20 +337,23 @@ def markdown(rec):
     lines = ["| curve | pairs | label | " + " | ".join(rec["headline"]) + " |",
              "|---|---|---|" + "---|" * len(rec["headline"])]
 
+    def tag(e):
+        return " (recorded)" if e.get("source") == "record" else ""
+
     def row(name, p, lb, sh):
         cells = [f"{sh[t]['share']:.1%} +- {sh[t]['se']:.1%}" for t in rec["headline"]]
         lines.append(f"| {name} | {p:,} | {lb} | " + " | ".join(cells) + " |")
 
     for method, c in rec["curves"].items():
         for pt in c["points"]:
-            row(method, pt["pairs"], pt["label"], pt["shares"])
+            row(method, pt["pairs"], pt["label"] + tag(pt), pt["shares"])
     for name, m in rec["markers"].items():
-        row(name, m["pairs"], m["label"], m["shares"])
+        row(name, m["pairs"], m["label"] + tag(m), m["shares"])
     for method, c in rec["curves"].items():
         for ch in c["changes"]:
             cells = [f"{ch['shares'][t]['diff']:+.1%} +- {ch['shares'][t]['se']:.1%}"
                      for t in rec["headline"]]
-            lines.append(f"| {method}: {ch['to']} - {ch['from']} (paired) | | | "
+            lines.append(f"| {method}: {ch['to']} - {ch['from']} (paired){tag(ch)} | | | "
                          + " | ".join(cells) + " |")
         cells = []
         for t in rec["headline"]:
@@ -251,14 +370,18 @@ def markdown(rec):
     for bt in rec.get("between", []):
         cells = [f"{bt['shares'][t]['diff']:+.1%} +- {bt['shares'][t]['se']:.1%}"
                  for t in rec["headline"]]
-        lines.append(f"| {bt['a']} - {bt['b']} (paired, same budget) | {bt['pairs']:,} | | "
+        lines.append(f"| {bt['a']} - {bt['b']} (paired, same budget){tag(bt)} | "
+                     f"{bt['pairs']:,} | | "
                      + " | ".join(cells) + " |")
     for g in rec.get("gap_changes", []):
         cells = [f"{g['shares'][t]['diff']:+.1%} +- {g['shares'][t]['se']:.1%}"
                  for t in rec["headline"]]
         lines.append(f"| ({g['to'][0]} - {g['to'][1]}) - ({g['from'][0]} - {g['from'][1]}) "
-                     f"(paired, the gap's change) | {g['from_pairs']:,} -> {g['to_pairs']:,} "
-                     "| | " + " | ".join(cells) + " |")
+                     f"(paired, the gap's change){tag(g)} | {g['from_pairs']:,} -> "
+                     f"{g['to_pairs']:,} | | " + " | ".join(cells) + " |")
+    for n in rec.get("not_paired", []):
+        lines.append(f"| {n['what']}: not paired ({n['reason']}) | | | "
+                     + " | ".join("" for _ in rec["headline"]) + " |")
     return "\n".join(lines)
 
 
@@ -330,6 +453,10 @@ def main(argv=None):
     ap.add_argument("--curve", action="append", default=[], metavar="METHOD=PAIRS:LABEL,..")
     ap.add_argument("--marker", action="append", default=[], metavar="NAME=PAIRS:LABEL")
     ap.add_argument("--out", required=True, help="path prefix of OUT.png / .json / .md")
+    ap.add_argument("--base", help="an earlier OUT.json: labels the results do not hold "
+                    "keep its recorded shares and changes")
+    ap.add_argument("--base-tolerance", type=float, default=0.01,
+                    help="relative agreement asked of the record's and the results' tt")
     a = ap.parse_args(argv)
     try:
         curves, markers = {}, {}
@@ -349,7 +476,15 @@ def main(argv=None):
             results[which] = merge([compare.load(p) for p in paths])
             if results[which]["bench"] != which:
                 raise ValueError(f"--{which} got a {results[which]['bench']!r} result")
-        rec = build(results, curves, markers)
+        base = None
+        if a.base:
+            if not os.path.exists(a.base):
+                raise FileNotFoundError(f"--base {a.base}: no such file")
+            with open(a.base) as f:
+                base = json.load(f)
+            for title, (old, new) in check_base(results, base, a.base_tolerance).items():
+                print(f"tt {title}: {old:.4f} recorded, {new:.4f} judged")
+        rec = build(results, curves, markers, base)
     except (ValueError, KeyError, FileNotFoundError) as e:
         ap.error(str(e.args[0] if isinstance(e, KeyError) else e))
     os.makedirs(os.path.dirname(os.path.abspath(a.out)) or ".", exist_ok=True)
