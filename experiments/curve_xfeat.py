@@ -16,7 +16,8 @@ stopped (finished phases are skipped by the trainer). `--dry-run` prints the com
 `--multiples 4,8` extends the largest earlier first phase it finds (say `<workdir>_24k`,
 left by an earlier `--multiples 1,2`) and trains from step 0 only when there is none or
 with `--from-scratch` (the same run either way, by the test of `chain.extend`, so
-extending saves the steps already trained). Extending needs a learning rate that does
+extending saves the steps already trained); a source trained with another method,
+student, seed or `--set` override is refused. Extending needs a learning rate that does
 not decay over each run's own steps: a decaying `opt.schedule` is refused unless
 `opt.decay_steps` fixes where it ends. Judge each point with `python -m
 asymloc_jax.evaluate compare`, then draw the curve with `python -m
@@ -24,6 +25,7 @@ asymloc_jax.evaluation.curves` (docs/training.md).
 """
 
 import argparse
+import json
 import os
 import shlex
 import subprocess
@@ -43,6 +45,45 @@ def earlier_first_phase(workdir, first, base=12000):
         if os.path.isdir(os.path.join(d, "ckpt")):
             return d
     return None
+
+
+def _same(recorded, given):
+    """A recorded config value against a command-line string (numbers by value)."""
+    if str(recorded) == given:
+        return True
+    try:
+        return float(recorded) == float(given)
+    except (TypeError, ValueError):
+        return False
+
+
+def check_source(src, method, student, seed, sets):
+    """Refuses to extend the phase-1 workdir `src` unless its config.json was trained
+    with this curve's method, student preset, seed and every `--set` override: an
+    extension continues that run, so another recipe's checkpoints would give a point of
+    neither curve."""
+    path = os.path.join(src, "config.json")
+    if not os.path.exists(path):
+        raise ValueError(f"{src} has no config.json: cannot tell what its checkpoints "
+                         "were trained with (use --from-scratch)")
+    with open(path) as f:
+        cfg = json.load(f)
+
+    def get(key):
+        node = cfg
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return "<unset>"
+            node = node[part]
+        return node
+
+    want = {"loss.method": method, "student.preset": student, "seed": str(seed), **sets}
+    bad = [f"{k}: {get(k)!r} there, {v!r} here" for k, v in want.items()
+           if not _same(get(k), v)]
+    if bad:
+        raise ValueError(f"{src} was trained with another recipe, so extending it would "
+                         f"not be this curve's run ({'; '.join(bad)}); use --from-scratch "
+                         "or another --workdir")
 
 
 def check_schedule(sets):
@@ -94,6 +135,8 @@ def main(argv=None):
         check_schedule(sets)
         source = None if a.from_scratch or not multiples else earlier_first_phase(
             a.workdir, multiples[0])
+        if source is not None:
+            check_source(source, a.method, a.student, a.seed, sets)
         steps = plan(a.workdir, multiples, source=source, method=a.method,
                      student=a.student, seed=a.seed, photos=a.photos, split=a.split,
                      sets=sets)

@@ -1,6 +1,8 @@
 """experiments/chain_xfeat.py: the Table-1 chain's two trainer commands, as RESULTS.md
 records them, and its refusals before any training."""
 
+import json
+
 import pytest
 
 from conftest import load_experiment
@@ -137,6 +139,9 @@ def test_a_later_multiple_extends_the_largest_earlier_first_phase_unless_told_no
     (tmp_path / "w_36k").mkdir()  # no ckpt/: not a source
     for k in (12, 24):
         (tmp_path / f"w_{k}k" / "ckpt").mkdir(parents=True)
+        (tmp_path / f"w_{k}k" / "config.json").write_text(json.dumps(
+            {"seed": 0, "loss": {"method": "csd", "tau_s": 0.5},
+             "student": {"preset": "xfeat-s170k-s2d"}}))
     assert cv.earlier_first_phase(w, 4) == f"{w}_24k"
     assert cv.earlier_first_phase(w, 2) == f"{w}_12k"
     assert cv.main([*base, "--multiples", "4,8"]) == 0
@@ -146,6 +151,17 @@ def test_a_later_multiple_extends_the_largest_earlier_first_phase_unless_told_no
     assert not (tmp_path / "w_48k").exists()  # a dry run copies nothing
     assert cv.main([*base, "--multiples", "4,8", "--from-scratch"]) == 0
     assert "4x: phase 1 extends" not in capsys.readouterr().out
+    # a source trained with another method, seed or override is not this curve's run
+    for other in (["--method", "asymloc"], ["--seed", "1"], ["--set", "loss.tau_s=0.1"]):
+        with pytest.raises(SystemExit):
+            cv.main([*base, "--multiples", "4,8", *other])
+        assert "another recipe" in capsys.readouterr().err
+    assert cv.main([*base, "--multiples", "4,8", "--set", "loss.tau_s=0.50"]) == 0
+    capsys.readouterr()
+    (tmp_path / "w_24k" / "config.json").unlink()
+    with pytest.raises(SystemExit):
+        cv.main([*base, "--multiples", "4,8"])
+    assert "no config.json" in capsys.readouterr().err
     steps = cv.plan(w, [4], source=f"{w}_24k", photos="P", python="py")
     assert [(m, src, d1) for m, src, d1, _ in steps] == [(4, f"{w}_24k", f"{w}_48k")]
 
