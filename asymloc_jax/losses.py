@@ -192,7 +192,8 @@ def joint_distillation_kl(sim_st, w_s, sim_tt, w_t_rows, w_t_cols, tau_s, tau_t,
 
 def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperature=0.05,
                  tau_d=0.65, tau_s=0.5, tau_t=0.5, lambda_kd=2.0, use_match=True,
-                 use_kd=True, one_sided=False, kd_conf_power=1.0, tau_desc=None):
+                 use_kd=True, one_sided=False, kd_conf_power=1.0, tau_desc=None,
+                 anchor=False):
     """L_AsymLoc for one pair at N corresponding positions.
 
     Args:
@@ -211,12 +212,25 @@ def asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *, temperatur
         descriptor part over those with teacher conf > tau_desc, so the descriptors can
         be supervised at positions where the student's detector is not pushed up
         (tau_desc = tau_d gives the paper's value).
+      anchor: the teacher-anchored L_match (beyond the paper). Each GT pair's detector
+        part -(log w0 + log w1) and descriptor part -(log softmax_row + log softmax_col)
+        counts only by how much it exceeds the same part with the teacher on both sides
+        (TT at the same positions): relu(part - part_TT). Its minimum, 0, is reached by
+        the teacher itself, where the paper's L_match rewards a student that is more
+        confident and more discriminative across the two spaces than the teacher is.
     Returns:
       dict with "total", "match_ts", "match_st", "kd_st", "kd_ts".
     """
+    if anchor:  # the teacher's own parts at the same positions: constants
+        lw_tt, ld_tt = jax.lax.stop_gradient(_diagonal_log_mutual_parts(
+            teacher_a["desc"], teacher_b["desc"], teacher_a["w"], teacher_b["w"],
+            temperature, mask))
+
     def nll(a, b, conf):  # L_match with rows from a, columns from b
         lw, ld = _diagonal_log_mutual_parts(a["desc"], b["desc"], a["w"], b["w"],
                                             temperature, mask)
+        if anchor:  # -part - (-part_TT), counted only where positive
+            lw, ld = -jax.nn.relu(lw_tt - lw), -jax.nn.relu(ld_tt - ld)
         if tau_desc is None:
             return _mean_selected(-(lw + ld), mask & (conf > tau_d))
         return (_mean_selected(-lw, mask & (conf > tau_d))

@@ -142,8 +142,8 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
     """Loss dict of `cfg.method` for one pair (dense views without batch axis).
 
     cfg: the config's `loss` section (method, temperature, tau_d, tau_s, tau_t,
-    lambda_kd, use_match, use_kd, one_sided, kd_conf_power, tau_desc, csd_weight,
-    rkd_cross, num_positions, per_cell_positions, block_size).
+    lambda_kd, use_match, use_kd, one_sided, kd_conf_power, tau_desc, match_anchor,
+    csd_weight, rkd_cross, num_positions, per_cell_positions, block_size).
     """
     method = cfg.method
     if method not in METHODS:
@@ -151,6 +151,9 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
     if cfg.csd_weight and method != "asymloc":
         raise ValueError(f"loss.csd_weight adds CSD's term to the asymloc objective; "
                          f"use loss.method=csd for CSD itself (got method {method!r})")
+    if cfg.match_anchor and method != "asymloc":
+        raise ValueError(f"loss.match_anchor changes the asymloc objective's L_match; it "
+                         f"has no effect on loss.method={method!r}")
     if not cfg.rkd_cross and method != "rkd":
         raise ValueError(f"loss.rkd_cross=False selects RKD's within-space form; it has no "
                          f"effect on loss.method={method!r}")
@@ -170,7 +173,8 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
                                   lambda_kd=cfg.lambda_kd, use_match=cfg.use_match,
                                   use_kd=cfg.use_kd, one_sided=cfg.one_sided,
                                   kd_conf_power=cfg.kd_conf_power,
-                                  tau_desc=None if cfg.tau_desc < 0 else cfg.tau_desc)
+                                  tau_desc=None if cfg.tau_desc < 0 else cfg.tau_desc,
+                                  anchor=cfg.match_anchor)
         if cfg.cell_detector_weight and student_a["logits"].ndim == 3:
             # Cell families: w is a per-cell confidence, so the equations say nothing
             # about WHERE in its 8x8 cell a keypoint lies; distil the 65-way cell

@@ -85,6 +85,12 @@ PRESETS = {p.name: p for p in [
     _p("xfeat-s50k-s2d", "xfeat", "student", "xfeat", "xfeat-s50k, latency stem",
        block1=(16,), stem="s2d", stem_convs=1, block2=16, block3=20, block5=20, fusion=20,
        head=16, kpt_head=16),
+    # the teacher's own keypoint branch (64 wide, frozen, copied from the teacher at a
+    # fresh start): the query's cell logits are the teacher's by construction
+    _p("xfeat-s170k-s2d-tkp", "xfeat", "student", "xfeat",
+       "xfeat-s170k-s2d with the teacher's frozen keypoint branch",
+       block1=(16,), stem="s2d", block2=16, block3=40, block5=48, fusion=40, head=32,
+       kpt_head=64, kpt_frozen=True),
     # designed for latency (benchmarks/README.md, the floor): the s2d stem, one 32-channel
     # layer at H/4 and fewer, wider layers at H/8 (the efficient ones per MAC on a CPU)
     _p("xfeat-s100k-lat", "xfeat", "student", "xfeat", "0.1M, designed for latency",

@@ -159,6 +159,12 @@ class XFeatNet(nn.Module):
     fusion_layers: int = 2
     head_layers: int = 2
     kpt_layers: int = 3
+    # the keypoint branch is the teacher's, frozen: it reads only the image's 8x8 pixel
+    # blocks (not the backbone), so with the teacher's widths (kpt_head 64, 3 layers) and
+    # variables (copied in at a fresh start, train/trainer.py) the student's cell logits
+    # are the teacher's by construction. Run in inference mode (running BatchNorm
+    # statistics) under stop_gradient, so no loss or update moves it.
+    kpt_frozen: bool = False
 
     @nn.compact
     def __call__(self, images, train: bool = False):
@@ -218,9 +224,12 @@ class XFeatNet(nn.Module):
         reliability = jax.nn.sigmoid(conv(1, 1, name="heatmap_2", conv_fn=pw)(h))
         reliability = jax.lax.index_in_dim(reliability, 0, -1, keepdims=False)
         k = space_to_depth(x, 8)
+        kpt_train = train and not self.kpt_frozen
         for i in range(self.kpt_layers):
-            k = Layer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, train)
+            k = Layer(self.kpt_head, 1, 1, name=f"keypoint_{i}")(k, kpt_train)
         cell_logits = conv(65, 1, name="keypoint_3", conv_fn=pw)(k)
+        if self.kpt_frozen:
+            cell_logits = jax.lax.stop_gradient(cell_logits)
         desc = l2_normalize(feats)
         return {"feats": feats, "descriptors": desc, "cell_logits": cell_logits,
                 "reliability": reliability}

@@ -65,13 +65,15 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # loss.tau_desc: L_match's descriptor part (log dual-softmax) thresholded at its own
     # teacher-confidence level, its detector part (log w) at tau_d; negative = tau_d for
     # both (the paper's single threshold). See losses.asymloc_loss.
+    # loss.match_anchor: the teacher-anchored L_match (losses.asymloc_loss `anchor`): each
+    # part of -log P counts only by how much it exceeds the teacher's own (TT) value.
     # loss.rkd_cross: RKD's relations across the two spaces (student item against teacher
     # items, the paper's asymmetric use); False = Park et al.'s within-space form.
     c.loss = dict(method=method, temperature=0.05, tau_d=0.65, tau_desc=-1.0, tau_s=0.5,
                   tau_t=0.5, lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
                   kd_conf_power=1.0, num_positions=512, per_cell_positions=False,
                   block_size=1024, cell_detector_weight=0.0, csd_weight=0.0,
-                  rkd_cross=True)
+                  rkd_cross=True, match_anchor=False)
     # opt.schedule: "constant" (lr throughout), "cosine" or "linear" (decay to
     # lr * end_lr_frac by decay_steps, 0 = the stage's steps), after warmup_steps of
     # linear warm-up. See train_step.make_schedule. opt.ema_decay > 0 keeps an

@@ -179,6 +179,8 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     if not is_teacher and cfg.student.init:
         variables = init_from(cfg.student.init, preset, variables,
                               partial=cfg.student.init_partial)
+    elif not is_teacher and getattr(net, "kpt_frozen", False):
+        variables = with_teacher_keypoints(variables, teacher_vars, preset)
     # replicated over every device of every process before the restore, so that Orbax
     # restores into that layout whatever the process count of the run that saved it
     state = sharding.replicate(ts.create_train_state(variables, tx, cfg.seed), mesh)
@@ -258,6 +260,28 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
                                           "bad_images_skipped": source.bad})
     distributed.barrier(f"export {stage}")  # the next stage may read this export
     return final
+
+
+def with_teacher_keypoints(variables, teacher_vars, preset):
+    """A fresh student whose preset has the teacher's frozen keypoint branch
+    (`kpt_frozen`): its `keypoint_*` variables (params and BatchNorm statistics) replaced
+    by the teacher's, which must have the same shapes."""
+    if teacher_vars is None:
+        raise ValueError(f"{preset} takes its keypoint branch from the teacher; "
+                         f"loss.method 'standard' trains without one")
+    out = {}
+    for col, tree in variables.items():
+        tree = dict(tree)
+        for name in [k for k in tree if k.startswith("keypoint_")]:
+            src = teacher_vars.get(col, {}).get(name)
+            if src is None or jax.tree.map(jnp.shape, src) != jax.tree.map(
+                    jnp.shape, tree[name]):
+                raise ValueError(f"{preset}: the teacher's {col}/{name} does not fit the "
+                                 f"student's frozen keypoint branch")
+            tree[name] = jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), src, tree[name])
+        out[col] = tree
+    log.info("%s: keypoint branch copied from the teacher (frozen)", preset)
+    return out
 
 
 def init_from(source, preset, like, partial=False):
