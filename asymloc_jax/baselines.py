@@ -101,20 +101,20 @@ def silk_loss(desc0, desc1, logits0, logits1, corr0, corr1, *, temperature=0.05,
 # ----------------------------------------------------------------------------- detector
 def soft_bce(student_logits, teacher_prob, mask=None):
     """Mean binary cross-entropy of sigmoid logits against soft targets in [0, 1]."""
-    l = (jax.nn.softplus(-student_logits) * teacher_prob
-         + jax.nn.softplus(student_logits) * (1 - teacher_prob))
+    ce = (jax.nn.softplus(-student_logits) * teacher_prob
+          + jax.nn.softplus(student_logits) * (1 - teacher_prob))
     if mask is None:
-        return jnp.mean(l)
-    return jnp.sum(jnp.where(mask, l, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+        return jnp.mean(ce)
+    return jnp.sum(jnp.where(mask, ce, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
 def soft_cell_ce(student_cell_logits, teacher_cell_logits, mask=None):
     """Cell-family SoftBCE analogue: cross-entropy between 65-way cell distributions."""
     pt = jax.nn.softmax(teacher_cell_logits, axis=-1)
-    l = -jnp.sum(pt * jax.nn.log_softmax(student_cell_logits, axis=-1), axis=-1)
+    ce = -jnp.sum(pt * jax.nn.log_softmax(student_cell_logits, axis=-1), axis=-1)
     if mask is None:
-        return jnp.mean(l)
-    return jnp.sum(jnp.where(mask, l, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+        return jnp.mean(ce)
+    return jnp.sum(jnp.where(mask, ce, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
 # ----------------------------------------------------------------------------- descriptors
@@ -134,9 +134,9 @@ def aml_contrastive(s, t, mask, margin=0.7):
     n = s.shape[0]
     pos = jnp.eye(n, dtype=bool)
     valid = mask[:, None] & mask[None, :]
-    l = jnp.where(pos, 0.5 * d2, 0.5 * jnp.maximum(margin - d, 0.0) ** 2)
-    lp = jnp.sum(jnp.where(pos & valid, l, 0.0)) / jnp.maximum(jnp.sum(pos & valid), 1)
-    ln = jnp.sum(jnp.where(~pos & valid, l, 0.0)) / jnp.maximum(jnp.sum(~pos & valid), 1)
+    per = jnp.where(pos, 0.5 * d2, 0.5 * jnp.maximum(margin - d, 0.0) ** 2)
+    lp = jnp.sum(jnp.where(pos & valid, per, 0.0)) / jnp.maximum(jnp.sum(pos & valid), 1)
+    ln = jnp.sum(jnp.where(~pos & valid, per, 0.0)) / jnp.maximum(jnp.sum(~pos & valid), 1)
     return lp + ln
 
 

@@ -129,11 +129,11 @@ def standard_pair_loss(dense_a, dense_b, H_ab, valid_b, *, temperature, block_si
 
 def _detector_distillation(s_dense, t_dense, s_feat, t_feat, mask):
     if s_dense["logits"].ndim == 3 and s_dense["logits"].shape == t_dense["logits"].shape:
-        l = baselines.soft_cell_ce(s_dense["logits"], t_dense["logits"])
+        ce = baselines.soft_cell_ce(s_dense["logits"], t_dense["logits"])
         if "reliability" in s_dense:  # XFeat's reliability head, SoftBCE per cell
             r = jnp.clip(s_dense["reliability"], 1e-6, 1 - 1e-6)
-            l = l + baselines.soft_bce(jnp.log(r) - jnp.log1p(-r), t_dense["reliability"])
-        return l
+            ce = ce + baselines.soft_bce(jnp.log(r) - jnp.log1p(-r), t_dense["reliability"])
+        return ce
     logit = jnp.log(s_feat["w"]) - jnp.log1p(-s_feat["w"])
     return baselines.soft_bce(logit, jax.lax.stop_gradient(t_feat["w"]), mask)
 

@@ -7,7 +7,7 @@ On pairs from the TRAINING photos by default (the pairs of `eval.photos=train` a
 384x512, 23 photos: a diagnostic that shapes the method must not look at the held-out
 photos; `--photos heldout` takes other pairs of the held-out ones), the teacher's 2048
 keypoints on image A are matched (MNN) with the student's descriptors sampled at the
-teacher's keypoints on image B (diagnose_xfeat's st_kpT swap, which keeps the detector
+teacher's keypoints on image B (the st_kpT swap of `evaluate diagnose`, which keeps the detector
 out of the comparison). Each keypoint of A is binned by the teacher's confidence w there
 (the w of the AsymLoc equations, (1 - dustbin) x reliability, which L_match's tau_d
 thresholds); per bin the table gives the share of A's keypoints and the fraction of

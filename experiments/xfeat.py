@@ -15,4 +15,4 @@ def get_config(arg=None):
 
 
 def sweep():
-    return [{"loss.lambda_kd": l} for l in (0.0, 1.0, 2.0, 4.0)]
+    return [{"loss.lambda_kd": lam} for lam in (0.0, 1.0, 2.0, 4.0)]

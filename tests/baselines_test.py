@@ -89,7 +89,9 @@ def test_rkd_gradient_is_finite_with_zero_and_duplicate_difference_vectors():
     g = jax.grad(lambda x: baselines.rkd(x, t, jnp.ones(12, bool)))(jnp.asarray(s, jnp.float32))
     assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).max()) > 0
     # central finite difference on one coordinate of a non-duplicate row
-    f = lambda x: float(baselines.rkd(jnp.asarray(x, jnp.float32), t, jnp.ones(12, bool)))
+    def f(x):
+        return float(baselines.rkd(jnp.asarray(x, jnp.float32), t, jnp.ones(12, bool)))
+
     h = 1e-2
     e = np.zeros_like(s)
     e[5, 2] = h

@@ -94,7 +94,7 @@ def test_ransac_orders_are_their_own_cache_protocol(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="not the protocol of ransac_orders=1"):
         tx.cached_eval(str(wd), "t", {}, k16, 2048)
     # every table script takes the option from one helper, which refuses T < 1
-    for name, argv in (("paired_xfeat", ["--students", "a=x"]), ("diagnose_xfeat", ["a=x"]),
+    for name, argv in (("paired_xfeat", ["--students", "a=x"]),
                        ("pareto_xfeat", [])):
         with pytest.raises(SystemExit):
             load_experiment(name).main(argv + ["--ransac-orders", "0"])

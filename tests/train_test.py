@@ -169,7 +169,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tmp_path, schedule, ca
     # run exactly (XLA's CPU code may differ between CPU types, so runs on different
     # machines need not be)
     chex.assert_trees_all_equal(jax.device_get(full), jax.device_get(resumed))
-    recs = [json.loads(l) for l in open(tmp_path / "b" / "metrics.jsonl")]
+    recs = [json.loads(line) for line in open(tmp_path / "b" / "metrics.jsonl")]
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3]
     want = [_half_cosine(1e-3, i, 3) for i in range(3)] if schedule == "cosine" else [
         1e-3] * 3
@@ -265,7 +265,7 @@ def test_resuming_with_changed_settings_is_recorded(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="asymloc_jax.train"):
         _run(c, tmp_path)
     assert "opt.lr 0.001 -> 0.0005" in caplog.text and "progress" not in caplog.text
-    recs = [json.loads(l) for l in open(tmp_path / train.CHANGES_FILE)]
+    recs = [json.loads(line) for line in open(tmp_path / train.CHANGES_FILE)]
     assert len(recs) == 1 and recs[0]["from_steps"] == {"student": 2}
     assert recs[0]["changes"] == {"opt.lr": [1e-3, 5e-4]}
     card = json.load(open(tmp_path / "export" / "student.json"))
@@ -329,7 +329,7 @@ def test_finished_run_extends_when_steps_grow(tmp_path):
     with c.unlocked():
         c.train.steps = 4
     more, _ = _run(c, tmp_path / "e")
-    recs = [json.loads(l) for l in open(tmp_path / "e" / "metrics.jsonl")]
+    recs = [json.loads(line) for line in open(tmp_path / "e" / "metrics.jsonl")]
     assert [r["step"] for r in recs if "loss" in r] == [1, 2, 3, 4]
     card = json.load(open(tmp_path / "e" / "export" / "student.json"))
     assert card["steps"] == 4

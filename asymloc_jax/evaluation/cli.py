@@ -176,7 +176,53 @@ def parser():
                    "~/.cache/asymloc_jax/compare or $ASYMLOC_CACHE_DIR/compare)")
     c.add_argument("--out", default=None, help="writes OUT.md and OUT.json")
     c.add_argument("--no-progress", action="store_true")
+    g = sub.add_parser("diagnose", help="where a model's features part from the "
+                       "teacher's: detector agreement, descriptor fidelity, the swap, "
+                       "objective values (evaluation/diagnose.py)")
+    g.add_argument("--models", nargs="+", action="extend", required=True,
+                   metavar="LABEL=MODEL")
+    g.add_argument("--baseline", default=None, metavar="LABEL",
+                   help="every model's paired difference from this model")
+    g.add_argument("--bench", default="val", choices=["val", "real"],
+                   help="the planar pairs of the bench (real: its planar sets)")
+    g.add_argument("--shared", default=None, help="the folder holding data/")
+    g.add_argument("--teacher", default="xfeat")
+    g.add_argument("--keypoints", type=int, default=2048)
+    g.add_argument("--ransac-orders", type=int, default=16)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--no-objectives", action="store_true",
+                   help="skip the objective values (the slowest part)")
+    g.add_argument("--cache", default=None, help="folder of the val pairs (as compare)")
+    g.add_argument("--out", default=None, help="writes OUT.md and OUT.json")
+    g.add_argument("--no-progress", action="store_true")
     return ap
+
+
+def _diagnose_main(args):
+    from asymloc_jax.evaluation import compare, diagnose
+
+    specs = compare.parse_models(args.models)
+    if any(s.describe() != s.model for s in specs):
+        raise BadInput("diagnose takes LABEL=MODEL without options")
+    for name, v in (("--keypoints", args.keypoints), ("--ransac-orders", args.ransac_orders)):
+        if v < 1:
+            raise BadInput(f"{name} must be a positive integer, got {v}")
+    if args.out and os.path.isdir(args.out):
+        raise BadInput(f"--out {args.out} is a folder; give a file stem (OUT.md, OUT.json)")
+    res = diagnose.run({s.label: s.model for s in specs}, args.bench,
+                       shared=args.shared or default_shared(),
+                       cache_dir=args.cache or compare.default_cache(),
+                       teacher=args.teacher, keypoints=args.keypoints,
+                       orders=args.ransac_orders, seed=args.seed, baseline=args.baseline,
+                       with_objectives=not args.no_objectives,
+                       progress=not args.no_progress)
+    md = diagnose.markdown(res, args.baseline)
+    if args.out:
+        with outputs.atomic_path(args.out + ".md") as tmp, open(tmp, "w") as f:
+            f.write(md)
+        outputs.write_json(args.out + ".json", res)
+    print(md, end="")
+    return 0
 
 
 def default_shared():
@@ -209,6 +255,8 @@ def main(argv=None):
     args = parser().parse_args(argv)
     if args.benchmark == "compare":
         return _compare_main(args)
+    if args.benchmark == "diagnose":
+        return _diagnose_main(args)
     import asymloc_jax
 
     if args.out and os.path.isdir(args.out):

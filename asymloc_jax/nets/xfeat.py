@@ -268,5 +268,7 @@ def variables_from_state_dict(sd, net: XFeatNet | None = None):
                 sd[f"{tkey}.layer.0.weight"], (2, 3, 1, 0))}}
             stats[fname] = {"bn": {"mean": sd[f"{tkey}.layer.1.running_mean"],
                                    "var": sd[f"{tkey}.layer.1.running_var"]}}
-    to_j = lambda t: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), t)
+    def to_j(t):
+        return jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), t)
+
     return {"params": to_j(params), "batch_stats": to_j(stats)}
