@@ -17,6 +17,9 @@ Formats:
 * onnx: optional extra, through jax2onnx, checked with onnxruntime
   (`pip install -r requirements-onnx.txt` and `pip install --no-deps jax2onnx==0.17.1`;
   jax2onnx's metadata pins orbax-checkpoint < 0.11.37, which it does not need for export).
+* opencv: an XFeat-family model as OpenCV 5's `cv2.XFeat_create` loads it (ONNX with
+  input [N, 1, H, W] and outputs output_feats / output_keypoints / output_heatmap; the
+  ONNX extra above), checked through OpenCV's own DNN engine (docs/opencv.md).
 * tflite: optional extra, through jax2tf + the TFLite converter, checked with LiteRT
   (tensorflow-cpu and ai-edge-litert; about 2.4 GB, so in its own environment).
 
@@ -97,7 +100,24 @@ def export_onnx(extractor, height, width, path, batch=None):
         plugins.removeFilter(quiet)
 
 
-def _export_onnx(extractor, height, width, path, batch):
+def export_opencv(extractor, height, width, path, batch=None):
+    """Writes an XFeat-family model in the form OpenCV 5's `cv2.XFeat_create` loads:
+    input "images" [N, 1, H, W] grey in [0, 1] (N = `batch`, default 1), outputs
+    output_feats / output_keypoints / output_heatmap (deploy/opencv.py, docs/opencv.md)."""
+    from asymloc_jax.deploy import opencv
+
+    plugins, quiet = logging.getLogger("jax2onnx.plugins.plugin_system"), _MissingEquinox()
+    plugins.addFilter(quiet)
+    try:
+        return _export_onnx(extractor, height, width, path, batch or 1,
+                            fn=opencv.opencv_fn(extractor), nchw=True,
+                            output_names=list(opencv.OPENCV_OUTPUTS), name="asymloc_xfeat")
+    finally:
+        plugins.removeFilter(quiet)
+
+
+def _export_onnx(extractor, height, width, path, batch, fn=None, nchw=False,
+                 output_names=("score", "descriptors"), name="asymloc_dense"):
     try:
         import onnx
         from jax2onnx import to_onnx
@@ -109,10 +129,11 @@ def _export_onnx(extractor, height, width, path, batch):
     level = serde.level
     serde.setLevel(logging.ERROR)
     try:
-        model = to_onnx(dense_fn(extractor),
-                        [("B" if batch is None else batch, height, width, 1)],
-                        model_name="asymloc_dense", input_names=["images"],
-                        output_names=["score", "descriptors"])
+        b = "B" if batch is None else batch
+        model = to_onnx(fn or dense_fn(extractor),
+                        [(b, 1, height, width) if nchw else (b, height, width, 1)],
+                        model_name=name, input_names=["images"],
+                        output_names=list(output_names))
     finally:
         serde.setLevel(level)
     # jax2onnx 0.17.1 keeps the NHWC shape in the value_info of tensors its layout pass
@@ -181,9 +202,25 @@ def run_stablehlo(path, images):
     return load_stablehlo(path).call(jnp.asarray(images, jnp.float32))
 
 
+def run_opencv(path, images):
+    from asymloc_jax.deploy import opencv
+
+    return opencv.run_opencv_dnn(path, images)
+
+
+def reference(fmt, extractor, images):
+    """The JAX outputs an export of format `fmt` must reproduce on images [B, H, W, 1]."""
+    if fmt == "opencv":
+        from asymloc_jax.deploy import opencv
+
+        return opencv.opencv_fn(extractor)(jnp.transpose(jnp.asarray(images), (0, 3, 1, 2)))
+    return dense_fn(extractor)(jnp.asarray(images))
+
+
 # format -> (write(extractor, H, W, path, batch=None), run(path, images [B, H, W, 1]))
 EXPORTERS = {"stablehlo": (write_stablehlo, run_stablehlo),
-             "onnx": (export_onnx, run_onnx), "tflite": (export_tflite, run_tflite)}
+             "onnx": (export_onnx, run_onnx), "tflite": (export_tflite, run_tflite),
+             "opencv": (export_opencv, run_opencv)}
 
 
 def _np_local_max(s, r):
@@ -266,9 +303,18 @@ def main(argv=None):
     parse_size(a.size)  # malformed sizes before the model loads
     if os.path.isdir(a.out):
         raise BadInput(f"--out {a.out} is a folder; give a file path")
+    if a.format == "opencv":  # a preset of another family, before any weights load
+        from asymloc_jax.models import presets
+
+        if a.model in presets.PRESETS and presets.PRESETS[a.model].family != "xfeat":
+            raise BadInput(f"--format opencv takes XFeat-family models (cv2.XFeat); "
+                           f"{a.model} is {presets.PRESETS[a.model].family}")
     ext = asymloc_jax.load_extractor(a.model)
     h, w = parse_size(a.size, ext.family.input_multiple)
-    nb = 2 if a.batch is None else a.batch
+    if a.format == "opencv" and ext.family.name != "xfeat":
+        raise BadInput(f"--format opencv takes XFeat-family models (cv2.XFeat); "
+                       f"{a.model} is {ext.family.name}")
+    nb = (1 if a.format == "opencv" else 2) if a.batch is None else a.batch
     x = np.random.default_rng(0).uniform(0, 1, (nb, h, w, 1)).astype(np.float32)
     write, run = EXPORTERS[a.format]
     # written beside --out and renamed only once complete and checked against JAX: an
@@ -277,7 +323,7 @@ def main(argv=None):
         with outputs.atomic_path(a.out) as tmp:
             write(ext, h, w, tmp, a.batch)
             got = run(tmp, x)
-            ref = dense_fn(ext)(jnp.asarray(x))
+            ref = reference(a.format, ext, x)
             diff = max(float(np.max(np.abs(np.asarray(r) - np.asarray(g))))
                        for r, g in zip(ref, got))
             if not diff <= 1e-4:
@@ -289,6 +335,9 @@ def main(argv=None):
               f"{e.args[0]:.2e} (> 1e-4)", file=sys.stderr)
         return 1
     kind = "symbolic batch" if a.batch is None else f"batch {a.batch}"
+    if a.format == "opencv":
+        kind = (f"batch {nb}; load it with cv2.XFeat_create({a.out!r}, 2048, 0.05, "
+                f"({w}, {h}))")
     print(f"wrote {a.out}: {a.model} at {h}x{w} as {a.format}, {kind}; max |diff| "
           f"vs JAX forward on a batch of {nb}: {diff:.2e}")
     return 0

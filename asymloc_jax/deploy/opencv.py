@@ -44,3 +44,140 @@ class CV2Feature2D:
 
     def defaultNorm(self):  # noqa: N802
         return cv2.NORM_L2
+
+
+# -- OpenCV 5's own XFeat detector (cv2.XFeat_create) ------------------------------------
+#
+# The contract, read off OpenCV 5.1's documentation and probed with opencv-python-headless
+# 5.1.0.95 (docs/opencv.md): one input, grey N x 1 x H x W in [0, 1]; exactly three
+# outputs at 1/8 of the input, `output_feats` (N x 64: the descriptor map),
+# `output_keypoints` (N x 65: the cell logits, the 65th a dustbin, softmaxed by OpenCV)
+# and `output_heatmap` (N x 1: the reliability, in (0, 1)). OpenCV resizes each image
+# with its aspect ratio kept to fit `inputSize`, pads it, runs the model, keeps 5x5
+# local maxima of the keypoint probability above `scoreThreshold`, scores them by
+# probability x reliability, keeps the `maxKeypoints` best at integer pixels and maps
+# them back to the image; descriptors are sampled from `output_feats` and L2-normalised.
+
+OPENCV_OUTPUTS = ("output_feats", "output_keypoints", "output_heatmap")
+
+
+def opencv_fn(extractor):
+    """images [N, 1, H, W] in [0, 1] -> (output_feats [N, 64, H/8, W/8] L2-normalised,
+    output_keypoints [N, 65, H/8, W/8] cell logits, output_heatmap [N, 1, H/8, W/8]
+    reliability) of an XFeat-family extractor's network, written with the operations
+    OpenCV's DNN engine runs (no einsum: the fusion's upsampling is slice blends)."""
+    from asymloc_jax.nets import native
+
+    if extractor.family.name != "xfeat":
+        raise ValueError(f"OpenCV's XFeat detector runs XFeat-family models; "
+                         f"{extractor.name} is {extractor.family.name}")
+    net = native.without_kernel(extractor.net.clone(shifted_small_convs=False,
+                                                    fast_glue=True))
+    v = extractor.variables
+
+    def f(images):
+        import jax.numpy as jnp
+
+        o = net.apply(v, jnp.transpose(images, (0, 2, 3, 1)))
+
+        def nchw(a):
+            return jnp.transpose(a, (0, 3, 1, 2))
+
+        return (nchw(o["descriptors"]), nchw(o["cell_logits"]),
+                nchw(o["reliability"][..., None]))
+
+    return f
+
+
+def run_opencv_dnn(path, images):
+    """images [B, H, W, 1] -> the three outputs of an OpenCV-format model through
+    OpenCV's own DNN engine (what cv2.XFeat runs), in OPENCV_OUTPUTS order."""
+    net = cv2.dnn.readNet(str(path))
+    x = np.ascontiguousarray(np.transpose(np.asarray(images, np.float32), (0, 3, 1, 2)))
+    net.setInput(x)
+    outs = net.forward(list(OPENCV_OUTPUTS))
+    return tuple(np.asarray(o) for o in outs)
+
+
+def _input_size(image):
+    h, w = image.shape[:2]
+    h2, w2 = (h // 32) * 32, (w // 32) * 32
+    if h2 == 0 or w2 == 0:
+        raise ValueError(f"image {h}x{w} is smaller than XFeat's minimum 32x32")
+    return h2, w2
+
+
+class OpenCVXFeat:
+    """An extractor that runs a model inside OpenCV's own `cv2.XFeat` (ONNX through
+    cv::dnn): what an OpenCV application gets from `export --format opencv`.
+
+    Each image is resized to its size floored to multiples of 32 (the JAX extractors'
+    preprocessing) and run by a cv2.XFeat whose inputSize is that size; the model is
+    exported once per size into `folder` (atomically, reused). `extract(image, k)`
+    returns the package's feature dict: keypoints (x, y) float32, cv2.KeyPoint.pt mapped
+    back to the image's pixels (x_in = (x + 0.5) r - 0.5), keypoint_scores (response),
+    descriptors [K, 64] float32, image_size (w, h)."""
+
+    def __init__(self, model, folder, *, max_num_keypoints=2048, threshold=0.05):
+        import asymloc_jax
+
+        self.name = model
+        self.extractor = asymloc_jax.load_extractor(model)
+        opencv_fn(self.extractor)  # refuses other families now
+        self.folder = folder
+        self.max_num_keypoints = int(max_num_keypoints)
+        self.threshold = float(threshold)
+        self.descriptor_dim = self.extractor.descriptor_dim
+        self.info = {"runtime": "opencv", **self.extractor.info}
+        self._detectors = {}
+
+    def fingerprint(self):
+        from asymloc_jax.deploy.feature_cache import extractor_fingerprint
+
+        return f"opencv-{extractor_fingerprint(self.extractor)}-{self.threshold:g}"
+
+    def model_path(self, h, w):
+        """The OpenCV-format export of the model at h x w (written on first use)."""
+        import os
+
+        from asymloc_jax import outputs
+        from asymloc_jax.deploy.export import export_opencv
+
+        path = os.path.join(self.folder, f"{self.fingerprint()}-{h}x{w}.onnx")
+        if not os.path.exists(path):
+            with outputs.atomic_path(path) as tmp:
+                export_opencv(self.extractor, h, w, tmp, batch=1)
+        return path
+
+    def _detector(self, h, w, k):
+        key = (h, w, k)
+        if key not in self._detectors:
+            self._detectors[key] = cv2.XFeat_create(self.model_path(h, w), k,
+                                                    self.threshold, (w, h))
+        return self._detectors[key]
+
+    def extract(self, image, max_num_keypoints=None):
+        from asymloc_jax.deploy.extractor import _to_gray_float
+
+        k = self.max_num_keypoints if max_num_keypoints is None else int(max_num_keypoints)
+        x = _to_gray_float(image)
+        u8 = np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8)
+        h, w = _input_size(u8)
+        # resized here to the size the model was exported at (as the JAX extractors do),
+        # so OpenCV's own aspect-keeping resize and padding are the identity
+        small = u8 if (h, w) == u8.shape else cv2.resize(u8, (w, h),
+                                                         interpolation=cv2.INTER_LINEAR)
+        kps, desc = self._detector(h, w, k).detectAndCompute(small, None)
+        n = len(kps)
+        desc = np.zeros((0, self.descriptor_dim), np.float32) if desc is None else desc
+        r = np.array([u8.shape[1] / w, u8.shape[0] / h], np.float32)
+        xy = np.array([kp.pt for kp in kps], np.float32).reshape(n, 2)
+        return {"keypoints": (xy + 0.5) * r - 0.5,  # the pixel-centre convention
+                "keypoint_scores": np.array([kp.response for kp in kps], np.float32),
+                "descriptors": np.ascontiguousarray(desc, np.float32).reshape(n, -1),
+                "image_size": np.array([u8.shape[1], u8.shape[0]], np.int64)}
+
+    def extract_batch(self, images, max_num_keypoints=None):
+        return [self.extract(im, max_num_keypoints) for im in images]
+
+    __call__ = extract

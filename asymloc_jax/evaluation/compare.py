@@ -8,6 +8,9 @@ query side); options (each refused if unknown or malformed):
 
     keypoints=N        the query's keypoint budget (default --keypoints, 2048)
     subpixel=0|1       the query's sub-pixel refinement (default the model's, XFeat: 1)
+    runtime=jax|opencv opencv: the query AND the st pairing's map run inside OpenCV 5's
+                       own cv2.XFeat (deploy/opencv.py: exported per image size, integer
+                       keypoints; XFeat family, single-view map only)
     map_scales=S,S..   the map's image scales, e.g. 1,0.7071,0.5,1.4142 (default 1)
     map_rotations=A,A.. the map's in-plane rotations in degrees, e.g. 0,45,-45 (default 0)
     map_keypoints=N    the map's keypoint budget (default --keypoints)
@@ -41,7 +44,8 @@ from asymloc_jax import outputs
 from asymloc_jax.cli import BadInput
 from asymloc_jax.evaluation import paired, sets
 
-QUERY_OPTIONS = ("keypoints", "subpixel")
+QUERY_OPTIONS = ("keypoints", "subpixel", "runtime")
+RUNTIMES = ("jax", "opencv")
 MAP_OPTIONS = ("map_scales", "map_rotations", "map_keypoints", "map_subpixel")
 HEADLINE = {"planar": ("auc@5", "acc@3", "mma@3"), "pose": ("auc@10",)}
 
@@ -62,6 +66,7 @@ class ModelSpec:
     map_rotations: tuple = (0.0,)
     map_keypoints: int | None = None
     map_subpixel: bool | None = None
+    runtime: str = "jax"
 
     def map_options(self):
         return {"scales": self.map_scales, "rotations": self.map_rotations,
@@ -122,6 +127,11 @@ def parse_model(text):
                 kw[name] = _int(name, v, where)
             elif name in ("subpixel", "map_subpixel"):
                 kw[name] = _bool(name, v, where)
+            elif name == "runtime":
+                if v not in RUNTIMES:
+                    raise BadInput(f"{where}: runtime must be one of {', '.join(RUNTIMES)}, "
+                                   f"got {v!r}")
+                kw[name] = v
             elif name == "map_scales":
                 kw[name] = check_scales(v)
             else:
@@ -130,6 +140,11 @@ def parse_model(text):
             if isinstance(e, BadInput):
                 raise
             raise BadInput(f"{where}: {name}: {e}") from None
+    if kw.get("runtime") == "opencv":
+        clash = sorted(set(kw) & {"subpixel", "map_subpixel", "map_scales", "map_rotations"})
+        if clash:
+            raise BadInput(f"{where}: runtime=opencv runs OpenCV's own single-view, "
+                           f"integer-keypoint XFeat; {', '.join(clash)} cannot apply")
     return ModelSpec(label, model, **kw)
 
 
@@ -149,16 +164,22 @@ class _Extractors:
         self.cache_dir, self.teacher = cache_dir, teacher
         self._made = {}
 
-    def get(self, model, **options):
+    def get(self, model, runtime="jax", **options):
         import asymloc_jax
         from asymloc_jax.deploy.feature_cache import DiskFeatureCache
 
         options = {k: v for k, v in options.items() if v is not None and v not in
                    ((1.0,), (0.0,))}
-        key = (model, tuple(sorted(options.items())))
+        key = (model, runtime, tuple(sorted(options.items())))
         if key not in self._made:
-            e = asymloc_jax.load_extractor(model, **options)
-            self._made[key] = DiskFeatureCache(e, self.cache_dir)
+            if runtime == "opencv":
+                from asymloc_jax.deploy.opencv import OpenCVXFeat
+
+                e = OpenCVXFeat(model, os.path.join(self.cache_dir, "opencv-models"))
+                self._made[key] = DiskFeatureCache(e, self.cache_dir, e.fingerprint())
+            else:
+                e = asymloc_jax.load_extractor(model, **options)
+                self._made[key] = DiskFeatureCache(e, self.cache_dir)
         return self._made[key]
 
 
@@ -208,8 +229,12 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048
         if s is None:
             query, db = tq, tq
         else:
-            query = ex.get(s.model, subpixel=s.subpixel)
-            db = (ex.get(teacher, **s.map_options()) if pairing == "st" else query)
+            if s.runtime == "opencv":
+                query = ex.get(s.model, runtime="opencv")
+                db = ex.get(teacher, runtime="opencv") if pairing == "st" else query
+            else:
+                query = ex.get(s.model, subpixel=s.subpixel)
+                db = (ex.get(teacher, **s.map_options()) if pairing == "st" else query)
         kq = (s.keypoints if s and s.keypoints else keypoints)
         kd = (s.map_keypoints if s and pairing == "st" and s.map_keypoints else
               (kq if s and pairing == "ss" else keypoints))
