@@ -76,3 +76,41 @@ def test_compare_runtime_opencv_refuses_options_it_cannot_honour():
         compare.parse_model("a=asymloc-xfeat-s170k:runtime=opencv:subpixel=1")
     with pytest.raises(BadInput, match="runtime must be one of"):
         compare.parse_model("a=asymloc-xfeat-s170k:runtime=tflite")
+
+
+def test_the_documented_python_lines_localise_a_real_query(tmp_path, monkeypatch):
+    """docs/opencv.md's Python block, run as written on the boat pair (the map image 1,
+    the query image 2) with the teacher and the shipped student exported at 480x640:
+    the homography it estimates is the ground truth's within a few pixels."""
+    import os
+    import re
+    import shutil
+
+    import cv2
+
+    from asymloc_jax import cli
+    from asymloc_jax.deploy import export
+    from asymloc_jax.evaluation import metrics
+
+    _need_onnx_extra()
+    require_xfeat_weights()
+    boat = require_shared("data", "boat")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    text = open(os.path.join(root, "docs", "opencv.md")).read()
+    block = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    for model, name in (("xfeat", "xfeat.onnx"), ("asymloc-xfeat-s170k", "student.onnx")):
+        assert cli.run(export.main, argv=["--model", model, "--format", "opencv", "--size",
+                                          "480x640", "--out", str(tmp_path / name)]) == 0
+    shutil.copy(os.path.join(boat, "img1.pgm"), tmp_path / "map.png")
+    shutil.copy(os.path.join(boat, "img2.pgm"), tmp_path / "query.png")
+    monkeypatch.chdir(tmp_path)
+    ns = {}
+    exec(compile(block, "docs/opencv.md", "exec"), ns)  # noqa: S102
+    assert len(ns["matches"]) > 200
+    # ground truth at the 640x480 the block resized to: H_1to2 maps map -> query pixels
+    h, w = cv2.imread(os.path.join(boat, "img1.pgm"), 0).shape
+    S = np.diag([640 / w, 480 / h, 1.0])
+    H_gt = np.loadtxt(os.path.join(boat, "H1to2p"))
+    H_q_to_d = S @ np.linalg.inv(H_gt) @ np.linalg.inv(S)
+    err = metrics.corner_error(ns["H"], H_q_to_d, 640, 480)
+    assert err < 5.0
