@@ -162,6 +162,9 @@ def parser():
     c.add_argument("--shared", default=None,
                    help="the folder holding data/ (default: ../shared beside the "
                         "repository, else ./shared)")
+    c.add_argument("--images", default=None, metavar="DIR",
+                   help="with --bench val: the val protocol's synthetic pairs built from "
+                        "this folder of your own photos (one pair per image file)")
     c.add_argument("--teacher", default="xfeat", help="the map model (default XFeat)")
     c.add_argument("--keypoints", type=int, default=2048)
     c.add_argument("--ransac-orders", type=int, default=16,
@@ -246,7 +249,7 @@ def _compare_main(args):
                       orders=args.ransac_orders, pose_orders=args.pose_orders,
                       pose_threshold=args.pose_threshold,
                       seed=args.seed, baseline=args.baseline,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, images=args.images)
     print(compare.write(res, args.out), end="")
     return 0
 

@@ -23,7 +23,8 @@ teacher's map built with the model's map options, **ss** the model on both sides
 query options, single view). Benchmarks (`--bench`, evaluation/sets.py): `real` = the
 real planar sets (hpatches-sample, oxford-affine, boat; pooled) + Strecha relative pose
 (per scene, pooled); `val` = the 328 synthetic validation pairs; `planar` / `pose`
-either half of `real`.
+either half of `real`; `--bench val --images DIR` builds the val pairs from a folder of
+the user's own photos instead (one pair per image), to check a student on one's domain.
 
 Every image's features are extracted once per model and options and kept in `--cache`
 (one .npz per image, written atomically: an interrupted run resumes where it stopped).
@@ -199,7 +200,7 @@ def check_models(specs, teacher):
 
 def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048,
         orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
-        progress=True):
+        progress=True, images=None):
     """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
     that `markdown` renders and --out stores (see the module docstring). `baseline`:
     the label every model's st is also compared with, pair by pair."""
@@ -217,8 +218,8 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048
     if not (np.isfinite(pose_threshold) and pose_threshold > 0):
         raise BadInput(f"--pose-threshold must be a positive number of pixels, got "
                        f"{pose_threshold!r}")
+    bsets = sets.load(bench, shared, cache_dir, images=images)  # before any model loads
     check_models(specs, teacher)
-    bsets = sets.load(bench, shared, cache_dir)
     ex = _Extractors(cache_dir, teacher)
     tq = ex.get(teacher)
     work = [("tt", None)] + [(p, s) for s in specs for p in ("st", "ss")]
@@ -253,6 +254,7 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048
     bar.close()
     result = {
         "bench": bench,
+        "images": images,
         "protocol": {"keypoints": keypoints, "ransac_orders": orders,
                      "pose_ransac_orders": pose_orders,
                      "homography_ransac_px": 3.0, "pose_ransac_px": pose_threshold,

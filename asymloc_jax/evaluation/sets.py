@@ -13,6 +13,8 @@
 * **val** (the fast, low-noise check): one synthetic pair per `val` photo of
   `data/photos` (328 pairs, 240x320 crops under homographies of scale 0.7-1.0, tilt and
   rotation +-0.3 rad, seed 0), written once into `<cache_dir>/val-pairs`.
+* **images** (`--images DIR`): the val protocol on a folder of the user's own photos,
+  one pair per image file (`images_set`).
 
 Every image and ground-truth file is opened and checked when a set is loaded, before any
 model runs: a missing or unreadable image, a malformed pairs line or an unusable
@@ -192,16 +194,12 @@ def write_val_pairs(root, shared, seed=0):
                                     size=VAL_SIZE, seqs_per_image=1)
 
 
-def val_set(shared, cache_dir):
-    """The 328 synthetic validation pairs (see module docstring), written once."""
-    manifest = os.path.join(shared, "data", "photos", "MANIFEST.tsv")
-    if not os.path.isfile(manifest):
-        raise BadInput(f"val set: {manifest} does not exist (the shared photo corpus)")
-    root = os.path.join(cache_dir, "val-pairs")
-    done = os.path.join(root, "COMPLETE")
-    if not os.path.exists(done):
+def _written_once(root, write):
+    """`write(tmp)` into a temporary folder renamed to `root` when complete; a complete
+    `root` is kept as it is (an interrupted write is redone)."""
+    if not os.path.exists(os.path.join(root, "COMPLETE")):
         tmp = root + f".tmp{os.getpid()}"
-        write_val_pairs(tmp, shared)
+        write(tmp)
         with open(os.path.join(tmp, "COMPLETE"), "w") as f:
             f.write("complete\n")
         if os.path.exists(root):  # an interrupted earlier write
@@ -209,14 +207,64 @@ def val_set(shared, cache_dir):
 
             shutil.rmtree(root)
         os.replace(tmp, root)
+    return root
+
+
+def val_set(shared, cache_dir):
+    """The 328 synthetic validation pairs (see module docstring), written once."""
+    manifest = os.path.join(shared, "data", "photos", "MANIFEST.tsv")
+    if not os.path.isfile(manifest):
+        raise BadInput(f"val set: {manifest} does not exist (the shared photo corpus)")
+    root = _written_once(os.path.join(cache_dir, "val-pairs"),
+                         lambda tmp: write_val_pairs(tmp, shared))
     return planar_set("val", root)
 
 
-def load(bench, shared, cache_dir=None):
+def images_set(folder, cache_dir, seed=0):
+    """The val protocol on a user's own photos: one synthetic pair per image file below
+    `folder` (240x320 crops under the val homographies, seed 0), written once into
+    `<cache_dir>/images-<hash of the files' names, sizes and times>`. A missing or empty
+    folder, or a file that does not decode, is refused naming it before any model runs."""
+    import hashlib
+
+    from asymloc_jax import data
+
+    if not os.path.isdir(folder):
+        raise BadInput(f"--images {folder}: not a folder")
+    files = data.list_images(folder)
+    if not files:
+        raise BadInput(f"--images {folder}: no image files ({', '.join(data.IMAGE_EXTS)})")
+    imgs = []
+    for f in files:
+        try:
+            imgs.append(data.read_image(f))
+        except (ValueError, OSError) as e:
+            raise BadInput(f"--images {folder}: {f} cannot be read ({e})") from None
+    h = hashlib.sha256()
+    for f in files:
+        st = os.stat(f)
+        h.update(f"{os.path.relpath(f, folder)}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
+    names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}" for i, f in enumerate(files)]
+    root = _written_once(
+        os.path.join(cache_dir, f"images-{h.hexdigest()[:16]}"),
+        lambda tmp: hpatches.write_synthetic(tmp, imgs, names, pairs_per_seq=1, seed=seed,
+                                             size=VAL_SIZE, seqs_per_image=1))
+    return planar_set("images", root)
+
+
+def load(bench, shared, cache_dir=None, images=None):
     """The sets of one bench ("real" = "planar" + "pose", or "val") from the folder
-    `shared` (the project's ../shared); a missing folder is refused by name."""
+    `shared` (the project's ../shared); a missing folder is refused by name. `images`: a
+    folder of the user's photos, whose synthetic pairs replace val's (`images_set`)."""
     if bench not in BENCHES:
         raise BadInput(f"unknown --bench {bench!r}; choose from {', '.join(BENCHES)}")
+    if images is not None:
+        if bench != "val":
+            raise BadInput(f"--images builds val-protocol pairs; it needs --bench val, "
+                           f"not {bench}")
+        if cache_dir is None:
+            raise BadInput("--images needs a cache folder for its synthetic pairs")
+        return [images_set(images, cache_dir)]
     d = os.path.join(shared, "data")
     if not os.path.isdir(d):
         raise BadInput(f"--shared {shared}: no data/ folder (the real pairs live in "
