@@ -35,19 +35,22 @@ import numpy as np
 
 from asymloc_jax import cli, outputs
 from asymloc_jax.evaluation import metrics as evaluation
-from asymloc_jax.evaluation import hpatches
+from asymloc_jax.evaluation import hpatches, protocols
 from asymloc_jax.cli import BadInput
 
 
 def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480",
                   max_keypoints=4096, ransac_threshold=3.0, progress=True,
-                  db_keypoints=None, ransac_orders=1):
+                  db_keypoints=None, ransac_orders=1, estimator="ransac",
+                  thresholds=(1, 3, 5)):
     """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...], "failures": [...]}.
 
     The query side extracts `max_keypoints`, the map (db) side `db_keypoints` (default
     the same): a map built offline may keep more keypoints than a query can afford.
     `ransac_orders` > 1 averages every pair's homography metrics over that many orders
     of its matches (metrics.pair_eval: RANSAC's sampling noise averaged out).
+    `estimator` ("ransac" | "magsac") and `thresholds` (of acc@t / auc@t) come from a
+    named protocol (evaluation/protocols.py) when `evaluate hpatches --protocol` gives one.
 
     Every ground-truth file is read and checked before the first pair is matched (a bad
     one is refused naming it). A pair that fails later (e.g. an image that cannot be
@@ -72,7 +75,8 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
                 f1, fk = db.extract(i1, kd), query.extract(ik, kq)
             else:
                 f1, fk = query.extract(i1, kq), db.extract(ik, kd)
-            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold, ransac_orders)
+            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold, ransac_orders,
+                                     method=protocols.ESTIMATORS[estimator])
         except (ValueError, OSError) as e:
             failures.append({"seq": seq, "k": k, "error": f"{type(e).__name__}: {e}"})
             continue
@@ -81,7 +85,8 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
     for split in ("overall", "i", "v"):
         sel = [r for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
         if sel:
-            out[split] = {**evaluation.homography_summary(evaluation.pair_errors(sel)),
+            out[split] = {**evaluation.homography_summary(evaluation.pair_errors(sel),
+                                                          thresholds),
                           **evaluation.matching_summary(sel)}
     return out
 
@@ -95,7 +100,8 @@ def _models(sp, query_default="asymloc-xfeat-s170k"):
     sp.add_argument("--db-scales", default="1",
                     help="the map side's image scales, e.g. 1,0.7071,0.5,1.4142 (a "
                          "multi-scale map; the query stays single-scale)")
-    sp.add_argument("--max-keypoints", type=int, default=4096)
+    sp.add_argument("--max-keypoints", type=int, default=None,
+                    help="keypoints per image (default 4,096, or hpatches --protocol's)")
     sp.add_argument("--out", default=None, help="results JSON (written atomically)")
 
 
@@ -107,6 +113,11 @@ def parser():
     h = sub.add_parser("hpatches", help="homographies on HPatches-layout sequences")
     _models(h)
     h.add_argument("--data", required=True, help="HPatches-format folder")
+    h.add_argument("--protocol", default=None, choices=sorted(protocols.PROTOCOLS),
+                   help="a named protocol (evaluation/protocols.py): sets --resize, the "
+                        "keypoint budget (unless --max-keypoints), the estimator and the "
+                        "reported thresholds (xfeat: native, 4,096, MAGSAC++, MHA@3/5/7; "
+                        "silk: short side 480, AUC@1/3/5)")
     h.add_argument("--assign", choices=["random", "fixed"], default="random")
     h.add_argument("--seed", type=int, default=0)
     h.add_argument("--resize", default="short480", choices=["short480", "480x640", "none"])
@@ -166,7 +177,13 @@ def parser():
                    help="with --bench val: the val protocol's synthetic pairs built from "
                         "this folder of your own photos (one pair per image file)")
     c.add_argument("--teacher", default="xfeat", help="the map model (default XFeat)")
-    c.add_argument("--keypoints", type=int, default=2048)
+    c.add_argument("--protocol", default="asymloc", choices=["asymloc", "xfeat", "silk"],
+                   help="the homography protocol (evaluation/protocols.py): asymloc = "
+                        "native size, 2,048 keypoints, RANSAC, AUC@5 / acc@3 / MMA@3; "
+                        "xfeat = native, 4,096, MAGSAC++, MHA@3/5/7; silk = short side "
+                        "480, RANSAC, AUC@1/3/5")
+    c.add_argument("--keypoints", type=int, default=None,
+                   help="keypoints per image (default: the protocol's)")
     c.add_argument("--ransac-orders", type=int, default=16,
                    help="homographies: RANSAC runs per pair, each on another order of "
                         "its matches, averaged (OpenCV's sampling follows the order)")
@@ -249,7 +266,8 @@ def _compare_main(args):
                       orders=args.ransac_orders, pose_orders=args.pose_orders,
                       pose_threshold=args.pose_threshold,
                       seed=args.seed, baseline=args.baseline,
-                      progress=not args.no_progress, images=args.images)
+                      progress=not args.no_progress, images=args.images,
+                      protocol=args.protocol)
     print(compare.write(res, args.out), end="")
     return 0
 
@@ -262,6 +280,8 @@ def main(argv=None):
         return _diagnose_main(args)
     import asymloc_jax
 
+    if args.max_keypoints is None and not (args.benchmark == "hpatches" and args.protocol):
+        args.max_keypoints = 4096
     if args.out and os.path.isdir(args.out):
         raise BadInput(f"--out {args.out} is a folder; give a .json file path")
     if args.benchmark == "hpatches":  # every ground-truth file, before any model loads
@@ -322,10 +342,21 @@ def main(argv=None):
         if args.out:
             outputs.write_json(args.out, res)
         return 1 if res["failures"] else 0
+    kw = dict(resize=args.resize, max_keypoints=args.max_keypoints or 4096,
+              ransac_threshold=args.ransac_threshold)
+    thresholds = (1, 3, 5)
+    if args.protocol:
+        pr = protocols.get(args.protocol)
+        if args.resize != "short480" and (pr.short_side is None) != (args.resize == "none"):
+            raise BadInput(f"--resize {args.resize} contradicts --protocol {pr.name}")
+        kw = dict(resize="none" if pr.short_side is None else "short480",
+                  max_keypoints=args.max_keypoints or pr.keypoints,
+                  ransac_threshold=pr.ransac_px, estimator=pr.estimator)
+        thresholds = tuple(sorted({int(m[4:]) for m in pr.metrics if m[:4] in ("acc@", "auc@")}))
     res = hpatches_eval(q, d, args.data, assign=args.assign, seed=args.seed,
-                        resize=args.resize, max_keypoints=args.max_keypoints,
-                        ransac_threshold=args.ransac_threshold,
-                        db_keypoints=args.db_keypoints, ransac_orders=args.ransac_orders)
+                        db_keypoints=args.db_keypoints, ransac_orders=args.ransac_orders,
+                        thresholds=thresholds, **kw)
+    res["protocol"] = args.protocol
     res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
     res["ransac_orders"] = args.ransac_orders
     res["db_scales"] = list(db_scales)
@@ -334,8 +365,8 @@ def main(argv=None):
         if split in res:
             s = res[split]
             print(f"{split:8s} pairs={s['num_pairs']:4d} " + " ".join(
-                f"acc@{t}={s[f'acc@{t}']:.3f}" for t in (1, 3, 5)) + " " + " ".join(
-                f"auc@{t}={s[f'auc@{t}']:.3f}" for t in (1, 3, 5)))
+                f"acc@{t}={s[f'acc@{t}']:.3f}" for t in thresholds) + " " + " ".join(
+                f"auc@{t}={s[f'auc@{t}']:.3f}" for t in thresholds))
     for f in res["failures"]:
         print(f"failed {f['seq']} 1-{f['k']}: {f['error']}", file=sys.stderr)
     if args.out:

@@ -43,7 +43,7 @@ import numpy as np
 
 from asymloc_jax import outputs
 from asymloc_jax.cli import BadInput
-from asymloc_jax.evaluation import paired, sets
+from asymloc_jax.evaluation import paired, protocols, sets
 
 QUERY_OPTIONS = ("keypoints", "subpixel", "runtime")
 RUNTIMES = ("jax", "opencv")
@@ -198,15 +198,17 @@ def check_models(specs, teacher):
             raise BadInput(f"{where}: {name!r} does not resolve: {msg}") from None
 
 
-def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048,
+def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None,
         orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
-        progress=True, images=None):
+        progress=True, images=None, protocol="asymloc"):
     """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
     that `markdown` renders and --out stores (see the module docstring). `baseline`:
     the label every model's st is also compared with, pair by pair."""
     from tqdm import tqdm
 
     t0 = time.time()
+    proto = protocols.get(protocol)
+    keypoints = proto.keypoints if keypoints is None else keypoints
     cache_dir = cache_dir or default_cache()
     if baseline is not None and baseline not in [s.label for s in specs]:
         raise BadInput(f"--baseline {baseline!r} is not one of the --models labels "
@@ -246,7 +248,7 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048
                                           map_keypoints=kd, orders=orders,
                                           pose_orders=pose_orders,
                                           pose_threshold=pose_threshold, seed=seed,
-                                          progress=bar.update)
+                                          progress=bar.update, protocol=proto)
         if s is None:
             records["tt"] = recs
         else:
@@ -255,11 +257,17 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=2048
     result = {
         "bench": bench,
         "images": images,
-        "protocol": {"keypoints": keypoints, "ransac_orders": orders,
+        "protocol": {"name": proto.name, "keypoints": keypoints, "ransac_orders": orders,
                      "pose_ransac_orders": pose_orders,
-                     "homography_ransac_px": 3.0, "pose_ransac_px": pose_threshold,
+                     "homography_estimator": proto.estimator,
+                     "homography_ransac_px": proto.ransac_px,
+                     "pose_ransac_px": pose_threshold,
                      "assignment_seed": seed, "teacher": teacher,
-                     "resolution": "each image at its own size"},
+                     "resolution": "each image at its own size" if proto.short_side is None
+                     else f"short side {proto.short_side}",
+                     "planar_metrics": list(proto.metrics),
+                     "planar_headline": list(proto.headline),
+                     "source": proto.source},
         "sets": {b.name: {"kind": b.kind, "pairs": len(b.pairs)} for b in bsets},
         "models": {s.label: {"spec": s.describe(), **{
             k: (list(v) if isinstance(v, tuple) else v)
@@ -304,15 +312,17 @@ def tabulate(result, baseline=None):
             parts = list(dict.fromkeys(r[field] for r in select(recs["tt"], names)))
             if 1 < len(parts) <= 12:
                 gl += [(f"{name} {sc}", kind, names, sc) for sc in parts]
+    pm = _planar_metrics(result)
     for name, kind, names, scene in gl:
         tt = select(recs["tt"], names, scene)
-        metrics_ = paired.PLANAR_METRICS if kind == "planar" else paired.POSE_METRICS
-        summ[name] = {"teacher": {"tt": paired.summary(tt, kind)}}
+        metrics_ = pm if kind == "planar" else paired.POSE_METRICS
+        summ[name] = {"teacher": {"tt": paired.summary(tt, kind, pm)}}
         diffs[name] = {}
         for lb in labels:
             st = select(recs[lb]["st"], names, scene)
             ss = select(recs[lb]["ss"], names, scene)
-            summ[name][lb] = {"st": paired.summary(st, kind), "ss": paired.summary(ss, kind)}
+            summ[name][lb] = {"st": paired.summary(st, kind, pm),
+                              "ss": paired.summary(ss, kind, pm)}
             d = {"vs_tt": {m: paired.difference(st, tt, m) for m in metrics_},
                  "ss_vs_tt": {m: paired.difference(ss, tt, m) for m in metrics_}}
             if baseline and baseline != lb:
@@ -322,6 +332,17 @@ def tabulate(result, baseline=None):
     return {"summary": summ, "paired": diffs, "baseline": baseline}
 
 
+def _planar_metrics(result):
+    """The planar metrics a result reports (its protocol's; older results: asymloc's)."""
+    return tuple(result["protocol"].get("planar_metrics", paired.PLANAR_METRICS))
+
+
+def _headline(result, kind):
+    if kind == "planar":
+        return tuple(result["protocol"].get("planar_headline", HEADLINE["planar"]))
+    return HEADLINE[kind]
+
+
 def markdown(result):
     """The report: a headline table (st, share of tt, paired differences), then each
     set's / scene's metrics for tt, st and ss."""
@@ -329,10 +350,12 @@ def markdown(result):
     summ, diffs = result["summary"], result["paired"]
     labels = list(result["models"])
     p = result["protocol"]
-    lines = [f"# compare, bench {result['bench']}",
+    est = {"ransac": "OpenCV RANSAC", "magsac": "OpenCV MAGSAC++"}[
+        p.get("homography_estimator", "ransac")]
+    lines = [f"# compare, bench {result['bench']}, protocol {p.get('name', 'asymloc')}",
              "",
-             f"{p['keypoints']} keypoints per image, each image at its own size; MNN; "
-             f"homographies: OpenCV RANSAC {p['homography_ransac_px']:g} px, mean corner "
+             f"{p['keypoints']} keypoints per image, {p['resolution']}; MNN; "
+             f"homographies: {est} {p['homography_ransac_px']:g} px, mean corner "
              f"error; poses: essential matrix, RANSAC {p['pose_ransac_px']:g} px, "
              f"max(rotation, translation angle); every metric averaged over "
              f"{p['ransac_orders']} (homographies) / {p['pose_ransac_orders']} (poses) "
@@ -347,8 +370,9 @@ def markdown(result):
     pooled_ = [g for g in summ if g == "real planar, pooled"]
     head_groups = pooled_ + [g for g in summ if not _is_scene(g, summ) and (
         _kind(summ[g]) == "pose" or not pooled_)]
-    heads = [(g, m) for g in head_groups for m in HEADLINE[_kind(summ[g])]]
-    per_set = [(g, HEADLINE[_kind(summ[g])][0]) for g in summ if g not in head_groups]
+    heads = [(g, m) for g in head_groups for m in _headline(result, _kind(summ[g]))]
+    per_set = [(g, _headline(result, _kind(summ[g]))[0]) for g in summ
+               if g not in head_groups]
     for title, cols in (("Headline (st, share of tt)", heads),
                         ("Per set and scene (st, share of tt)", per_set)):
         if not cols:
@@ -378,7 +402,7 @@ def markdown(result):
         lines.append("")
     for g in summ:
         kind = _kind(summ[g])
-        ms = paired.PLANAR_METRICS if kind == "planar" else paired.POSE_METRICS
+        ms = _planar_metrics(result) if kind == "planar" else paired.POSE_METRICS
         extra = ("failures",) if kind == "pose" else ()
         n = summ[g]["teacher"]["tt"]["num_pairs"]
         lines += [f"## {g} ({n} pairs)", "",

@@ -22,13 +22,14 @@ import numpy as np
 from asymloc_jax import geometry, matching
 
 
-def estimate_homography(kpts0, kpts1, pairs, threshold=3.0):
-    """[3, 3] float64 or None (fewer than 4 matches, or RANSAC failed)."""
+def estimate_homography(kpts0, kpts1, pairs, threshold=3.0, method=cv2.RANSAC):
+    """[3, 3] float64 or None (fewer than 4 matches, or the estimate failed); `method`
+    an OpenCV robust estimator (cv2.RANSAC, cv2.USAC_MAGSAC)."""
     if len(pairs) < 4:
         return None
     try:
         H, _ = cv2.findHomography(kpts0[pairs[:, 0]].astype(np.float64),
-                                  kpts1[pairs[:, 1]].astype(np.float64), cv2.RANSAC,
+                                  kpts1[pairs[:, 1]].astype(np.float64), method,
                                   threshold)
     except cv2.error:
         return None
@@ -106,14 +107,15 @@ def match_orders(n, orders, seed=0):
     return np.stack([np.arange(n)] + [rng.permutation(n) for _ in range(int(orders) - 1)])
 
 
-def pair_eval(feats0, feats1, H_gt, size, ransac_threshold=3.0, ransac_orders=1, seed=0):
+def pair_eval(feats0, feats1, H_gt, size, ransac_threshold=3.0, ransac_orders=1, seed=0,
+              method=cv2.RANSAC):
     """features of image 0 and 1 (api dicts) -> {"error": corner error of the MNN+RANSAC
     estimate, "matches": MNN matches, "correct": those within 3 px under H_gt}; with
     ransac_orders = T > 1 also "errors": the T corner errors of RANSAC run on the
     matches in each of match_orders(M, T, seed) (errors[0] == error)."""
     pairs = matching.match_mnn_numpy(feats0["descriptors"], feats1["descriptors"])
     errors = [corner_error(estimate_homography(feats0["keypoints"], feats1["keypoints"],
-                                               pairs[order], ransac_threshold),
+                                               pairs[order], ransac_threshold, method),
                            H_gt, size[0], size[1])
               for order in match_orders(len(pairs), ransac_orders, seed)]
     out = {"error": errors[0], "matches": len(pairs),

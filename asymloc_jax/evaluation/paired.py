@@ -31,7 +31,7 @@ import os
 import numpy as np
 
 from asymloc_jax import data, matching
-from asymloc_jax.evaluation import metrics, pose
+from asymloc_jax.evaluation import metrics, pose, protocols
 
 PLANAR_METRICS = ("acc@1", "acc@3", "acc@5", "auc@5", "mma@3")
 POSE_METRICS = ("auc@5", "auc@10", "auc@20")
@@ -45,15 +45,22 @@ def assignment(n, seed=0):
     return [bool(rng.integers(2)) for _ in range(n)]
 
 
-def _features(query, db, path_a, path_b, db_first, kq, kd):
+def _features(query, db, path_a, path_b, db_first, kq, kd, short_side=None):
+    """(features of a, features of b, S_a, S_b): S maps each original image's pixels to
+    those of the image extracted (identity unless short_side resizes them)."""
     a, b = data.read_image(path_a), data.read_image(path_b)
+    S_a = S_b = np.eye(3)
+    if short_side:
+        a, S_a = protocols.resize_short_side(a, short_side)
+        b, S_b = protocols.resize_short_side(b, short_side)
     if db_first:
-        return db.extract(a, kd), query.extract(b, kq)
-    return query.extract(a, kq), db.extract(b, kd)
+        return db.extract(a, kd), query.extract(b, kq), S_a, S_b
+    return query.extract(a, kq), db.extract(b, kd), S_a, S_b
 
 
-def planar_record(fa, fb, H, size, orders, ransac_threshold=3.0):
-    r = metrics.pair_eval(fa, fb, H, size, ransac_threshold, ransac_orders=orders)
+def planar_record(fa, fb, H, size, orders, ransac_threshold=3.0, estimator="ransac"):
+    r = metrics.pair_eval(fa, fb, H, size, ransac_threshold, ransac_orders=orders,
+                          method=protocols.ESTIMATORS[estimator])
     r.setdefault("errors", [r["error"]])
     return r
 
@@ -82,22 +89,27 @@ def _pool():
 
 
 def run_set(query, db, bset, *, query_keypoints=2048, map_keypoints=2048, orders=16,
-            pose_orders=4, pose_threshold=1.0, seed=0, progress=None):
+            pose_orders=4, pose_threshold=1.0, seed=0, progress=None, protocol=None):
     """Records of one pairing on one set (see the module docstring): homographies over
     `orders` RANSAC orders, poses over `pose_orders`. `progress` is called once per
-    pair (a tqdm's update, or None)."""
+    pair (a tqdm's update, or None). `protocol` (protocols.Protocol, default `asymloc`)
+    sets the planar pairs' resize and estimator; the ground truth follows the resize."""
+    protocol = protocol or protocols.PROTOCOLS["asymloc"]
     assign = assignment(len(bset.pairs), seed)
     out = []
     for p, db_first in zip(bset.pairs, assign):
         if bset.kind == "planar":
-            fa, fb = _features(query, db, p.path1, p.pathk, db_first, query_keypoints,
-                               map_keypoints)
+            fa, fb, S_a, S_b = _features(query, db, p.path1, p.pathk, db_first,
+                                         query_keypoints, map_keypoints,
+                                         protocol.short_side)
             size = tuple(int(v) for v in fa["image_size"])
-            r = {"seq": p.seq, "k": p.k, **planar_record(fa, fb, p.H, size, orders)}
+            H = S_b @ p.H @ np.linalg.inv(S_a)
+            r = {"seq": p.seq, "k": p.k, **planar_record(
+                fa, fb, H, size, orders, protocol.ransac_px, protocol.estimator)}
             r["db_image"] = 1 if db_first else p.k
         else:
-            fa, fb = _features(query, db, p.path0, p.path1, db_first, query_keypoints,
-                               map_keypoints)
+            fa, fb, _, _ = _features(query, db, p.path0, p.path1, db_first,
+                                     query_keypoints, map_keypoints)
             r = {"scene": p.scene, "name0": p.name0, "name1": p.name1,
                  **pose_record(fa, fb, p, pose_orders, pose_threshold)}
             r["db_image"] = 0 if db_first else 1
@@ -114,17 +126,18 @@ def values(records, metric):
     return metrics.per_pair_values(records, metric)
 
 
-def summary(records, kind):
-    """A set's metrics from its records: planar {acc@1/3/5, auc@5 (trapezoid AUC of the
-    pooled N x T corner errors, the protocol's), mma@3, mma@3_se, matches, num_pairs};
-    pose {auc@5/10/20 (the same over the pose errors), failures (share of the N x T
-    estimates that failed), matches, num_pairs}."""
+def summary(records, kind, planar_metrics=PLANAR_METRICS):
+    """A set's metrics from its records: planar {each of `planar_metrics`: acc@T over
+    the pooled N x T corner errors, auc@T their trapezoid AUC (the protocol's); mma@3,
+    mma@3_se, matches, num_pairs}; pose {auc@5/10/20 (the same over the pose errors),
+    failures (share of the N x T estimates that failed), matches, num_pairs}."""
     errors = metrics.pair_errors(records)
     if kind == "planar":
-        out = metrics.homography_summary(errors, (1, 3, 5))
+        ts = sorted({int(m[4:]) for m in planar_metrics if m[:4] in ("acc@", "auc@")})
+        full = metrics.homography_summary(errors, tuple(ts))
+        out = {m: full[m] for m in planar_metrics if m in full}
+        out["num_pairs"] = full["num_pairs"]
         out.update(metrics.matching_summary(records))
-        out.pop("auc@1", None)
-        out.pop("auc@3", None)
         return out
     auc = metrics.error_auc(errors.reshape(-1), (5, 10, 20))
     return {**{f"auc@{t}": v for t, v in auc.items()},
