@@ -2,7 +2,7 @@
 students through their ONNX exports (ONNX Runtime, 1 and 2 threads), beside the JAX
 forward and `extract` end to end (image in, keypoints out), at 480x640, batch 1.
 
-    python benchmarks/deployed.py [--models xfeat,asymloc-xfeat-s170k,...] [--rounds 30]
+    python -m benchmarks.deployed [--models xfeat,asymloc-xfeat-s170k,...] [--rounds 30]
                                   [--keypoints 2048] [--runtimes jax,onnxruntime,litert]
                                   [--json-out FILE]
 
@@ -34,13 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import asymloc_jax  # noqa: E402
-from asymloc_jax import data  # noqa: E402
-from asymloc_jax.deploy import export  # noqa: E402
-from asymloc_jax.models import presets as models  # noqa: E402
-from benchmarks.common import header  # noqa: E402
-from benchmarks.models import interleaved  # noqa: E402
+import asymloc_jax
+from asymloc_jax import data
+from asymloc_jax.deploy import export
+from asymloc_jax.models import presets
+from benchmarks.common import header
+from benchmarks.models import interleaved
 
 MODELS = "xfeat,asymloc-xfeat-s170k,asymloc-xfeat-s100k,asymloc-xfeat-s50k"
 H, W = 480, 640
@@ -146,7 +145,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for n in names:
             ext_info = asymloc_jax.load_extractor(src[n]).info
-            gmacs[n] = models.stats(ext_info["preset"])["gmacs_480x640"]
+            gmacs[n] = presets.stats(ext_info["preset"])["gmacs_480x640"]
             for rt, fn in runners(src[n], tmp, image, a.keypoints, families).items():
                 fns[(n, rt)] = (fn, ())
         times = interleaved(fns, a.rounds)

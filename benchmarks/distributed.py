@@ -1,7 +1,7 @@
 """Step time of the same training as 1 process x 4 emulated CPU devices and as
 2 processes x 2 (gloo collectives between the processes), on one machine.
 
-    python benchmarks/distributed.py [--steps 40] [--crop 128] [--batch 4]
+    python -m benchmarks.distributed [--steps 40] [--crop 128] [--batch 4]
 
 Context only: on one CPU both layouts share the same cores, so the ratio shows the cost
 of the cross-process collectives and the per-process input pipelines, not a speed-up.
@@ -19,9 +19,9 @@ import sys
 import tempfile
 import time
 
+from benchmarks.common import header
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from benchmarks.common import header  # noqa: E402
 
 
 def launch(workdir, processes, devices, args):

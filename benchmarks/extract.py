@@ -2,21 +2,19 @@
 the teacher, every shipped student, and the student presets given (presets without
 shipped weights run with random weights, which only matters through NMS survivors).
 
-    python benchmarks/extract.py [--models xfeat,xfeat-s100k,xfeat-s50k] [--n 16]
+    python -m benchmarks.extract [--models xfeat,xfeat-s100k,xfeat-s50k] [--n 16]
 """
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import asymloc_jax  # noqa: E402
-from asymloc_jax import data  # noqa: E402
-from asymloc_jax.models import presets as models  # noqa: E402
-from benchmarks.common import header  # noqa: E402
+import asymloc_jax
+from asymloc_jax import data
+from asymloc_jax.models import presets
+from benchmarks.common import header
 
 
 def images(n):
@@ -50,7 +48,7 @@ def main():
             for i in range(0, a.n, bs):
                 ext.extract_batch(imgs[i:i + bs])
             rate = a.n / (time.perf_counter() - t)
-            print(f"| {name} | {models.stats(ext.info['preset'])['params']:,} | {bs} | "
+            print(f"| {name} | {presets.stats(ext.info['preset'])['params']:,} | {bs} | "
                   f"{rate:.1f} |")
 
 

@@ -3,11 +3,10 @@ N = 4096, D = 64 with the split descriptor threshold tau_desc = 0, as a ratio to
 paper's single threshold in the same run), and the blocked SiLK loss on a 146x146 map
 (21,316 positions); peak memory of each run measured in a fresh process.
 
-    python benchmarks/losses.py            # every case
-    python benchmarks/losses.py asymloc    # only the cases whose kind starts so
+    python -m benchmarks.losses            # every case
+    python -m benchmarks.losses asymloc    # only the cases whose kind starts so
 """
 
-import os
 import subprocess
 import sys
 
@@ -15,9 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import baselines, losses  # noqa: E402
-from benchmarks.common import header, peak_rss_mb, timeit  # noqa: E402
+from asymloc_jax import baselines, losses
+from benchmarks.common import header, peak_rss_mb, timeit
 
 
 def feats(rng, n, d):

@@ -1,7 +1,7 @@
 """MNN matching speed as a ratio to one matmul desc0 @ desc1.T of the same size (same run).
 
-    python benchmarks/matching.py            # N = M = 4096 (D 64, 128) and 20000 (blocked)
-    python benchmarks/matching.py --host     # the host helper over pairs of varying size
+    python -m benchmarks.matching            # N = M = 4096 (D 64, 128) and 20000 (blocked)
+    python -m benchmarks.matching --host     # the host helper over pairs of varying size
 
 `--host` matches 40 pairs whose keypoint counts vary (1,500-2,048 per image, D 64, as
 after a threshold on XFeat's top 2048) with `match_mnn_numpy`, which pads to row buckets,
@@ -12,7 +12,6 @@ process's memory-map growth (each program keeps its maps; vm.max_map_count is 65
 
 import argparse
 import functools
-import os
 import subprocess
 import sys
 
@@ -20,9 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import matching  # noqa: E402
-from benchmarks.common import header, peak_rss_mb, timeit  # noqa: E402
+from asymloc_jax import matching
+from benchmarks.common import header, peak_rss_mb, timeit
 
 
 def naive(d0, d1):

@@ -1,7 +1,7 @@
 """Forward latency of presets at 480x640, batch 1, measured in interleaved rounds, against
 their GMACs; and, for the XFeat family, a per-layer breakdown of where the time goes.
 
-    python benchmarks/models.py [--presets xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k]
+    python -m benchmarks.models [--presets xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k]
                                 [--rounds 40] [--breakdown] [--floor] [--json-out FILE]
 
 Every preset is compiled first; then each round times every preset once, in turn, so a
@@ -23,19 +23,16 @@ practical floor for an XFeat-family student's share on the machine it runs on.
 
 import argparse
 import json
-import os
 import statistics
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax.models import presets as models  # noqa: E402
-from asymloc_jax.nets.layers import count_macs  # noqa: E402
-from benchmarks.common import header  # noqa: E402
+from asymloc_jax.models import presets
+from asymloc_jax.nets.layers import count_macs
+from benchmarks.common import header
 
 XFEAT = "xfeat,xfeat-s170k,xfeat-s100k,xfeat-s50k"
 FLOOR = dict(block1=(4,), stem="s2d", stem_convs=0, block2_layers=0, block3=4, block5=4,
@@ -68,7 +65,7 @@ def layers_of(name, v, x):
 
     from asymloc_jax.nets.xfeat import BasicLayer
 
-    net, _ = models.build(name)
+    net, _ = presets.build(name)
     found = []
 
     def spy(next_fun, args, kwargs, context):
@@ -120,11 +117,11 @@ def main():
     x = jnp.zeros((1, h, w, 1), jnp.float32)
     fns, macs, vs, params = {}, {}, {}, {}
     for n in names:
-        net, _ = models.build(n)
-        vs[n] = models.init_variables(n)
+        net, _ = presets.build(n)
+        vs[n] = presets.init_variables(n)
         fns[n] = (jax.jit(net.apply), (vs[n], x))
         macs[n] = count_macs(net, vs[n], x.shape)
-        params[n] = models.stats(n)["params"]
+        params[n] = presets.stats(n)["params"]
     if a.floor:
         from asymloc_jax.nets.layers import param_count
         from asymloc_jax.nets.xfeat import XFeatNet
@@ -150,7 +147,7 @@ def main():
               f" | {share:.2f} | {gshare:.2f} | {share / gshare:.2f} |")
     if a.breakdown:
         for n in names:
-            if models.get_preset(n).family != "xfeat":
+            if presets.get_preset(n).family != "xfeat":
                 continue
             rows = breakdown(n, vs[n], x, max(5, a.rounds // 4))
             total = lat[n]

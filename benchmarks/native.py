@@ -2,7 +2,7 @@
 what it and the CPU glue formulations (`fast_glue`) buy the XFeat forward, in
 interleaved rounds (medians; each case's ratio to XLA is the median of per-round ratios).
 
-    python benchmarks/native.py [--rounds 40]
+    python -m benchmarks.native [--rounds 40]
 
 1. Per layer: `native.small_conv` vs `lax.conv_general_dilated` on the 3x3 shapes the
    teacher and the shipped students have, batch 1.
@@ -12,19 +12,16 @@ interleaved rounds (medians; each case's ratio to XLA is the median of per-round
 """
 
 import argparse
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax.models import xfeat  # noqa: E402
-from asymloc_jax.nets import native  # noqa: E402
-from asymloc_jax.nets.xfeat import XFeatNet  # noqa: E402
-from benchmarks.common import header  # noqa: E402
-from benchmarks.models import interleaved  # noqa: E402
+from asymloc_jax.models import xfeat
+from asymloc_jax.nets import native
+from asymloc_jax.nets.xfeat import XFeatNet
+from benchmarks.common import header
+from benchmarks.models import interleaved
 
 # (H, W, Cin, Cout, stride, where)
 SHAPES = [(480, 640, 4, 8, 2, "XFeat block1_1"), (240, 320, 8, 8, 1, "XFeat block1_2"),

@@ -1,6 +1,6 @@
 """Pairs made on the host (before) against pairs made on the device (now), same run.
 
-    python benchmarks/pairs.py [--before 93252d2^] [--batches 12]
+    python -m benchmarks.pairs [--before 93252d2^] [--batches 12]
 
 Before: the data module of git revision --before (the host path: crop, H through a JAX
 call, cv2 warps, NumPy photometric augmentation in threads; loaded from git, not kept in
@@ -18,20 +18,19 @@ import argparse
 import importlib.util
 import os
 import subprocess
-import sys
 import tempfile
 import time
 
 import jax
 
+from asymloc_jax import data
+from asymloc_jax.models import presets
+from asymloc_jax.models import xfeat
+from asymloc_jax.train import config_lib, sharding
+from asymloc_jax.train import train_step as ts
+from benchmarks.common import header
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from asymloc_jax import data  # noqa: E402
-from asymloc_jax.models import presets as models  # noqa: E402
-from asymloc_jax.models import xfeat  # noqa: E402
-from asymloc_jax.train import config_lib, sharding  # noqa: E402
-from asymloc_jax.train import train_step as ts  # noqa: E402
-from benchmarks.common import header  # noqa: E402
 
 
 def old_data(rev):
@@ -74,8 +73,8 @@ def case(before, crop, bs, batches):
     new = lambda s: data.make_crops(src, 0, s, bs, crop)  # noqa: E731
     host = (per_pair_ms(old, batches, bs), per_pair_ms(new, batches, bs))
     loader = (loader_rate(old, batches, bs), loader_rate(new, batches, bs))
-    net, fam = models.build("xfeat-s170k")
-    tnet, _ = models.build("xfeat")
+    net, fam = presets.build("xfeat-s170k")
+    tnet, _ = presets.build("xfeat")
     tx = ts.make_optimizer(cfg.opt)
     mesh = sharding.make_mesh()
     tv = sharding.replicate(xfeat.pretrained_variables(), mesh)
@@ -84,7 +83,7 @@ def case(before, crop, bs, batches):
         fn, _ = ts.jit_train_step(student_net=net, teacher_net=tnet, family=fam, tx=tx,
                                   loss_cfg=cfg.loss, mesh=mesh, data_cfg=dcfg)
         state = sharding.replicate(ts.create_train_state(
-            models.init_variables("xfeat-s170k"), tx, 0), mesh)
+            presets.init_variables("xfeat-s170k"), tx, 0), mesh)
         bl = [sharding.shard_batch(make(s), mesh) for s in range(batches)]
         for b in bl[:2]:
             state, m = fn(state, tv, b)

@@ -1,6 +1,6 @@
 """The host input pipeline on a COCO-sized folder: crops/s and peak memory.
 
-    python benchmarks/pipeline.py [--images 20000] [--steps 300] [--batch 8] [--crop 256]
+    python -m benchmarks.pipeline [--images 20000] [--steps 300] [--batch 8] [--crop 256]
                                   [--folder DIR]
 
 Generates (once, into --folder or a temporary folder) `--images` random-texture JPEGs of
@@ -27,9 +27,9 @@ import time
 
 import numpy as np
 
+from benchmarks.common import header, peak_rss_mb
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from benchmarks.common import header, peak_rss_mb  # noqa: E402
 
 LOADERS = ("threads", "threads-nocache", "grain-threads", "grain-procs")
 

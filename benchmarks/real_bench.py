@@ -1,6 +1,6 @@
 r"""The whole real benchmark (planar + Strecha pose) for three models, empty cache.
 
-    python benchmarks/real_bench.py [--models a=asymloc-xfeat-s170k b=csd-xfeat-s170k \
+    python -m benchmarks.real_bench [--models a=asymloc-xfeat-s170k b=csd-xfeat-s170k \
         c=asymloc-xfeat-s50k] [--shared ../shared]
 
 Runs `evaluate compare --bench real` in-process with a fresh temporary feature cache
@@ -12,16 +12,14 @@ at most 600 s with the empty cache on the project's 2-core machine.
 """
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import numpy as np  # noqa: E402
+import numpy as np
 
-from benchmarks.common import header, peak_rss_mb  # noqa: E402
+from benchmarks.common import header, peak_rss_mb
 
 
 def main(argv=None):

@@ -1,12 +1,12 @@
 """Training throughput (pairs/s) and peak memory of the jitted train step, and the input
 pipeline's pairs/s (it must be at least 3x what the step consumes).
 
-    python benchmarks/train_step.py        # (a) xfeat -> xfeat-s170k, 128x128, batch 4
+    python -m benchmarks.train_step        # (a) xfeat -> xfeat-s170k, 128x128, batch 4
                                            #     (the Table-1 chain's first phase)
                                            # (b) the same at 256x256, batch 8
                                            # (c) silk -> silk-s130k, 164x164 crops, batch 1
-    python benchmarks/train_step.py --breakdown [--rounds 10]
-    python benchmarks/train_step.py --against REV [--repeats 3] [--rounds 5]
+    python -m benchmarks.train_step --breakdown [--rounds 10]
+    python -m benchmarks.train_step --against REV [--repeats 3] [--rounds 5]
 
 `--breakdown`: one step of the Table-1 chain (the 0.17M latency stem `xfeat-s170k-s2d`,
 128x128 batch 4 with 512 loss positions and 256x256 batch 2 with 1,024, as
@@ -33,13 +33,12 @@ import time
 
 import jax
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax import data  # noqa: E402
-from asymloc_jax.train import config_lib  # noqa: E402
-from asymloc_jax.models import presets as models  # noqa: E402
-from asymloc_jax.train import sharding  # noqa: E402
-from asymloc_jax.train import train_step as ts  # noqa: E402
-from benchmarks.common import header, peak_rss_mb  # noqa: E402
+from asymloc_jax import data
+from asymloc_jax.train import config_lib
+from asymloc_jax.models import presets
+from asymloc_jax.train import sharding
+from asymloc_jax.train import train_step as ts
+from benchmarks.common import header, peak_rss_mb
 
 CASES = {"xfeat128": ("experiments/xfeat.py", "xfeat", "xfeat-s170k", (128, 128), 4),
          "xfeat": ("experiments/xfeat.py", "xfeat", "xfeat-s170k", (256, 256), 8),
@@ -51,15 +50,15 @@ def run_case(name, steps=6):
     cfg, _ = config_lib.load_config(path)
     with cfg.unlocked():
         cfg.data.crop, cfg.data.batch_size = crop, bs
-    net, fam = models.build(student)
-    tnet, _ = models.build(teacher)
+    net, fam = presets.build(student)
+    tnet, _ = presets.build(teacher)
     if teacher == "xfeat":
         from asymloc_jax.models import xfeat
         tvars = xfeat.pretrained_variables()
     else:
-        tvars = models.init_variables(teacher)
+        tvars = presets.init_variables(teacher)
     tx = ts.make_optimizer(cfg.opt)
-    state = ts.create_train_state(models.init_variables(student), tx, 0)
+    state = ts.create_train_state(presets.init_variables(student), tx, 0)
     mesh = sharding.make_mesh()
     # the step exactly as the trainer builds it (replicated state and teacher,
     # out_shardings, donation), so no call after the first compiles again
@@ -117,13 +116,13 @@ def breakdown_case(crop, bs, method, rounds):
             cfg.loss.num_positions = 1024
         if method == "asymloc":
             cfg.loss.tau_desc = 0.0
-    net, fam = models.build("xfeat-s170k-s2d")
-    tnet, _ = models.build("xfeat")
+    net, fam = presets.build("xfeat-s170k-s2d")
+    tnet, _ = presets.build("xfeat")
     plain = {"native_convs": "xla", "fast_glue": False}
     net_x, tnet_x = net.clone(**plain), tnet.clone(**plain)
     tvars = xfeat.pretrained_variables()
     tx = ts.make_optimizer(cfg.opt)
-    state = ts.create_train_state(models.init_variables("xfeat-s170k-s2d"), tx, 0)
+    state = ts.create_train_state(presets.init_variables("xfeat-s170k-s2d"), tx, 0)
     src = data.ImageSource(None, "train")
     crops = jnp.asarray(data.make_crops(src, 0, 0, bs, crop)["crop"])
     key = jax.random.wrap_key_data(state.rng)
@@ -251,7 +250,6 @@ def breakdown(rounds):
 
 _CHILD = """
 import json, sys
-sys.path.insert(0, {root!r})
 from benchmarks import train_step as b
 print("RESULT " + json.dumps({{f"{{c[0]}}x{{c[1]}} b{{bs}} {{m}}": {{k: v[0] for k, v in
       b.breakdown_case(c, bs, m, {rounds}).items()}} for c, bs, m in {cases!r}}}))

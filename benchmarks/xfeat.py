@@ -2,13 +2,12 @@
 model in the same run (when torch is installed: pip install torch==2.13.0; otherwise the
 PyTorch rows are skipped). Single image and a batch of 8; backbone alone too.
 
-    python benchmarks/xfeat.py
+    python -m benchmarks.xfeat
 """
 
 import contextlib
 import functools
 import importlib.util
-import os
 import sys
 import time
 import types
@@ -17,11 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax.models import xfeat  # noqa: E402
-from asymloc_jax.nets import native  # noqa: E402
-from asymloc_jax.nets.xfeat import XFeatNet  # noqa: E402
-from benchmarks.common import header  # noqa: E402
+from asymloc_jax.models import xfeat
+from asymloc_jax.nets import native
+from asymloc_jax.nets.xfeat import XFeatNet
+from benchmarks.common import header
 
 
 def torch_model():

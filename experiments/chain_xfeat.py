@@ -2,10 +2,10 @@ r"""The Table-1 chain on the shared corpus in one command: a 0.17M XFeat-family 
 distilled from the frozen XFeat teacher for 12,000 steps at 128x128 (batch 4), then
 2,000 more at 256x256 (batch 2, 1,024 positions) started from the first phase's student.
 
-    python experiments/chain_xfeat.py --workdir runs/x                 # AsymLoc, tau_desc = 0
-    python experiments/chain_xfeat.py --workdir runs/c --method csd --seed 1
-    python experiments/chain_xfeat.py --workdir runs/k --set loss.lambda_kd=0   # an ablation arm
-    python experiments/chain_xfeat.py --workdir runs/p --student xfeat-s170k-s2d --dry-run
+    python -m experiments.chain_xfeat --workdir runs/x                 # AsymLoc, tau_desc = 0
+    python -m experiments.chain_xfeat --workdir runs/c --method csd --seed 1
+    python -m experiments.chain_xfeat --workdir runs/k --set loss.lambda_kd=0   # an ablation arm
+    python -m experiments.chain_xfeat --workdir runs/p --student xfeat-s170k-s2d --dry-run
 
 Phase 1 trains into `<workdir>_12k`, phase 2 into `<workdir>_14k` (the names follow the
 cumulative steps, `--steps 12000,2000`). Each phase is one `python -m asymloc_jax.train`
@@ -26,11 +26,11 @@ import shlex
 import subprocess
 import sys
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from asymloc_jax import data  # noqa: E402
-from asymloc_jax.train.chain import (  # noqa: E402, F401 (CONFIG, phase_dir: for tests)
+from asymloc_jax import data
+from asymloc_jax.train.chain import (  # noqa: F401 (CONFIG, phase_dir: for tests)
     CONFIG, DEFAULT_PHOTOS, check_keys, commands, parse_sets, phase_dir)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def main(argv=None):

@@ -1,9 +1,9 @@
 r"""Learning curves: the Table-1 chain at 1x, 2x, 4x and 8x its budget (RESULTS.md, Is
 the gap the budget?), one first-phase run extended rather than four from scratch.
 
-    python experiments/curve_xfeat.py --workdir runs/curve_asymloc
-    python experiments/curve_xfeat.py --workdir runs/curve_csd --method csd
-    python experiments/curve_xfeat.py --workdir runs/c --multiples 1,2 --dry-run
+    python -m experiments.curve_xfeat --workdir runs/curve_asymloc
+    python -m experiments.curve_xfeat --workdir runs/curve_csd --method csd
+    python -m experiments.curve_xfeat --workdir runs/c --multiples 1,2 --dry-run
 
 For each multiple m (in order): phase 1 trains to m x 12,000 steps at 128x128 in
 `<workdir>_<12m>k`, which starts as a copy of the previous multiple's phase-1 workdir
@@ -31,10 +31,10 @@ import shlex
 import subprocess
 import sys
 
+from asymloc_jax import data
+from asymloc_jax.train import chain
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from asymloc_jax import data  # noqa: E402
-from asymloc_jax.train import chain  # noqa: E402
 
 
 def earlier_first_phase(workdir, first, base=12000):

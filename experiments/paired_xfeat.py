@@ -1,6 +1,6 @@
 r"""Paired comparison of trained students on the same held-out pairs.
 
-    python experiments/paired_xfeat.py --students csd=runs/w/method=csd \
+    python -m experiments.paired_xfeat --students csd=runs/w/method=csd \
         asymloc=runs/w/method=asymloc [--baseline csd[:ss]] [--pairing st] [--seqs-per-image 4]
 
 Every student is evaluated on the same pairs with the same teacher/student assignment
@@ -25,7 +25,7 @@ photos; `--photos val` on one pair per `val` photo of ../shared/data/photos (328
 protocol. `--groups asymloc=a0,a1 csd=c0,c1 --group-baseline csd` adds a table of methods
 over seeds (students named by their labels, one per seed, in the same seed order in
 every group): each group's seed-mean acc@3 / AUC@5 / MMA@3 with the seeds' spread, and
-its difference from the baseline group pair by pair (evaluation.seed_group_difference:
+its difference from the baseline group pair by pair (metrics.seed_group_difference:
 paired s.e. over the pairs, the same-seed differences, whether they agree in sign).
 `--baseline a --twin a1` (a1: a's recipe at another seed) adds the ablation verdicts:
 each student above, below or level with a on AUC@5 and MMA@3, a difference counting
@@ -47,15 +47,14 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import asymloc_jax  # noqa: E402
-from asymloc_jax.evaluation.studies import compare, photo_of  # noqa: E402
-from asymloc_jax.evaluation import studies  # noqa: E402
-from asymloc_jax import data, outputs  # noqa: E402
-from asymloc_jax.evaluation import metrics as evaluation  # noqa: E402
-from asymloc_jax.evaluation import report  # noqa: E402
-from asymloc_jax.models import shipped  # noqa: E402
-from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
+import asymloc_jax
+from asymloc_jax.evaluation.studies import compare, photo_of
+from asymloc_jax.evaluation import studies
+from asymloc_jax import data, outputs
+from asymloc_jax.evaluation import metrics
+from asymloc_jax.evaluation import report
+from asymloc_jax.models import shipped
+from asymloc_jax.deploy.feature_cache import CachedExtractor
 
 OTHER = {"st": "ss", "ss": "st"}  # a pairing's counterpart for the own-use comparison
 
@@ -148,7 +147,7 @@ def group_table(records, groups, baseline):
             if [(x["seq"], x["k"]) for x in r] != [(x["seq"], x["k"]) for x in recs[0]]:
                 raise ValueError(f"--groups {name}: its students were not evaluated on "
                                  "the same pairs")
-        return np.stack([evaluation.per_pair_values(r, m) for r in recs])
+        return np.stack([metrics.per_pair_values(r, m) for r in recs])
     head = " | ".join(f"{m} (+- seeds)" for m in GROUP_METRICS)
     dhead = " | ".join(f"d {m} (+- paired s.e.; per seed)" for m in GROUP_METRICS)
     lines = [f"| method | seeds | {head} | compared with | {dhead} |",
@@ -158,7 +157,7 @@ def group_table(records, groups, baseline):
         for m in GROUP_METRICS:
             v = values(name, m)
             ref = values(baseline, m) if baseline and name != baseline else v
-            g = evaluation.seed_group_difference(v, ref)
+            g = metrics.seed_group_difference(v, ref)
             cells.append(f"{v.mean():.3f} +- {g['a_spread']:.3f}")
             if baseline and name != baseline:
                 per = ", ".join(f"{p:+.3f}" for p in g["per_seed"])
@@ -173,12 +172,12 @@ def group_table(records, groups, baseline):
 ABLATION_METRICS = ("auc@5", "mma@3")
 
 
-def ablation_table(records, baseline, twin=None, metrics=ABLATION_METRICS, twin_diffs=None):
+def ablation_table(records, baseline, twin=None, names=ABLATION_METRICS, twin_diffs=None):
     """records {label: per-pair records}, baseline: the reference recipe's label, twin:
     the label of the same recipe at another seed, or None with `twin_diffs` {metric:
     diff}, that twin's difference recorded earlier (an ablation record's) -> (markdown,
     arms, twin_diffs): each other student's paired difference from the baseline on
-    `metrics` with its verdict (evaluation.ablation_verdict: above / below only beyond
+    `names` (metrics) with its verdict (metrics.ablation_verdict: above / below only beyond
     two paired s.e. and the twin's own difference), arms [(label, {metric: (diff, se)})]
     and twin_diffs {metric: diff} for report.ablation_figure."""
     if (twin is None) == (twin_diffs is None):
@@ -195,36 +194,36 @@ def ablation_table(records, baseline, twin=None, metrics=ABLATION_METRICS, twin_
     if not diffs:
         raise ValueError("ablation_table: no arm besides the --baseline")
     if twin is not None:
-        twin_diffs = {m: diffs[twin][m]["diff"] for m in metrics}
-    missing = [m for m in metrics if m not in twin_diffs]
+        twin_diffs = {m: diffs[twin][m]["diff"] for m in names}
+    missing = [m for m in names if m not in twin_diffs]
     if missing:
         raise ValueError(f"ablation_table: the recorded twin has no {missing}")
-    ref = reference_values(records[baseline], metrics)
-    head = " | ".join(f"{m} | d {m} (+- paired s.e.) | verdict" for m in metrics)
-    lines = [f"| arm | {head} |", "|---|" + "---|---|---|" * len(metrics),
+    ref = reference_values(records[baseline], names)
+    head = " | ".join(f"{m} | d {m} (+- paired s.e.) | verdict" for m in names)
+    lines = [f"| arm | {head} |", "|---|" + "---|---|---|" * len(names),
              f"| {baseline} (reference) | " + " | ".join(
-                 f"{ref[m]:.3f} | - | -" for m in metrics) + " |"]
+                 f"{ref[m]:.3f} | - | -" for m in names) + " |"]
     if twin is None:
         lines.append("| seed twin (recorded) | " + " | ".join(
-            f"- | {twin_diffs[m]:+.4f} | the seed noise" for m in metrics) + " |")
+            f"- | {twin_diffs[m]:+.4f} | the seed noise" for m in names) + " |")
     arms = []
     for label, c in diffs.items():
         cells = []
-        for m in metrics:
+        for m in names:
             d, se = c[m]["diff"], c[m]["se"]
             verdict = ("the seed noise" if label == twin
-                       else evaluation.ablation_verdict(d, se, twin_diffs[m]))
+                       else metrics.ablation_verdict(d, se, twin_diffs[m]))
             cells.append(f"{c['values'][m][0]:.3f} | {d:+.4f} +- {se:.4f} | {verdict}")
         name = f"{label} (seed twin)" if label == twin else label
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
         if label != twin:
-            arms.append((label, {m: (c[m]["diff"], c[m]["se"]) for m in metrics}))
+            arms.append((label, {m: (c[m]["diff"], c[m]["se"]) for m in names}))
     return "\n".join(lines), arms, twin_diffs
 
 
-def reference_values(records, metrics=ABLATION_METRICS):
+def reference_values(records, names=ABLATION_METRICS):
     """Per-pair records -> {metric: mean}, the reference recipe's own values."""
-    return {m: float(evaluation.per_pair_values(records, m).mean()) for m in metrics}
+    return {m: float(metrics.per_pair_values(records, m).mean()) for m in names}
 
 
 # An ablation record (JSON, e.g. docs/figures/ablations.json) keeps every arm evaluated

@@ -1,6 +1,6 @@
 r"""Figure 5 of RESULTS.md (the Pareto curves) from the shipped XFeat students.
 
-    python experiments/pareto_xfeat.py [--cache runs/pareto] [--out docs/figures] \
+    python -m experiments.pareto_xfeat [--cache runs/pareto] [--out docs/figures] \
         [--curve "LABEL=student,student,..." ...] [--seqs-per-image 12]
 
 Every student is evaluated with evaluation/studies.py's protocol (held-out synthetic pairs
@@ -28,12 +28,11 @@ import json
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import asymloc_jax  # noqa: E402
-from asymloc_jax.evaluation import studies  # noqa: E402
-from asymloc_jax.models import presets as models  # noqa: E402
-from asymloc_jax.evaluation import report  # noqa: E402
-from asymloc_jax.deploy.feature_cache import CachedExtractor  # noqa: E402
+import asymloc_jax
+from asymloc_jax.evaluation import studies
+from asymloc_jax.models import presets
+from asymloc_jax.evaluation import report
+from asymloc_jax.deploy.feature_cache import CachedExtractor
 
 # (curve label, students smallest first): one recipe per curve, so a curve shows the
 # effect of size alone (RESULTS.md, "Shipped", says how each student was trained)
@@ -75,7 +74,7 @@ LATENCY_PANELS = (("E", "hpatches_acc@3", "latency", "acc@3 vs query latency"),
 def figure_row(curve, label, asym, preset, r, latency_ms=None):
     """One point of the figure: a model's metrics `r` of one pairing, as the row
     report.pareto_figure plots (acc@3 and MMA@3 with their standard errors)."""
-    s = models.stats(preset)
+    s = presets.stats(preset)
     return {"method": curve, "query": label, "asym": asym, "params_online": s["params"],
             "gmacs_480x640": s["gmacs_480x640"], "hpatches_acc@3": r["acc@3"],
             "hpatches_acc@3_se": studies.acc3_se(r), "hpatches_mma@3": r["mma@3"],
@@ -118,7 +117,7 @@ def markdown(entries, tt, set_name, title=None):
              "| st MMA@3 (+- s.e.) | ss acc@3 | ss MMA@3 | boat st / ss acc@3 |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for curve, name, preset, evals in entries:
-        s = models.stats(preset)
+        s = presets.stats(preset)
         st, ss = evals[set_name]["st"], evals[set_name]["ss"]
         boat = evals.get(studies.BOAT)
         b = f"{boat['st']['acc@3']:.2f} / {boat['ss']['acc@3']:.2f}" if boat else "n/a"
@@ -130,7 +129,7 @@ def markdown(entries, tt, set_name, title=None):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python experiments/pareto_xfeat.py")
+    ap = argparse.ArgumentParser(prog="python -m experiments.pareto_xfeat")
     ap.add_argument("--curve", action="append", default=None, metavar="LABEL=S1,S2",
                     help="a curve of shipped students or workdirs, smallest first "
                          "(repeatable; default: every shipped XFeat student by recipe)")

@@ -1,7 +1,7 @@
 r"""RESULTS.md's real-pair tables, through `evaluate compare` (evaluation/compare.py).
 
-    python experiments/real_xfeat.py --table students [--bench real|val] [--out runs/real]
-    python experiments/real_xfeat.py --table maps [--bench real|val]
+    python -m experiments.real_xfeat --table students [--bench real|val] [--out runs/real]
+    python -m experiments.real_xfeat --table maps [--bench real|val]
 
 `students`: every shipped student and the Table-1 students that still exist (git
 history, as workdirs: see RESULTS.md, Regenerating the tables), baseline
@@ -15,9 +15,8 @@ import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from asymloc_jax.evaluation import compare  # noqa: E402
-from asymloc_jax.evaluation.cli import default_shared  # noqa: E402
+from asymloc_jax.evaluation import compare
+from asymloc_jax.evaluation.cli import default_shared
 
 SCALES = "map_scales=1,0.7071,0.5,1.4142"
 ROTATIONS = "map_rotations=0,90,180,270"

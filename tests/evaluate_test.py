@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import data
-from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import metrics
 from asymloc_jax.evaluation import hpatches
 from conftest import require_shared, require_xfeat_weights
 
@@ -16,17 +16,17 @@ from conftest import require_shared, require_xfeat_weights
 def test_corner_error_accuracy_and_auc_hand_cases():
     H = np.eye(3)
     T = np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]])
-    assert evaluation.corner_error(T, H, 10, 10) == pytest.approx(2.0)
-    assert evaluation.corner_error(None, H, 10, 10) == np.inf
-    s = evaluation.homography_summary([0.5, 2.0, 4.0, np.inf])
+    assert metrics.corner_error(T, H, 10, 10) == pytest.approx(2.0)
+    assert metrics.corner_error(None, H, 10, 10) == np.inf
+    s = metrics.homography_summary([0.5, 2.0, 4.0, np.inf])
     assert s["acc@1"] == 0.25 and s["acc@3"] == 0.5 and s["acc@5"] == 0.75
     # errors uniform on [0, 1] (many pairs): recall(e) = e -> AUC@1 = 0.5
     e = np.linspace(0, 1, 10001)[1:]
-    assert evaluation.error_auc(e, [1])[1] == pytest.approx(0.5, abs=1e-3)
+    assert metrics.error_auc(e, [1])[1] == pytest.approx(0.5, abs=1e-3)
     # all perfect -> AUC 1; failures stay in the denominator
-    assert evaluation.error_auc([0.0, 0.0], [3])[3] == pytest.approx(1.0)
-    assert evaluation.error_auc([0.0, np.inf], [3])[3] == pytest.approx(0.5)
-    assert evaluation.estimate_homography(np.zeros((3, 2)), np.zeros((3, 2)),
+    assert metrics.error_auc([0.0, 0.0], [3])[3] == pytest.approx(1.0)
+    assert metrics.error_auc([0.0, np.inf], [3])[3] == pytest.approx(0.5)
+    assert metrics.estimate_homography(np.zeros((3, 2)), np.zeros((3, 2)),
                                           np.array([[0, 0], [1, 1], [2, 2]])) is None
 
 
@@ -37,14 +37,14 @@ def test_correct_matches_and_mma_hand_cases():
     k0 = np.array([[0, 0], [1, 1], [2, 2], [3, 3]], np.float32)
     k1 = np.array([[10, 0], [11, 4.9], [12 + 3.1, 4], [13, 11]], np.float32)
     pairs = np.array([[0, 0], [1, 1], [2, 2], [3, 3]])
-    assert evaluation.correct_matches(k0, k1, pairs, H) == 2
+    assert metrics.correct_matches(k0, k1, pairs, H) == 2
     import cv2  # warp_points against OpenCV on a projective H
     Hp = np.array([[1.1, 0.2, 3.0], [-0.1, 0.9, 5.0], [1e-3, 2e-3, 1.0]])
     ref = cv2.perspectiveTransform(k1[None].astype(np.float64), Hp)[0]
-    np.testing.assert_allclose(evaluation.warp_points(Hp, k1), ref, rtol=1e-9)
-    assert evaluation.correct_matches(k0, k1, pairs[:1], H, threshold=0.5) == 1
-    assert evaluation.correct_matches(k0, k1, pairs[:0], H) == 0
-    s = evaluation.matching_summary([{"matches": 4, "correct": 2},
+    np.testing.assert_allclose(metrics.warp_points(Hp, k1), ref, rtol=1e-9)
+    assert metrics.correct_matches(k0, k1, pairs[:1], H, threshold=0.5) == 1
+    assert metrics.correct_matches(k0, k1, pairs[:0], H) == 0
+    s = metrics.matching_summary([{"matches": 4, "correct": 2},
                                      {"matches": 0, "correct": 0},
                                      {"matches": 10, "correct": 10}])
     assert s["mma@3"] == pytest.approx((0.5 + 0 + 1) / 3)
@@ -52,34 +52,34 @@ def test_correct_matches_and_mma_hand_cases():
     assert s["matches"] == pytest.approx(14 / 3)
     # per-pair MMA 0.5, 0, 1: sample sd 0.5, so s.e. 0.5 / sqrt(3)
     assert s["mma@3_se"] == pytest.approx(0.5 / 3 ** 0.5)
-    assert evaluation.matching_summary([{"matches": 2, "correct": 1}])["mma@3_se"] == 0.0
+    assert metrics.matching_summary([{"matches": 2, "correct": 1}])["mma@3_se"] == 0.0
 
 
 def test_per_pair_values_and_paired_difference_hand_cases():
     recs = [{"error": 0.5, "matches": 4, "correct": 2}, {"error": 4.0, "matches": 0, "correct": 0},
             {"error": np.inf, "matches": 10, "correct": 1}, {"error": 3.0, "matches": 5, "correct": 5}]
-    np.testing.assert_array_equal(evaluation.per_pair_values(recs, "acc@3"), [1, 0, 0, 1])
-    np.testing.assert_array_equal(evaluation.per_pair_values(recs, "acc@5"), [1, 1, 0, 1])
-    np.testing.assert_allclose(evaluation.per_pair_values(recs, "mma@3"), [0.5, 0, 0.1, 1])
+    np.testing.assert_array_equal(metrics.per_pair_values(recs, "acc@3"), [1, 0, 0, 1])
+    np.testing.assert_array_equal(metrics.per_pair_values(recs, "acc@5"), [1, 1, 0, 1])
+    np.testing.assert_allclose(metrics.per_pair_values(recs, "mma@3"), [0.5, 0, 0.1, 1])
     # AUC@5 shares: 1 - 0.5 / 5, 1 - 4 / 5, 0 (inf), 1 - 3 / 5
-    np.testing.assert_allclose(evaluation.per_pair_values(recs, "auc@5"), [0.9, 0.2, 0, 0.4])
+    np.testing.assert_allclose(metrics.per_pair_values(recs, "auc@5"), [0.9, 0.2, 0, 0.4])
     with pytest.raises(ValueError, match="unknown per-pair metric 'pck@3'"):
-        evaluation.per_pair_values(recs, "pck@3")
+        metrics.per_pair_values(recs, "pck@3")
     # the mean share is the area under the step recall curve: within 1 / (2N) of the
     # trapezoid AUC (error_auc) on random errors
     e = np.random.default_rng(0).exponential(3.0, 200)
-    share = evaluation.per_pair_values([{"error": x} for x in e], "auc@5").mean()
-    assert abs(share - evaluation.error_auc(e, [5])[5]) <= 1 / (2 * len(e))
+    share = metrics.per_pair_values([{"error": x} for x in e], "auc@5").mean()
+    assert abs(share - metrics.error_auc(e, [5])[5]) <= 1 / (2 * len(e))
     # differences 1, 0, 0, 1: mean 0.5, sample sd sqrt(1 / 3), s.e. sqrt(1 / 3) / 2
-    d = evaluation.paired_difference([1, 0, 1, 1], [0, 0, 1, 0])
+    d = metrics.paired_difference([1, 0, 1, 1], [0, 0, 1, 0])
     assert d["diff"] == 0.5 and d["se"] == pytest.approx((1 / 3) ** 0.5 / 2)
     assert (d["a_better"], d["b_better"], d["n"]) == (2, 0, 4)
     # a shared per-pair offset cancels: the paired s.e. is 0 where the unpaired is not
-    assert evaluation.paired_difference([0.9, 0.1, 0.5], [0.8, 0.0, 0.4])["se"] == \
+    assert metrics.paired_difference([0.9, 0.1, 0.5], [0.8, 0.0, 0.4])["se"] == \
         pytest.approx(0.0, abs=1e-12)
-    assert evaluation.paired_difference([0.3], [0.1])["se"] == 0.0
+    assert metrics.paired_difference([0.3], [0.1])["se"] == 0.0
     with pytest.raises(ValueError, match="same pairs"):
-        evaluation.paired_difference([1, 0], [1, 0, 1])
+        metrics.paired_difference([1, 0], [1, 0, 1])
 
 
 def test_synthetic_hpatches_through_loader_and_cli(tmp_path):
@@ -125,16 +125,16 @@ def test_seed_group_difference_hand_case():
     # a's seeds [1 0 1] and [1 1 1] -> per-pair means [1 .5 1]; b's [0 0 1], [1 0 0] ->
     # [.5 0 .5]: differences .5 everywhere (s.e. 0); seed 0: [1 0 0] -> 1/3, seed 1:
     # [0 1 1] -> 2/3; a's overall means 2/3 and 1 -> sd sqrt(1/18), spread 1/6
-    g = evaluation.seed_group_difference([[1, 0, 1], [1, 1, 1]], [[0, 0, 1], [1, 0, 0]])
+    g = metrics.seed_group_difference([[1, 0, 1], [1, 1, 1]], [[0, 0, 1], [1, 0, 0]])
     assert g["diff"] == pytest.approx(0.5) and g["se"] == pytest.approx(0.0, abs=1e-12)
     assert g["per_seed"] == pytest.approx([1 / 3, 2 / 3]) and g["consistent"]
     assert g["a_spread"] == pytest.approx(1 / 6) and g["b_spread"] == 0.0 and g["n"] == 3
     # a seed that goes the other way makes the groups' order inconsistent
-    g = evaluation.seed_group_difference([[1, 1, 1], [0, 0, 0]], [[0, 0, 0], [0, 1, 0]])
+    g = metrics.seed_group_difference([[1, 1, 1], [0, 0, 0]], [[0, 0, 0], [0, 1, 0]])
     assert g["per_seed"] == pytest.approx([1.0, -1 / 3]) and not g["consistent"]
-    assert not evaluation.seed_group_difference([[1, 0]], [[1, 0]])["consistent"]  # a tie
+    assert not metrics.seed_group_difference([[1, 0]], [[1, 0]])["consistent"]  # a tie
     with pytest.raises(ValueError, match="same pairs"):
-        evaluation.seed_group_difference([[1, 0]], [[1, 0, 1]])
+        metrics.seed_group_difference([[1, 0]], [[1, 0, 1]])
 
 
 class _Recorder:
@@ -172,7 +172,7 @@ def test_hpatches_eval_gives_the_map_side_its_own_keypoint_budget(tmp_path):
 
 
 def test_ablation_verdict_needs_both_two_standard_errors_and_the_seed_twin():
-    v = evaluation.ablation_verdict
+    v = metrics.ablation_verdict
     assert v(0.03, 0.01, 0.012) == "above"     # 3 s.e. and beyond the twin
     assert v(-0.03, 0.01, 0.012) == "below"
     assert v(0.015, 0.01, 0.012) == "level"    # beyond the twin, only 1.5 s.e.
@@ -190,7 +190,7 @@ def _outlier_matches(seed=0, n=300, inliers=0.4, noise=1.2):
     rng = np.random.default_rng(seed)
     H = np.array([[0.9, 0.05, 12.0], [-0.04, 1.05, -6.0], [2e-4, -1e-4, 1.0]])
     k0 = rng.uniform([0, 0], [319, 239], (n, 2))
-    k1 = evaluation.warp_points(H, k0) + rng.normal(0, noise, (n, 2))
+    k1 = metrics.warp_points(H, k0) + rng.normal(0, noise, (n, 2))
     out = rng.random(n) > inliers
     k1[out] = rng.uniform([0, 0], [319, 239], (out.sum(), 2))
     d = np.eye(n, dtype=np.float32)  # descriptor i matches only i: MNN = identity
@@ -201,7 +201,7 @@ def test_ransac_orders_average_opencv_over_seeded_orders_of_the_matches():
     import cv2
 
     f0, f1, H = _outlier_matches()
-    r = evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3)
+    r = metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3)
     assert r["matches"] == 300 and len(r["errors"]) == 5
     # independent re-derivation: the given order, then default_rng(3)'s permutations
     rng = np.random.default_rng(3)
@@ -209,33 +209,33 @@ def test_ransac_orders_average_opencv_over_seeded_orders_of_the_matches():
     ref = []
     for o in orders:
         Hh, _ = cv2.findHomography(f0["keypoints"][o], f1["keypoints"][o], cv2.RANSAC, 3.0)
-        ref.append(evaluation.corner_error(Hh, H, 320, 240))
+        ref.append(metrics.corner_error(Hh, H, 320, 240))
     np.testing.assert_allclose(r["errors"], ref, rtol=1e-12)
     assert r["error"] == ref[0]
     # OpenCV's RANSAC is deterministic for one order and differs between orders
-    assert evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3) == r
+    assert metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3) == r
     assert len(set(np.round(ref, 9))) > 1
     # one order is the protocol's record, with no "errors"
-    assert "errors" not in evaluation.pair_eval(f0, f1, H, (320, 240))
+    assert "errors" not in metrics.pair_eval(f0, f1, H, (320, 240))
     with pytest.raises(ValueError, match="ransac_orders must be a positive integer"):
-        evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=0)
+        metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=0)
 
 
 def test_ransac_orders_metrics_are_means_over_orders_hand_case():
     recs = [{"error": 1.0, "errors": [1.0, 7.0], "matches": 4, "correct": 2},
             {"error": 3.0, "errors": [3.0, 3.0], "matches": 4, "correct": 4},
             {"error": np.inf, "errors": [np.inf, 0.0], "matches": 4, "correct": 1}]
-    np.testing.assert_allclose(evaluation.per_pair_values(recs, "acc@3"), [0.5, 1, 0.5])
+    np.testing.assert_allclose(metrics.per_pair_values(recs, "acc@3"), [0.5, 1, 0.5])
     # AUC@5 shares: (0.8 + 0) / 2, (0.4 + 0.4) / 2, (0 + 1) / 2
-    np.testing.assert_allclose(evaluation.per_pair_values(recs, "auc@5"), [0.4, 0.4, 0.5])
-    s = evaluation.homography_summary(evaluation.pair_errors(recs))
+    np.testing.assert_allclose(metrics.per_pair_values(recs, "auc@5"), [0.4, 0.4, 0.5])
+    s = metrics.homography_summary(metrics.pair_errors(recs))
     assert s["num_pairs"] == 3 and s["acc@3"] == pytest.approx(4 / 6)
     assert s["acc@1"] == pytest.approx(2 / 6)
     # MMA does not involve RANSAC
-    np.testing.assert_allclose(evaluation.per_pair_values(recs, "mma@3"), [0.5, 1, 0.25])
-    assert evaluation.pair_errors([{"error": 2.0}]).shape == (1, 1)
+    np.testing.assert_allclose(metrics.per_pair_values(recs, "mma@3"), [0.5, 1, 0.25])
+    assert metrics.pair_errors([{"error": 2.0}]).shape == (1, 1)
     with pytest.raises(ValueError, match="different ransac_orders"):
-        evaluation.pair_errors(recs + [{"error": 1.0}])
+        metrics.pair_errors(recs + [{"error": 1.0}])
 
 
 def test_ransac_orders_shrink_the_paired_noise_of_one_feature_set_reordered():
@@ -246,9 +246,9 @@ def test_ransac_orders_shrink_the_paired_noise_of_one_feature_set_reordered():
     for seed in range(24):
         f0, f1, H = _outlier_matches(seed, n=150, inliers=0.5, noise=1.5)
         rev = {k: v[::-1] for k, v in f0.items()}, {k: v[::-1] for k, v in f1.items()}
-        a = evaluation.pair_eval(f0, f1, H, (320, 240), ransac_orders=8)
-        b = evaluation.pair_eval(*rev, H, (320, 240), ransac_orders=8, seed=1)
-        auc = [evaluation.per_pair_values([x], "auc@5")[0] for x in (a, b)]
+        a = metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=8)
+        b = metrics.pair_eval(*rev, H, (320, 240), ransac_orders=8, seed=1)
+        auc = [metrics.per_pair_values([x], "auc@5")[0] for x in (a, b)]
         one = [max(0.0, 1 - x["error"] / 5) for x in (a, b)]
         d1.append(one[0] - one[1])
         d8.append(auc[0] - auc[1])

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from asymloc_jax.deploy import extractor as api
-from asymloc_jax.models import presets as models
+from asymloc_jax.models import presets
 from asymloc_jax.models import registry, shipped
 
 
 def test_shipped_student_loads_by_name_and_is_listed(tmp_path, monkeypatch):
     monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path))
-    v = models.init_variables("superpoint-s60k", seed=5)
+    v = presets.init_variables("superpoint-s60k", seed=5)
     shipped.save("asymloc-test-s60k", v, {"preset": "superpoint-s60k", "teacher":
                                           "superpoint", "metrics": {"x": 1}})
     assert shipped.names() == ["asymloc-test-s60k"]
@@ -38,7 +38,7 @@ def test_every_shipped_model_loads_and_has_a_card():
 
 def _finished_workdir(wd):
     """A workdir holding an exported (untrained) SuperPoint student, as training leaves it."""
-    v = models.init_variables("superpoint-s60k", seed=2)
+    v = presets.init_variables("superpoint-s60k", seed=2)
     shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
                                 "steps": 3, "metrics": {}}, directory=str(wd / "export"))
     return wd
@@ -76,7 +76,7 @@ def test_ship_records_the_workdirs_validation_without_per_pair_records(tmp_path,
 
 def test_shipped_card_records_the_whole_training_chain(tmp_path, monkeypatch):
     monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
-    v = models.init_variables("superpoint-s60k", seed=2)
+    v = presets.init_variables("superpoint-s60k", seed=2)
     first, second = tmp_path / "first", tmp_path / "second"
     shipped.save("student", v, {"preset": "superpoint-s60k", "teacher": "superpoint",
                                 "steps": 10, "method": "asymloc", "metrics": {},

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax.deploy import extractor as api
-from asymloc_jax.models import presets as models
+from asymloc_jax.models import presets
 from asymloc_jax.models import torch_weights
 
 
@@ -50,7 +50,7 @@ def _silk_state_dict(variables, prefix="_mods.model."):
         sd[f"{key}.running_var"] = np.asarray(stats["var"])
         sd[f"{key}.num_batches_tracked"] = np.array(5, np.int64)
 
-    net, _ = models.build("silk")
+    net, _ = presets.build("silk")
     for b in range(len(net.channels)):
         for c in range(net.convs_per_block):
             base = f"backbone._backbone.layers.{b}.{c}"
@@ -67,12 +67,12 @@ def _silk_state_dict(variables, prefix="_mods.model."):
 
 
 def test_silk_checkpoint_import_reproduces_outputs(tmp_path):
-    v = models.init_variables("silk", seed=3)
+    v = presets.init_variables("silk", seed=3)
     v = jax.tree.map(lambda a: a + 0.01 * jax.random.normal(jax.random.key(1), a.shape), v)
     p = tmp_path / "pvgg-4.ckpt"
     torch_weights.save_state_dict(p, _silk_state_dict(v))
     ext = api.load_extractor("silk", weights=str(p))
-    net, _ = models.build("silk")
+    net, _ = presets.build("silk")
     x = jax.random.uniform(jax.random.key(2), (1, 40, 44, 1))
     a, b = net.apply(v, x), net.apply(ext.variables, x)
     np.testing.assert_allclose(a["logits"], b["logits"], atol=1e-5)
@@ -80,7 +80,7 @@ def test_silk_checkpoint_import_reproduces_outputs(tmp_path):
 
 
 def test_superpoint_pth_import(tmp_path):
-    v = models.init_variables("superpoint", seed=4)
+    v = presets.init_variables("superpoint", seed=4)
     sd = {}
     for k, d in v["params"].items():
         sd[f"{k}.weight"] = np.transpose(np.asarray(d["kernel"]), (3, 2, 0, 1))
@@ -88,7 +88,7 @@ def test_superpoint_pth_import(tmp_path):
     p = tmp_path / "superpoint_v1.pth"
     torch_weights.save_state_dict(p, sd)
     ext = api.load_extractor("superpoint", weights=str(p))
-    net, _ = models.build("superpoint")
+    net, _ = presets.build("superpoint")
     x = jnp.ones((1, 32, 32, 1)) * 0.3
     np.testing.assert_allclose(net.apply(v, x)["cell_logits"],
                                net.apply(ext.variables, x)["cell_logits"], atol=1e-5)

@@ -13,7 +13,7 @@ import pytest
 
 from asymloc_jax import data
 from asymloc_jax.deploy import extractor as api
-from asymloc_jax.models import presets as models
+from asymloc_jax.models import presets
 from asymloc_jax.models import workdir as workdir_lib
 from asymloc_jax.train import sharding
 from asymloc_jax.train import trainer as train
@@ -34,11 +34,11 @@ def _cfg(arg="smoke,stages=student,student=silk-s5k"):
 
 
 def _setup(c, mesh):
-    net, fam = models.build(c.student.preset)
-    tnet, _ = models.build(c.teacher.preset)
+    net, fam = presets.build(c.student.preset)
+    tnet, _ = presets.build(c.teacher.preset)
     tx = ts.make_optimizer(c.opt)
-    state = ts.create_train_state(models.init_variables(c.student.preset), tx, 0)
-    tvars = models.init_variables(c.teacher.preset, seed=1)
+    state = ts.create_train_state(presets.init_variables(c.student.preset), tx, 0)
+    tvars = presets.init_variables(c.teacher.preset, seed=1)
     fn = jax.jit(functools.partial(ts.train_step, student_net=net, teacher_net=tnet,
                                    family=fam, tx=tx, loss_cfg=c.loss, data_cfg=c.data))
     src = data.ImageSource(None, "train")
@@ -81,8 +81,8 @@ def test_four_devices_match_one_device():
 
 def test_no_retracing_across_steps():
     c = _cfg()
-    net, fam = models.build(c.student.preset)
-    tnet, _ = models.build(c.teacher.preset)
+    net, fam = presets.build(c.student.preset)
+    tnet, _ = presets.build(c.teacher.preset)
     tx = ts.make_optimizer(c.opt)
     @chex.assert_max_traces(n=1)
     def step(state, tv, batch):
@@ -223,7 +223,7 @@ def test_ema_run_exports_the_average_of_its_checkpointed_weights(tmp_path):
         c.opt.ema_decay = 0.5  # below the warm-up for these 3 steps: d = .1, .18, .25
     _run(c, tmp_path)
     tx = ts.make_optimizer(c.opt, c.train.steps)
-    init = models.init_variables(c.student.preset, seed=c.seed, size=tuple(c.data.crop))
+    init = presets.init_variables(c.student.preset, seed=c.seed, size=tuple(c.data.crop))
     like = ts.create_train_state(init, tx, c.seed)
     ck = checkpointing.Checkpointer(str(tmp_path / "ckpt"), keep=3)
     raw = [jax.device_get(ck.restore(like, step).params) for step in (1, 2, 3)]
@@ -479,10 +479,10 @@ def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh(tmp_path):
 
     # the source: a finished workdir of the full-resolution-stem preset, exported as
     # training exports it (its own seed, so a copied variable differs from the fresh one)
-    src = models.init_variables("xfeat-s170k", seed=11)
+    src = presets.init_variables("xfeat-s170k", seed=11)
     w = str(tmp_path / "w")
     train.export(w, "xfeat-s170k", src, {})
-    like = models.init_variables("xfeat-s170k-s2d", seed=3)
+    like = presets.init_variables("xfeat-s170k-s2d", seed=3)
     got = train.init_from(w, "xfeat-s170k-s2d", like, partial=True)
     f_got, f_like, f_src = (flatten_dict({k: t[k] for k in like}) for t in (got, like, src))
     # the new stem and the skip's kernel (16 inputs, was 1) are fresh; the skip's bias
@@ -495,7 +495,7 @@ def test_partial_init_copies_what_fits_and_keeps_the_rest_fresh(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(f_like[k] if k in fresh
                                                                  else f_src[k]))
     with pytest.raises(ValueError, match="not of the silk family"):
-        train.init_from(w, "silk-s20k", models.init_variables("silk-s20k"), partial=True)
+        train.init_from(w, "silk-s20k", presets.init_variables("silk-s20k"), partial=True)
     with pytest.raises(ValueError, match="init_partial=True"):
         train.init_from(w, "xfeat-s170k-s2d", like)
 
@@ -552,6 +552,6 @@ def test_training_with_the_shared_pass_loss_equals_training_with_the_textbook_lo
     chex.assert_trees_all_close(ours, ref, atol=1e-5, rtol=1e-4)
     moved = max(float(np.max(np.abs(a - b))) for a, b in zip(
         jax.tree.leaves(ours), jax.tree.leaves(jax.device_get(
-            ts.create_train_state(models.init_variables(c.student.preset), ts.make_optimizer(
+            ts.create_train_state(presets.init_variables(c.student.preset), ts.make_optimizer(
                 c.opt), 0).params))))
     assert moved > 1e-3  # the five steps did train

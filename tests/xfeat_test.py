@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax.deploy import extractor as api
-from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import metrics
 from asymloc_jax.models import xfeat
 from conftest import require_shared, require_xfeat_weights
 
@@ -73,7 +73,7 @@ def test_boat_pair_under_one_pixel(variables):
     H = np.loadtxt(f"{d}/H1to2p")
     e = api.load_extractor("xfeat")
     f1, f2 = e.extract_batch([i1, i2])
-    err, n = evaluation.pair_error(f1, f2, H, (i1.shape[1], i1.shape[0]))
+    err, n = metrics.pair_error(f1, f2, H, (i1.shape[1], i1.shape[0]))
     assert n > 500 and err < 1.0, err
 
 

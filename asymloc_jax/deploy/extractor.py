@@ -18,7 +18,7 @@ import numpy as np
 from asymloc_jax import extraction
 from asymloc_jax.deploy import multiscale
 from asymloc_jax.extraction import split_dense
-from asymloc_jax.models import presets as models
+from asymloc_jax.models import presets
 from asymloc_jax.models import registry
 from asymloc_jax.models import xfeat as xfeat_lib
 
@@ -73,8 +73,8 @@ class Extractor:
         self.rotations = check_rotations(rotations)
         self.scale_budget = multiscale.check_budget(scale_budget)
         self.scale_nms = multiscale.check_radius(scale_nms)
-        self.preset = models.get_preset(name) if name in models.PRESETS else None
-        self.net, self.family = models.build(info["preset"] if info else name)
+        self.preset = presets.get_preset(name) if name in presets.PRESETS else None
+        self.net, self.family = presets.build(info["preset"] if info else name)
         self.variables = variables
         self.max_num_keypoints = _keypoint_budget(max_num_keypoints)
         self.resize = resize  # scale the longer side to exactly this

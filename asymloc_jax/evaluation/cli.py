@@ -34,7 +34,7 @@ import sys
 import numpy as np
 
 from asymloc_jax import cli, outputs
-from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import metrics
 from asymloc_jax.evaluation import hpatches, protocols
 from asymloc_jax.cli import BadInput
 
@@ -75,7 +75,7 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
                 f1, fk = db.extract(i1, kd), query.extract(ik, kq)
             else:
                 f1, fk = query.extract(i1, kq), db.extract(ik, kd)
-            r = evaluation.pair_eval(f1, fk, H, size, ransac_threshold, ransac_orders,
+            r = metrics.pair_eval(f1, fk, H, size, ransac_threshold, ransac_orders,
                                      method=protocols.ESTIMATORS[estimator])
         except (ValueError, OSError) as e:
             failures.append({"seq": seq, "k": k, "error": f"{type(e).__name__}: {e}"})
@@ -85,9 +85,9 @@ def hpatches_eval(query, db, root, *, assign="random", seed=0, resize="short480"
     for split in ("overall", "i", "v"):
         sel = [r for r in recs if split == "overall" or r["seq"].startswith(split + "_")]
         if sel:
-            out[split] = {**evaluation.homography_summary(evaluation.pair_errors(sel),
+            out[split] = {**metrics.homography_summary(metrics.pair_errors(sel),
                                                           thresholds),
-                          **evaluation.matching_summary(sel)}
+                          **metrics.matching_summary(sel)}
     return out
 
 

@@ -14,7 +14,7 @@ import os
 import cv2
 import numpy as np
 
-from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import metrics
 
 
 # ----------------------------------------------------------------------------- pair files
@@ -147,7 +147,7 @@ def pose_error(est, T_0to1):
 
 
 def pose_summary(errors, thresholds=(5, 10, 20)):
-    auc = evaluation.error_auc(errors, thresholds)
+    auc = metrics.error_auc(errors, thresholds)
     return {**{f"auc@{t}": v for t, v in auc.items()}, "num_pairs": len(errors),
             "failures": int(np.sum(~np.isfinite(errors)))}
 

@@ -25,7 +25,7 @@ from asymloc_jax.evaluation import metrics as metrics_lib
 
 def model_info(name):
     """(label, preset, method) of a preset name, shipped name or workdir."""
-    from asymloc_jax.models import presets as models
+    from asymloc_jax.models import presets
     from asymloc_jax.models import registry, shipped
 
     card_path = os.path.join(str(name), "export", "student.json")
@@ -36,13 +36,13 @@ def model_info(name):
     if name in shipped.names():
         c = shipped.card(name)
         return name, c["preset"], c.get("method", "")
-    models.get_preset(name)
+    presets.get_preset(name)
     return name, name, "pretrained" if registry.is_pretrained(name) else "preset"
 
 
 def table_rows(result_files, latency=None):
     """latency: optional {preset: ms at 480x640} from `benchmarks/models.py --json-out`."""
-    from asymloc_jax.models import presets as models
+    from asymloc_jax.models import presets
 
     rows = {}
     for path in result_files:
@@ -50,7 +50,7 @@ def table_rows(result_files, latency=None):
         q_label, q_preset, method = model_info(r["query"])
         _, d_preset, _ = model_info(r["db"])
         key = (r["query"], r["db"])
-        sq, sd = models.stats(q_preset), models.stats(d_preset)
+        sq, sd = presets.stats(q_preset), presets.stats(d_preset)
         row = rows.setdefault(key, {
             "method": method, "query": q_label, "asym": r["query"] != r["db"],
             "params_online": sq["params"], "params_offline": sd["params"],

@@ -33,7 +33,6 @@ from asymloc_jax import data
 from asymloc_jax.deploy.feature_cache import CachedExtractor
 from asymloc_jax.evaluation import hpatches, metrics, sets
 from asymloc_jax.evaluation.sets import VAL_SIZE, val_photos  # noqa: F401 (scripts)
-from asymloc_jax.evaluation import metrics as evaluation
 from asymloc_jax.evaluation.cli import hpatches_eval
 from asymloc_jax.models import shipped, xfeat
 
@@ -201,7 +200,7 @@ def _orders(text):
 
 def add_ransac_orders_arg(ap):
     """--ransac-orders T (default 1, the protocol's single RANSAC estimate): average each
-    pair's homography metrics over T seeded orders of its matches (evaluation.pair_eval:
+    pair's homography metrics over T seeded orders of its matches (metrics.pair_eval:
     OpenCV's RANSAC draws its samples by the order, and on the val pairs that noise is
     most of the paired AUC@5 s.e.)."""
     ap.add_argument("--ransac-orders", type=_orders, default=1, metavar="T",
@@ -309,10 +308,10 @@ def compare(a, b, thresholds=(3, 5)):
     if [(r["seq"], r["k"]) for r in a] != [(r["seq"], r["k"]) for r in b]:
         raise ValueError("the two evaluations are not on the same pairs; evaluate both "
                          "with the same --seqs-per-image and --max-keypoints")
-    metrics = [f"acc@{t}" for t in thresholds] + ["mma@3", "auc@5"]
-    vals = {m: (evaluation.per_pair_values(a, m), evaluation.per_pair_values(b, m))
-            for m in metrics}
-    out = {m: evaluation.paired_difference(va, vb) for m, (va, vb) in vals.items()}
+    names = [f"acc@{t}" for t in thresholds] + ["mma@3", "auc@5"]
+    vals = {m: (metrics.per_pair_values(a, m), metrics.per_pair_values(b, m))
+            for m in names}
+    out = {m: metrics.paired_difference(va, vb) for m, (va, vb) in vals.items()}
     out["values"] = {m: (float(va.mean()), float(vb.mean())) for m, (va, vb) in vals.items()}
     d = vals["mma@3"][0] - vals["mma@3"][1]
     photos = np.array([photo_of(r["seq"]) for r in a])

@@ -80,13 +80,13 @@ def save(name, variables, card_dict, directory=None):
 
 
 def table_rows():
-    from asymloc_jax.models import presets as models
+    from asymloc_jax.models import presets
 
     rows = []
     for n in names():
         c = card(n)
-        s = models.stats(c["preset"])
-        rows.append({"name": n, "family": models.get_preset(c["preset"]).family,
+        s = presets.stats(c["preset"])
+        rows.append({"name": n, "family": presets.get_preset(c["preset"]).family,
                      "role": "student", "params": s["params"],
                      "gmacs_224": round(s["gmacs_224"], 4),
                      "gmacs_480x640": round(s["gmacs_480x640"], 4), "pretrained": True,

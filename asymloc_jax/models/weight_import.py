@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from asymloc_jax.models import presets as models
+from asymloc_jax.models import presets
 from asymloc_jax.models import torch_weights
 
 
@@ -62,7 +62,7 @@ def superpoint_variables(sd, net):
 
 def load(preset, path):
     """Reads `path` and returns Flax variables for `preset` (shapes checked)."""
-    net, fam = models.build(preset)
+    net, fam = presets.build(preset)
     sd = torch_weights.load_state_dict(path)
     try:
         if fam.name == "silk":
@@ -75,7 +75,7 @@ def load(preset, path):
             return variables_from_state_dict(sd, net)
     except KeyError as e:
         raise ValueError(f"{path}: missing key {e} for a {fam.name} checkpoint") from e
-    ref = models.init_variables(preset)
+    ref = presets.init_variables(preset)
     v = {c: v[c] for c in ref}
     import jax
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from asymloc_jax import cli, data, outputs
 from asymloc_jax.train import checkpointing, distributed
-from asymloc_jax.models import presets as models
+from asymloc_jax.models import presets
 from asymloc_jax.nets import native
 from asymloc_jax.train import sharding
 from asymloc_jax.models import shipped
@@ -157,10 +157,10 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     if is_teacher:
         with loss_cfg.unlocked():
             loss_cfg.method = "standard"
-    net, family = models.build(preset)
+    net, family = presets.build(preset)
     teacher_net, teacher_vars = None, None
     if loss_cfg.method != "standard":
-        teacher_net, tfam = models.build(cfg.teacher.preset)
+        teacher_net, tfam = presets.build(cfg.teacher.preset)
         if tfam.name != family.name:
             raise ValueError(f"student {preset} ({family.name}) and teacher "
                              f"{cfg.teacher.preset} ({tfam.name}) are different families")
@@ -175,7 +175,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
     opt_cfg = cfg.opt if not is_teacher else cfg.teacher_opt
     tx = ts.make_optimizer(opt_cfg, scfg.steps)
     lr_at = ts.make_schedule(opt_cfg, scfg.steps)
-    variables = models.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
+    variables = presets.init_variables(preset, seed=cfg.seed, size=tuple(cfg.data.crop))
     if not is_teacher and cfg.student.init:
         variables = init_from(cfg.student.init, preset, variables,
                               partial=cfg.student.init_partial)
@@ -297,8 +297,8 @@ def init_from(source, preset, like, partial=False):
     ext = load_extractor(source)
     got = ext.info.get("preset", ext.name)
     if partial:
-        fam = models.get_preset(preset).family
-        src_fam = models.get_preset(got).family if got in models.PRESETS else None
+        fam = presets.get_preset(preset).family
+        src_fam = presets.get_preset(got).family if got in presets.PRESETS else None
         if src_fam != fam:
             raise ValueError(f"student.init {source!r} is a {got} model, not of the "
                              f"{fam} family of {preset}")

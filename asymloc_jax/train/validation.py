@@ -12,7 +12,7 @@ import os
 import jax
 
 from asymloc_jax import data, outputs
-from asymloc_jax.evaluation import metrics as evaluation
+from asymloc_jax.evaluation import metrics
 
 
 def validation_source(cfg):
@@ -91,14 +91,14 @@ class Validator:
         h, w = self.pairs[0]["image_a"].shape[:2]
         orders = self.cfg.eval.get("ransac_orders", 1)
         for name, (fa, fb) in combos.items():
-            recs = [evaluation.pair_eval(a, b, p["H_ab"], (w, h), ransac_orders=orders)
+            recs = [metrics.pair_eval(a, b, p["H_ab"], (w, h), ransac_orders=orders)
                     for a, b, p in zip(fa, fb, self.pairs)]
-            s = evaluation.homography_summary(evaluation.pair_errors(recs))
+            s = metrics.homography_summary(metrics.pair_errors(recs))
             out.update({f"val_{name}_{k}": v for k, v in s.items() if k != "num_pairs"})
             # MNN matches per pair and the correct ones: a student can be as precise as
             # another against the teacher yet form fewer mutual matches (RESULTS.md),
             # which costs RANSAC accuracy
-            m = evaluation.matching_summary(recs)
+            m = metrics.matching_summary(recs)
             out.update({f"val_{name}_{k}": m[k] for k in ("mma@3", "correct@3", "matches")})
         return out
 
