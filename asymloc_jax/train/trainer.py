@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from asymloc_jax import cli, data, outputs
 from asymloc_jax.train import checkpointing, distributed
-from asymloc_jax.models import presets
+from asymloc_jax.models import presets, registry
 from asymloc_jax.nets import native
 from asymloc_jax.train import sharding
 from asymloc_jax.models import shipped
@@ -90,29 +90,23 @@ def _to_dict(cfg):
 
 
 def load_teacher(cfg, workdir):
-    """Frozen teacher variables: pretrained XFeat, official weights, or a stage output."""
+    """Frozen teacher variables (models.registry): a training workdir's export
+    (`teacher.checkpoint` a folder, or its `teacher/` stage), an official weights file
+    (`teacher.checkpoint` a file), the pretrained XFeat, or this run's own teacher
+    stage (`<workdir>/teacher`)."""
     preset = cfg.teacher.preset
     ckpt = cfg.teacher.checkpoint
     if ckpt:
         if os.path.isdir(ckpt):
-            from asymloc_jax.models import workdir as workdir_lib
-
             for sub in ("", "teacher"):
                 p = os.path.join(ckpt, sub)
                 if os.path.exists(os.path.join(p, "export", "student.json")):
-                    return workdir_lib.load(p)[1]
+                    return registry.resolve(p)[1]
             raise FileNotFoundError(f"teacher.checkpoint {ckpt!r} holds no exported model")
-        from asymloc_jax.models import weight_import
-
-        return weight_import.load(preset, ckpt)
+        return registry.resolve(preset, weights=ckpt)[1]
     if preset == "xfeat":
-        from asymloc_jax.models import xfeat
-
-        return xfeat.pretrained_variables()
-    tdir = os.path.join(workdir, "teacher")
-    from asymloc_jax.models import workdir as workdir_lib
-
-    return workdir_lib.load(tdir)[1]
+        return registry.resolve("xfeat")[1]
+    return registry.resolve(os.path.join(workdir, "teacher"))[1]
 
 
 def export(directory, preset, variables, card):
@@ -291,18 +285,16 @@ def init_from(source, preset, like, partial=False):
     family (e.g. a new stem on a trained network); every variable whose path and shape
     match is copied, the others keep their fresh values of `like` and are logged.
     """
-    from asymloc_jax.deploy.extractor import load_extractor
     from flax.traverse_util import flatten_dict, unflatten_dict
 
-    ext = load_extractor(source)
-    got = ext.info.get("preset", ext.name)
+    got, src_vars, _ = registry.resolve(source)
     if partial:
         fam = presets.get_preset(preset).family
         src_fam = presets.get_preset(got).family if got in presets.PRESETS else None
         if src_fam != fam:
             raise ValueError(f"student.init {source!r} is a {got} model, not of the "
                              f"{fam} family of {preset}")
-        src = flatten_dict({k: ext.variables.get(k, {}) for k in like})
+        src = flatten_dict({k: src_vars.get(k, {}) for k in like})
         flat = flatten_dict(like)
         fresh = {k for k, a in flat.items()
                  if k not in src or tuple(src[k].shape) != tuple(a.shape)}
@@ -315,7 +307,7 @@ def init_from(source, preset, like, partial=False):
     if got != preset:
         raise ValueError(f"student.init {source!r} is a {got} model, not {preset} "
                          f"(student.init_partial=True copies the variables that fit)")
-    v = {k: ext.variables[k] for k in like}
+    v = {k: src_vars[k] for k in like}
     if jax.tree.structure(v) != jax.tree.structure(like):
         raise ValueError(f"student.init {source!r}: variables do not fit {preset}")
     log.info("student initialised from %s", source)
