@@ -17,7 +17,8 @@ conversion, the jitted forward, NMS, top-k, descriptor sampling, host copies);
 XNNPACK, 1 and 2 threads)
 appear when the tflite extra is installed (its own ~2.4 GB environment,
 requirements-tflite.txt, since its converter needs TensorFlow); ONNX Runtime rows when
-the onnx extra is. A model may also be a training workdir. `--runtimes jax` times the
+the onnx extra is, and with it OpenCV rows: OpenCV 5's own `cv2.XFeat` on the
+`export --format opencv` model, detectAndCompute end to end (docs/opencv.md). A model may also be a training workdir. `--runtimes jax` times the
 JAX rows alone (no other runtime's thread pool in the process); ONNX Runtime's worker
 threads are told not to spin between runs (`session.intra_op.allow_spinning = 0`), so
 they do not eat into the next row's time in the interleaved rounds.
@@ -76,7 +77,7 @@ def _litert_interpreter(path, threads, x):
     return run
 
 
-RUNTIMES = ("jax", "onnxruntime", "litert")
+RUNTIMES = ("jax", "onnxruntime", "litert", "opencv")
 
 
 def runners(name, tmp, image, k, runtimes=RUNTIMES):
@@ -97,7 +98,30 @@ def runners(name, tmp, image, k, runtimes=RUNTIMES):
         _onnx_rows(out, ext, name, tmp, x)
     if "litert" in runtimes:
         _litert_rows(out, ext, name, tmp, x)
+    if "opencv" in runtimes:
+        _opencv_rows(out, ext, name, tmp, image, k)
     return out
+
+
+def _opencv_rows(out, ext, name, tmp, image, k):
+    """OpenCV 5's own cv2.XFeat on the `--format opencv` export: detectAndCompute end to
+    end (uint8 image in, cv2.KeyPoint list and descriptors out), 1 and 2 threads."""
+    import cv2
+
+    try:
+        path = os.path.join(tmp, name.replace("/", "_") + ".opencv.onnx")
+        export.export_opencv(ext, H, W, path, batch=1)
+    except ImportError as e:
+        print(f"# {name}: no OpenCV rows ({e})", file=sys.stderr)
+        return
+    det = cv2.XFeat_create(path, k, 0.05, (W, H))
+
+    def run(t):
+        cv2.setNumThreads(t)
+        return det.detectAndCompute(image, None)
+
+    for t in (1, 2):
+        out[f"opencv xfeat {t} thread{'s' if t > 1 else ''}"] = lambda t=t: run(t)
 
 
 def _onnx_rows(out, ext, name, tmp, x):
