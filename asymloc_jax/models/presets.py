@@ -87,7 +87,7 @@ PRESETS = {p.name: p for p in [
        head=16, kpt_head=16),
     # the teacher's own keypoint branch (64 wide, frozen, copied from the teacher at a
     # fresh start): the query's cell logits are the teacher's by construction
-    _p("xfeat-s170k-s2d-tkp", "xfeat", "student", "xfeat",
+    _p("xfeat-s190k-s2d-tkp", "xfeat", "student", "xfeat",
        "xfeat-s170k-s2d with the teacher's frozen keypoint branch",
        block1=(16,), stem="s2d", block2=16, block3=40, block5=48, fusion=40, head=32,
        kpt_head=64, kpt_frozen=True),
