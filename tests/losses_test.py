@@ -413,3 +413,37 @@ def test_a_traced_temperature_takes_the_two_pass_normalisers():
     for t in (0.05, 0.02):
         want = losses.asymloc_loss(ta, tb, sa, sb, mask, temperature=t, tau_desc=0.0)
         assert float(f(jnp.float32(t))) == pytest.approx(float(want["total"]), rel=1e-5)
+
+
+def test_anchored_match_counts_each_part_only_beyond_the_teachers_own():
+    """loss.match_anchor: per GT pair, relu(part - part_TT) for the detector part
+    -(log w0 + log w1) and the descriptor part -(log softmax_row + log softmax_col),
+    averaged like L_match (NumPy re-derivation); the teacher in the student's place
+    scores 0, and so does a student better than the teacher on every pair."""
+    rng = np.random.default_rng(11)
+    ta, tb, sa, sb = _features(rng, 9)
+    mask = jnp.ones(9, bool)
+    kw = dict(temperature=0.1, tau_d=0.5, use_kd=False, tau_desc=0.0, anchor=True)
+    out = losses.asymloc_loss(ta, tb, sa, sb, mask, **kw)
+    f = {k: {kk: np.asarray(vv, np.float64) for kk, vv in v.items()} for k, v in
+         zip("ta tb sa sb".split(), (ta, tb, sa, sb))}
+
+    def parts(a, b):
+        S = f[a]["desc"] @ f[b]["desc"].T / 0.1
+        ld = np.log(np.diag(_np_softmax(S, 1))) + np.log(np.diag(_np_softmax(S, 0)))
+        lw = np.log(f[a]["w"]) + np.log(f[b]["w"])
+        return -lw, -ld
+
+    tw, td = parts("ta", "tb")
+    for name, (a, b, conf) in {"match_ts": ("ta", "sb", f["ta"]["w"]),
+                               "match_st": ("sa", "tb", f["tb"]["w"])}.items():
+        w, d = parts(a, b)
+        ref = np.maximum(w - tw, 0)[conf > 0.5].mean() + np.maximum(d - td, 0).mean()
+        assert float(out[name]) == pytest.approx(ref, rel=1e-4), name
+    same = losses.asymloc_loss(ta, tb, ta, tb, mask, **kw)
+    assert float(same["total"]) == pytest.approx(0.0, abs=1e-6)
+    # surer detections than the teacher's with its own descriptors: nothing to pay
+    better = [{"desc": x["desc"], "w": jnp.clip(x["w"] * 1.05, 0, 0.999)} for x in (ta, tb)]
+    plain = losses.asymloc_loss(ta, tb, *better, mask, **{**kw, "anchor": False})
+    anchored = float(losses.asymloc_loss(ta, tb, *better, mask, **kw)["total"])
+    assert anchored == pytest.approx(0.0, abs=1e-6) and float(plain["total"]) > 0

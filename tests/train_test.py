@@ -555,3 +555,36 @@ def test_training_with_the_shared_pass_loss_equals_training_with_the_textbook_lo
             ts.create_train_state(presets.init_variables(c.student.preset), ts.make_optimizer(
                 c.opt), 0).params))))
     assert moved > 1e-3  # the five steps did train
+
+
+def test_the_teachers_frozen_keypoint_branch_stays_the_teachers(tmp_path):
+    """xfeat-s190k-s2d-tkp: a fresh student copies the teacher's keypoint_* variables,
+    and training moves neither them nor their BatchNorm statistics, while the rest of the
+    network learns; its cell logits are the teacher's on any image."""
+    from flax.traverse_util import flatten_dict
+
+    from asymloc_jax.models import xfeat
+    from asymloc_jax.train import config_lib
+    from tests.conftest import require_xfeat_weights
+
+    require_xfeat_weights()
+    c = config_lib.xfeat_recipe("smoke,student=xfeat-s190k-s2d-tkp")
+    with c.unlocked():
+        c.eval.num_pairs = 0
+        c.train.steps = 3
+    _run(c, tmp_path)
+    _, got = workdir_lib.load(str(tmp_path))
+    teacher = xfeat.pretrained_variables()
+    init = presets.init_variables("xfeat-s190k-s2d-tkp", size=(64, 64))
+    for col in ("params", "batch_stats"):
+        g, t, i = (flatten_dict(v[col]) for v in (got, teacher, init))
+        kp = [k for k in g if k[0].startswith("keypoint_")]
+        assert kp and all(np.array_equal(g[k], t[k]) for k in kp), col
+        if col == "params":  # the rest trained away from its initial values
+            rest = [k for k in g if not k[0].startswith("keypoint_")]
+            assert any(not np.allclose(g[k], i[k]) for k in rest)
+    net_s, _ = presets.build("xfeat-s190k-s2d-tkp")
+    x = np.random.default_rng(0).uniform(0, 1, (1, 64, 96, 1)).astype(np.float32)
+    ls = net_s.apply(got, x)["cell_logits"]
+    lt = presets.build("xfeat")[0].apply(teacher, x)["cell_logits"]
+    np.testing.assert_allclose(np.asarray(ls), np.asarray(lt), atol=1e-5)
