@@ -6,8 +6,10 @@ pairs, and draw their matches.
     python -m asymloc_jax.train --config experiments/quickstart.py
 
 A short run (1,200 steps, about 5k training pairs): the student is far from converged;
-the table's last rows are the shipped `asymloc-xfeat-s170k` (14k steps on the corpus) on the same
-pairs, for scale (RESULTS.md). `experiments/xfeat.py` is the full recipe,
+the first table's last rows are the shipped `asymloc-xfeat-s170k` (the corpus) on the same
+12 held-out pairs, for scale. It closes with the benchmark's protocol (`evaluate
+compare`) on the 31 real planar pairs and 64 val pairs of ../shared: tt, and st / ss as
+shares of tt with the paired s.e., the trained student beside the shipped one. `experiments/xfeat.py` is the full recipe,
 `experiments/silk.py` the SiLK-family entry point (a SiLK teacher must be trained from
 scratch first: no SiLK weights can be had without torch, see docs/training.md).
 """
@@ -28,4 +30,5 @@ def get_config(arg=None):
     c.eval.max_keypoints = 1024
     c.eval.figure = True
     c.eval.reference = "asymloc-xfeat-s170k"  # the shipped student, for scale
+    c.eval.report_val_pairs = 64  # then the benchmark: real planar + 64 val pairs
     return c

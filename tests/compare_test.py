@@ -256,3 +256,25 @@ def test_evaluate_subcommands_have_their_own_options(capsys):
     with pytest.raises(SystemExit) as e:
         evaluate.main(["pose", "--data", ".", "--pairs", "p.txt", "--manifest", "m.json"])
     assert e.value.code == 2
+
+
+def test_share_report_gives_st_and_ss_as_shares_of_tt(tmp_path):
+    """The trainer's closing table (eval.report_val_pairs) on the first 3 val pairs: each
+    share is st / tt (and ss / tt) of the same row's numbers, and the pair count is 3."""
+    import re
+
+    from asymloc_jax.evaluation import compare
+    from tests.conftest import SHARED, require_shared, require_xfeat_weights
+
+    require_xfeat_weights()
+    require_shared("data", "photos", "MANIFEST.tsv")
+    md = compare.share_report({"a": "asymloc-xfeat-s50k"}, shared=SHARED,
+                              cache_dir=str(tmp_path), benches=(("val", 3),))
+    rows = [r for r in md.splitlines() if r.startswith("| val (3)")]
+    assert len(rows) == 2  # auc@5 and mma@3
+    for r in rows:
+        tt, st, st_pct, ss, ss_pct = re.search(
+            r"\| ([\d.]+) \| ([\d.]+) \((\d+)% \+- \d+\) \| ([\d.]+) \((\d+)%\) \|", r).groups()
+        if float(tt) > 0:
+            assert abs(int(st_pct) - 100 * float(st) / float(tt)) <= 1
+            assert abs(int(ss_pct) - 100 * float(ss) / float(tt)) <= 1

@@ -200,7 +200,7 @@ def check_models(specs, teacher):
 
 def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None,
         orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
-        progress=True, images=None, protocol="asymloc"):
+        progress=True, images=None, protocol="asymloc", max_pairs=None):
     """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
     that `markdown` renders and --out stores (see the module docstring). `baseline`:
     the label every model's st is also compared with, pair by pair."""
@@ -221,6 +221,8 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None
         raise BadInput(f"--pose-threshold must be a positive number of pixels, got "
                        f"{pose_threshold!r}")
     bsets = sets.load(bench, shared, cache_dir, images=images)  # before any model loads
+    if max_pairs:  # the first pairs of each set (a quick look, not a number of record)
+        bsets = [dataclasses.replace(b, pairs=b.pairs[:max_pairs]) for b in bsets]
     check_models(specs, teacher)
     ex = _Extractors(cache_dir, teacher)
     tq = ex.get(teacher)
@@ -467,3 +469,30 @@ def load(path):
                     r["errors"] = [np.inf if e is None else e for e in r["errors"]]
                     r["error"] = np.inf if r["error"] is None else r["error"]
     return res
+
+
+def share_report(models, *, shared, cache_dir=None, val_pairs=64, progress=False,
+                 benches=None):
+    """The shares-of-tt table a training run closes with: `models` {label: model} on the
+    real planar pairs and the first `val_pairs` val pairs (the benchmark's protocol), st
+    and ss as shares of tt with the paired s.e. of st - tt (over tt). Markdown."""
+    specs = [ModelSpec(lb, m) for lb, m in models.items()]
+    lines = ["| pairs | model | tt | st (share of tt) | ss (share of tt) |",
+             "|---|---|---|---|---|"]
+    for bench, n in benches or (("planar", None), ("val", val_pairs)):
+        res = run(specs, bench, shared=shared, cache_dir=cache_dir, max_pairs=n,
+                  progress=progress)
+        group = "real planar, pooled" if bench == "planar" else "val"
+        summ, diffs = res["summary"][group], res["paired"][group]
+        npairs = summ["teacher"]["tt"]["num_pairs"]
+        for m in ("auc@5", "mma@3"):
+            tt = summ["teacher"]["tt"][m]
+            for lb in models:
+                st, ss = summ[lb]["st"][m], summ[lb]["ss"][m]
+                d = diffs[lb]["vs_tt"][m]
+                share = (f"{st:.3f} ({100 * st / tt:.0f}% +- {100 * d['se'] / tt:.0f})"
+                         if tt > 0 else f"{st:.3f}")
+                ss_share = f"{ss:.3f} ({100 * ss / tt:.0f}%)" if tt > 0 else f"{ss:.3f}"
+                lines.append(f"| {group} ({npairs}) {m} | {lb} | {tt:.3f} | {share} | "
+                             f"{ss_share} |")
+    return "\n".join(lines)

@@ -108,10 +108,13 @@ def base_config(*, name, teacher, student, method, crop, batch_size, steps, stag
     # the summary table (what a longer training reaches). eval.ransac_orders: each
     # pair's homography metrics averaged over that many orders of its matches (OpenCV's
     # RANSAC sampling follows the order; 1 = the protocol's single estimate, as in
-    # `python -m asymloc_jax.evaluate --ransac-orders`).
+    # `python -m asymloc_jax.evaluate --ransac-orders`). eval.report_val_pairs > 0: the
+    # run closes with the benchmark's protocol (evaluation/compare.share_report) on the
+    # real planar pairs and that many val pairs of ../shared, the trained student beside
+    # eval.reference, each as a share of tt with its paired s.e.
     c.eval = dict(num_pairs=16, size=(240, 320), max_keypoints=1024, photos="heldout",
                   folder="", list="", split="", figure=False, reference="",
-                  ransac_orders=1,
+                  ransac_orders=1, report_val_pairs=0,
                   homography=dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3,
                                   translation=0.0))
     return c

@@ -425,7 +425,29 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
     if cfg.eval.get("figure", False) and "student" in stages and cfg.eval.num_pairs:
         summary += f"\n\nmatch figure (tt / st / ss on validation pair 0): " \
                    f"{match_figure(cfg, workdir, sources[1])}"
+    if cfg.eval.report_val_pairs and "student" in stages:
+        summary += "\n\n" + pipeline_report(cfg, workdir)
     return out, summary
+
+
+def pipeline_report(cfg, workdir):
+    """The closing table of eval.report_val_pairs (evaluation/compare.share_report), or
+    a line saying why it is missing (no ../shared beside the repository)."""
+    from asymloc_jax.evaluation import cli as eval_cli
+    from asymloc_jax.evaluation import compare
+
+    shared = eval_cli.default_shared()
+    if not os.path.isdir(os.path.join(shared, "data", "photos")):
+        return (f"(no benchmark report: the real pairs and the val photos are not at "
+                f"{shared})")
+    models = {"trained": workdir}
+    if cfg.eval.reference:
+        models["reference " + cfg.eval.reference] = cfg.eval.reference
+    md = compare.share_report(models, shared=shared, val_pairs=cfg.eval.report_val_pairs)
+    return ("Benchmark protocol (evaluate compare: 2,048 sub-pixel keypoints, each image "
+            "at its own size, RANSAC 3 px over 16 orders): the real planar pairs and the "
+            f"first {cfg.eval.report_val_pairs} val pairs; st and ss as shares of tt, "
+            "+- the paired s.e.\n\n" + md)
 
 
 def reference_rows(cfg, workdir, val_source):
