@@ -317,6 +317,7 @@ def init_from(source, preset, like, partial=False):
 CHANGES_FILE = "config_changes.jsonl"
 # settings that change how a run is shown or fed, not what it computes
 _NOT_RECIPE = ("progress", "data.workers", "data.cache_mb", "train.stop_after",
+               "eval.report_val_pairs",
                "teacher_train.stop_after", "dist.coordinator", "dist.num_processes",
                "dist.process_id", "dist.auto", "dist.timeout_s")
 
