@@ -74,3 +74,27 @@ def test_compare_under_the_silk_protocol_resizes_and_reports_auc(tmp_path):
     tt = res["summary"]["images"]["teacher"]["tt"]
     assert {"auc@1", "auc@3", "auc@5", "mma@3"} <= set(tt) and "acc@1" not in tt
     assert "protocol silk" in compare.markdown(res)
+
+
+def test_evaluate_hpatches_under_the_xfeat_protocol_reports_mha_at_7(tmp_path, capsys):
+    import json
+
+    from skimage import data as skd
+
+    from asymloc_jax import cli
+    from asymloc_jax.evaluation import cli as ecli
+    from asymloc_jax.evaluation import hpatches
+    from tests.conftest import require_xfeat_weights
+
+    require_xfeat_weights()
+    root = hpatches.write_synthetic(str(tmp_path / "seq"), [skd.camera() / 255.0], ["cam"],
+                                    pairs_per_seq=2, size=(224, 288))
+    out = tmp_path / "r.json"
+    rc = cli.run(ecli.main, argv=["hpatches", "--protocol", "xfeat", "--query",
+                                  "asymloc-xfeat-s50k", "--data", root, "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "acc@7=" in printed and "acc@1=" not in printed
+    res = json.load(open(out))
+    assert res["protocol"] == "xfeat" and "acc@7" in res["overall"]
+    assert res["overall"]["num_pairs"] == 2
