@@ -98,11 +98,14 @@ def sampled_pair_descriptors(key, views, shape, H, valid, num_positions):
 def textbook_asymloc_loss(teacher_a, teacher_b, student_a, student_b, mask, *,
                           temperature=0.05, tau_d=0.65, tau_s=0.5, tau_t=0.5,
                           lambda_kd=2.0, use_match=True, use_kd=True, one_sided=False,
-                          kd_conf_power=1.0, tau_desc=None):
+                          kd_conf_power=1.0, tau_desc=None, anchor=False):
     """L_AsymLoc written term by term from the paper's equations with plain jax.nn
     softmaxes (full [N, N] log P, one log-softmax per direction and per KL, nothing
     shared): the independent reference for losses.asymloc_loss, which computes the
-    same value with fewer passes over its [N, N] matrices."""
+    same value with fewer passes over its [N, N] matrices (the paper's L_match only:
+    the anchored form has its own test)."""
+    if anchor:
+        raise NotImplementedError("the textbook reference is the paper's L_match")
     import jax
     import jax.numpy as jnp
 

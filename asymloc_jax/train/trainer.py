@@ -190,7 +190,7 @@ def run_stage(cfg, stage, workdir, *, mesh=None, stop_after=None, sources=None):
         teacher_vars = sharding.replicate(teacher_vars, mesh)
     source, val_src, files = sources or data_sources(cfg)
     total = scfg.steps
-    if stop_after is None and scfg.get("stop_after", 0):
+    if stop_after is None and scfg.stop_after:
         stop_after = start + scfg.stop_after
     stop = total if stop_after is None else min(total, stop_after)
     writer = MetricWriter(workdir, stage, resume_step=start) if main else None
@@ -421,9 +421,9 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
     if not distributed.is_main():
         return out, ""
     summary = validation.summary_table(workdir)
-    if cfg.eval.get("reference", "") and "student" in stages and cfg.eval.num_pairs:
+    if cfg.eval.reference and "student" in stages and cfg.eval.num_pairs:
         summary += "\n" + reference_rows(cfg, workdir, sources[1])
-    if cfg.eval.get("figure", False) and "student" in stages and cfg.eval.num_pairs:
+    if cfg.eval.figure and "student" in stages and cfg.eval.num_pairs:
         summary += f"\n\nmatch figure (tt / st / ss on validation pair 0): " \
                    f"{match_figure(cfg, workdir, sources[1])}"
     if cfg.eval.report_val_pairs and "student" in stages:

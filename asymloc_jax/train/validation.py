@@ -18,10 +18,10 @@ from asymloc_jax.evaluation import metrics
 def validation_source(cfg):
     """The ImageSource validation pairs come from: eval.folder (+ eval.list / eval.split)
     when set, else the held-out built-in photos or the training images (eval.photos)."""
-    if cfg.eval.get("folder", ""):
+    if cfg.eval.folder:
         return data.source_from(cfg.eval.folder, cfg.eval.list, cfg.eval.split, what="eval",
                                 cache_mb=0)
-    if cfg.eval.get("list", "") or cfg.eval.get("split", ""):
+    if cfg.eval.list or cfg.eval.split:
         raise ValueError("eval.list / eval.split need eval.folder")
     if cfg.eval.photos == "heldout":
         return data.ImageSource(None, "heldout")
@@ -39,7 +39,7 @@ def validation_pairs(cfg, src=None):
         vcfg.crop = tuple(cfg.eval.size)
         vcfg.augment.enabled = False
         vcfg.homography = cfg.eval.homography
-    in_turn = bool(cfg.eval.get("folder", ""))
+    in_turn = bool(cfg.eval.folder)
     return [data.eval_pair(src, cfg.seed + 12345, 0, i, vcfg,
                            image_index=i % len(src) if in_turn else None)
             for i in range(cfg.eval.num_pairs)]
@@ -89,7 +89,7 @@ class Validator:
             combos["st"] = (ta, sb)
         out = {}
         h, w = self.pairs[0]["image_a"].shape[:2]
-        orders = self.cfg.eval.get("ransac_orders", 1)
+        orders = self.cfg.eval.ransac_orders
         for name, (fa, fb) in combos.items():
             recs = [metrics.pair_eval(a, b, p["H_ab"], (w, h), ransac_orders=orders)
                     for a, b, p in zip(fa, fb, self.pairs)]
