@@ -48,7 +48,7 @@ def test_export_opencv_writes_the_three_named_outputs_and_refuses_other_families
     import onnx
 
     from asymloc_jax import cli
-    from asymloc_jax.deploy import export, opencv
+    from asymloc_jax.deploy import export
 
     _need_onnx_extra()
     require_xfeat_weights()
@@ -57,7 +57,7 @@ def test_export_opencv_writes_the_three_named_outputs_and_refuses_other_families
                                     "--size", "96x128", "--out", str(out)])
     assert rc == 0 and "cv2.XFeat_create" in capsys.readouterr().out
     m = onnx.load(str(out))
-    assert [o.name for o in m.graph.output] == list(opencv.OPENCV_OUTPUTS)
+    assert [o.name for o in m.graph.output] == list(export.OPENCV_OUTPUTS)
     dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
     assert dims == [1, 1, 96, 128]
     rc = cli.run(export.main, argv=["--model", "silk-s5k", "--format", "opencv",

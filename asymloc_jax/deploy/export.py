@@ -100,18 +100,71 @@ def export_onnx(extractor, height, width, path, batch=None):
         plugins.removeFilter(quiet)
 
 
+# -- OpenCV 5's own XFeat detector (cv2.XFeat_create) ------------------------------------
+#
+# The contract, read off OpenCV 5.1's documentation and probed with opencv-python-headless
+# 5.1.0.95 (docs/opencv.md): one input, grey N x 1 x H x W in [0, 1]; exactly three
+# outputs at 1/8 of the input, `output_feats` (N x 64: the descriptor map),
+# `output_keypoints` (N x 65: the cell logits, the 65th a dustbin, softmaxed by OpenCV)
+# and `output_heatmap` (N x 1: the reliability, in (0, 1)). OpenCV resizes each image
+# with its aspect ratio kept to fit `inputSize`, pads it, runs the model, keeps 5x5
+# local maxima of the keypoint probability above `scoreThreshold`, scores them by
+# probability x reliability, keeps the `maxKeypoints` best at integer pixels and maps
+# them back to the image; descriptors are sampled from `output_feats` and L2-normalised.
+
+OPENCV_OUTPUTS = ("output_feats", "output_keypoints", "output_heatmap")
+
+
+def opencv_fn(extractor):
+    """images [N, 1, H, W] in [0, 1] -> (output_feats [N, 64, H/8, W/8] L2-normalised,
+    output_keypoints [N, 65, H/8, W/8] cell logits, output_heatmap [N, 1, H/8, W/8]
+    reliability) of an XFeat-family extractor's network, written with the operations
+    OpenCV's DNN engine runs (no einsum: the fusion's upsampling is slice blends)."""
+    from asymloc_jax.nets import native
+
+    if extractor.family.name != "xfeat":
+        raise ValueError(f"OpenCV's XFeat detector runs XFeat-family models; "
+                         f"{extractor.name} is {extractor.family.name}")
+    net = native.without_kernel(extractor.net.clone(shifted_small_convs=False,
+                                                    fast_glue=True))
+    v = extractor.variables
+
+    def f(images):
+        import jax.numpy as jnp
+
+        o = net.apply(v, jnp.transpose(images, (0, 2, 3, 1)))
+
+        def nchw(a):
+            return jnp.transpose(a, (0, 3, 1, 2))
+
+        return (nchw(o["descriptors"]), nchw(o["cell_logits"]),
+                nchw(o["reliability"][..., None]))
+
+    return f
+
+
+def run_opencv_dnn(path, images):
+    """images [B, H, W, 1] -> the three outputs of an OpenCV-format model through
+    OpenCV's own DNN engine (what cv2.XFeat runs), in OPENCV_OUTPUTS order."""
+    import cv2
+
+    net = cv2.dnn.readNet(str(path))
+    x = np.ascontiguousarray(np.transpose(np.asarray(images, np.float32), (0, 3, 1, 2)))
+    net.setInput(x)
+    outs = net.forward(list(OPENCV_OUTPUTS))
+    return tuple(np.asarray(o) for o in outs)
+
+
 def export_opencv(extractor, height, width, path, batch=None):
     """Writes an XFeat-family model in the form OpenCV 5's `cv2.XFeat_create` loads:
     input "images" [N, 1, H, W] grey in [0, 1] (N = `batch`, default 1), outputs
-    output_feats / output_keypoints / output_heatmap (deploy/opencv.py, docs/opencv.md)."""
-    from asymloc_jax.deploy import opencv
-
+    output_feats / output_keypoints / output_heatmap (OPENCV_OUTPUTS, docs/opencv.md)."""
     plugins, quiet = logging.getLogger("jax2onnx.plugins.plugin_system"), _MissingEquinox()
     plugins.addFilter(quiet)
     try:
         return _export_onnx(extractor, height, width, path, batch or 1,
-                            fn=opencv.opencv_fn(extractor), nchw=True,
-                            output_names=list(opencv.OPENCV_OUTPUTS), name="asymloc_xfeat")
+                            fn=opencv_fn(extractor), nchw=True,
+                            output_names=list(OPENCV_OUTPUTS), name="asymloc_xfeat")
     finally:
         plugins.removeFilter(quiet)
 
@@ -203,17 +256,13 @@ def run_stablehlo(path, images):
 
 
 def run_opencv(path, images):
-    from asymloc_jax.deploy import opencv
-
-    return opencv.run_opencv_dnn(path, images)
+    return run_opencv_dnn(path, images)
 
 
 def reference(fmt, extractor, images):
     """The JAX outputs an export of format `fmt` must reproduce on images [B, H, W, 1]."""
     if fmt == "opencv":
-        from asymloc_jax.deploy import opencv
-
-        return opencv.opencv_fn(extractor)(jnp.transpose(jnp.asarray(images), (0, 3, 1, 2)))
+        return opencv_fn(extractor)(jnp.transpose(jnp.asarray(images), (0, 3, 1, 2)))
     return dense_fn(extractor)(jnp.asarray(images))
 
 

@@ -46,58 +46,7 @@ class CV2Feature2D:
         return cv2.NORM_L2
 
 
-# -- OpenCV 5's own XFeat detector (cv2.XFeat_create) ------------------------------------
-#
-# The contract, read off OpenCV 5.1's documentation and probed with opencv-python-headless
-# 5.1.0.95 (docs/opencv.md): one input, grey N x 1 x H x W in [0, 1]; exactly three
-# outputs at 1/8 of the input, `output_feats` (N x 64: the descriptor map),
-# `output_keypoints` (N x 65: the cell logits, the 65th a dustbin, softmaxed by OpenCV)
-# and `output_heatmap` (N x 1: the reliability, in (0, 1)). OpenCV resizes each image
-# with its aspect ratio kept to fit `inputSize`, pads it, runs the model, keeps 5x5
-# local maxima of the keypoint probability above `scoreThreshold`, scores them by
-# probability x reliability, keeps the `maxKeypoints` best at integer pixels and maps
-# them back to the image; descriptors are sampled from `output_feats` and L2-normalised.
-
-OPENCV_OUTPUTS = ("output_feats", "output_keypoints", "output_heatmap")
-
-
-def opencv_fn(extractor):
-    """images [N, 1, H, W] in [0, 1] -> (output_feats [N, 64, H/8, W/8] L2-normalised,
-    output_keypoints [N, 65, H/8, W/8] cell logits, output_heatmap [N, 1, H/8, W/8]
-    reliability) of an XFeat-family extractor's network, written with the operations
-    OpenCV's DNN engine runs (no einsum: the fusion's upsampling is slice blends)."""
-    from asymloc_jax.nets import native
-
-    if extractor.family.name != "xfeat":
-        raise ValueError(f"OpenCV's XFeat detector runs XFeat-family models; "
-                         f"{extractor.name} is {extractor.family.name}")
-    net = native.without_kernel(extractor.net.clone(shifted_small_convs=False,
-                                                    fast_glue=True))
-    v = extractor.variables
-
-    def f(images):
-        import jax.numpy as jnp
-
-        o = net.apply(v, jnp.transpose(images, (0, 2, 3, 1)))
-
-        def nchw(a):
-            return jnp.transpose(a, (0, 3, 1, 2))
-
-        return (nchw(o["descriptors"]), nchw(o["cell_logits"]),
-                nchw(o["reliability"][..., None]))
-
-    return f
-
-
-def run_opencv_dnn(path, images):
-    """images [B, H, W, 1] -> the three outputs of an OpenCV-format model through
-    OpenCV's own DNN engine (what cv2.XFeat runs), in OPENCV_OUTPUTS order."""
-    net = cv2.dnn.readNet(str(path))
-    x = np.ascontiguousarray(np.transpose(np.asarray(images, np.float32), (0, 3, 1, 2)))
-    net.setInput(x)
-    outs = net.forward(list(OPENCV_OUTPUTS))
-    return tuple(np.asarray(o) for o in outs)
-
+# -- OpenCV 5's own XFeat detector (cv2.XFeat_create): the contract is in deploy/export.py
 
 def _input_size(image):
     h, w = image.shape[:2]
@@ -123,6 +72,8 @@ class OpenCVXFeat:
 
         self.name = model
         self.extractor = asymloc_jax.load_extractor(model)
+        from asymloc_jax.deploy.export import opencv_fn
+
         opencv_fn(self.extractor)  # refuses other families now
         self.folder = folder
         self.max_num_keypoints = int(max_num_keypoints)
