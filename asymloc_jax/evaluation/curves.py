@@ -193,7 +193,13 @@ def check_base(results, base, tolerance=0.01):
     the new results' and, where the record names them, the same protocols. Returns
     {title: (recorded tt, judged tt)}."""
     for which, proto in base.get("protocol", {}).items():
-        if which in results and results[which]["protocol"] != proto:
+        # a record written before protocols had names is the `asymloc` protocol: its
+        # keys must agree, the keys added since (name, estimator, metrics) must be those
+        # of `asymloc`
+        got = results.get(which, {}).get("protocol", {})
+        older = {"name": "asymloc", "homography_estimator": "ransac"}
+        if which in results and any(got.get(k, older.get(k)) != v for k, v in
+                                    {**older, **proto}.items()):
             raise ValueError(f"the --base record's {which} protocol {proto!r} is not the "
                              f"new results' {results[which]['protocol']!r}")
     new = _tt_means(results)
@@ -393,7 +399,7 @@ def figure(rec, path):
 
     titles = rec["headline"][:DRAWN]
     fig, axes = plt.subplots(1, len(titles), figsize=(4.2 * len(titles), 3.6), sharey=True)
-    colours = {"asymloc": "tab:blue", "csd": "tab:orange"}
+    colours = {"asymloc": "tab:blue", "csd": "tab:orange", "asymloc-tkp": "tab:green"}
     for ax, title in zip(np.atleast_1d(axes), titles):
         for method, c in rec["curves"].items():
             p = [pt["pairs"] for pt in c["points"]]
