@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 
 
 def load_extractor(name_or_workdir, **options):
-    from asymloc_jax.deploy.extractor import load_extractor as _load
+    from asymloc_jax.models.extractor import load_extractor as _load
 
     return _load(name_or_workdir, **options)
 

@@ -20,7 +20,7 @@
     student descriptor s_i against teacher items t_j, t_k, with the teacher's own
     relation of t_i as the target; `cross=False` is Park et al.'s within-space form,
     which any rotation of the student's space satisfies, so it cannot align the student
-    with the teacher (RESULTS.md: st 0.00).
+    with the teacher (measured: st 0.00).
   - `csd` (Wu et al. 2022): KL(softmax(t_i . T / tau) || softmax(s_i . T / tau))
     over the teacher context T of each anchor (its k most similar teacher neighbours).
   - `d3still` (Xie et al. 2024): decoupled similarity (|s_i.t_j - t_i.t_j|), differential

@@ -185,7 +185,7 @@ def pair_loss(key, teacher_a, teacher_b, student_a, student_b, H_ab, valid_b, *,
             out["total"] = out["total"] + cfg.cell_detector_weight * det
         if cfg.csd_weight:
             # Beyond the paper: CSD's same-image contextual similarity distillation
-            # added to L_AsymLoc (the strongest baseline here; RESULTS.md).
+            # added to L_AsymLoc (the strongest baseline here).
             out["csd"] = (baselines.csd(s_a["desc"], t_a["desc"], mask)
                           + baselines.csd(s_b["desc"], t_b["desc"], mask))
             out["total"] = out["total"] + cfg.csd_weight * out["csd"]

@@ -1,6 +1,6 @@
-"""`python -m asymloc_jax.report`: runs asymloc_jax.evaluation.report (where the code lives)."""
+"""`python -m asymloc_jax.report`: runs asymloc_jax.reporting.report (where the code lives)."""
 
 import runpy
 
 if __name__ == "__main__":
-    runpy.run_module("asymloc_jax.evaluation.report", run_name="__main__", alter_sys=True)
+    runpy.run_module("asymloc_jax.reporting.report", run_name="__main__", alter_sys=True)

@@ -30,7 +30,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     import asymloc_jax
     from asymloc_jax.evaluation import compare
-    from asymloc_jax.evaluation.cli import default_shared
+    from asymloc_jax.evaluation.sets import default_shared
 
     print(header())
     shared = a.shared or default_shared()

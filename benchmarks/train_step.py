@@ -109,7 +109,9 @@ def breakdown_case(crop, bs, method, rounds):
     from asymloc_jax.extraction import split_dense
     from asymloc_jax.models import xfeat
 
-    cfg = config_lib.xfeat_recipe(f"student=xfeat-s170k-s2d,method={method}")
+    cfg = config_lib.recipe(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments",
+                     "xfeat.py"),
+                            f"student=xfeat-s170k-s2d,method={method}")
     with cfg.unlocked():
         cfg.data.crop, cfg.data.batch_size = crop, bs
         if crop[0] >= 256:  # the chain's 256x256 phase (experiments/chain_xfeat.py)

@@ -17,15 +17,14 @@ stopped (finished phases are skipped by the trainer). `--dry-run` prints the com
 left by an earlier `--multiples 1,2`) and trains from step 0 only when there is none or
 with `--from-scratch` (the same run either way, by the test of `chain.extend`, so
 extending saves the steps already trained); a source trained with another method,
-student, seed or `--set` override is refused. Extending needs a learning rate that does
+student, seed or `--config.KEY=VALUE` override is refused. Extending needs a learning rate that does
 not decay over each run's own steps: a decaying `opt.schedule` is refused unless
 `opt.decay_steps` fixes where it ends. Judge each point with `python -m
 asymloc_jax.evaluate compare`, then draw the curve with `python -m
-asymloc_jax.evaluation.curves` (docs/training.md).
+asymloc_jax.reporting.curves` (docs/training.md).
 """
 
 import argparse
-import json
 import os
 import shlex
 import subprocess
@@ -33,70 +32,9 @@ import sys
 
 from asymloc_jax import data
 from asymloc_jax.train import chain
+from experiments.chain_xfeat import DEFAULT_PHOTOS, commands
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def earlier_first_phase(workdir, first, base=12000):
-    """The phase-1 workdir of the largest multiple below `first` that holds checkpoints
-    (`<workdir>_<12k>k` ...), or None: where the first planned multiple can extend from."""
-    for k in range(first - 1, 0, -1):
-        d = chain.phase_dir(workdir, k * base)
-        if os.path.isdir(os.path.join(d, "ckpt")):
-            return d
-    return None
-
-
-def _same(recorded, given):
-    """A recorded config value against a command-line string (numbers by value)."""
-    if str(recorded) == given:
-        return True
-    try:
-        return float(recorded) == float(given)
-    except (TypeError, ValueError):
-        return False
-
-
-def check_source(src, method, student, seed, sets):
-    """Refuses to extend the phase-1 workdir `src` unless its config.json was trained
-    with this curve's method, student preset, seed and every `--set` override: an
-    extension continues that run, so another recipe's checkpoints would give a point of
-    neither curve."""
-    path = os.path.join(src, "config.json")
-    if not os.path.exists(path):
-        raise ValueError(f"{src} has no config.json: cannot tell what its checkpoints "
-                         "were trained with (use --from-scratch)")
-    with open(path) as f:
-        cfg = json.load(f)
-
-    def get(key):
-        node = cfg
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                return "<unset>"
-            node = node[part]
-        return node
-
-    want = {"loss.method": method, "student.preset": student, "seed": str(seed), **sets}
-    bad = [f"{k}: {get(k)!r} there, {v!r} here" for k, v in want.items()
-           if not _same(get(k), v)]
-    if bad:
-        raise ValueError(f"{src} was trained with another recipe, so extending it would "
-                         f"not be this curve's run ({'; '.join(bad)}); use --from-scratch "
-                         "or another --workdir")
-
-
-def check_schedule(sets):
-    """Refuses `--set` overrides whose learning rate decays over each run's own steps
-    (opt.schedule cosine / linear with opt.decay_steps 0): a first phase extended from
-    multiple to multiple would then not be the run trained for the longer budget."""
-    kind = sets.get("opt.schedule", "constant")
-    if kind != "constant" and int(sets.get("opt.decay_steps", "0")) == 0:
-        raise ValueError(
-            f"opt.schedule={kind} decays over each run's own steps, so an extended first "
-            "phase would not be the run trained for the longer budget; set "
-            "opt.decay_steps (e.g. the largest multiple's phase-1 steps) or keep "
-            "opt.schedule=constant")
 
 
 def plan(workdir, multiples, base=(12000, 2000), source=None, **kw):
@@ -106,7 +44,7 @@ def plan(workdir, multiples, base=(12000, 2000), source=None, **kw):
         raise ValueError(f"--multiples must be increasing positive integers, got {multiples}")
     out, prev = [], source
     for m in multiples:
-        cmds = chain.commands(workdir, steps=(m * base[0], m * base[1]), **kw)
+        cmds = commands(workdir, steps=(m * base[0], m * base[1]), **kw)
         d1 = chain.phase_dir(workdir, m * base[0])
         out.append((m, prev, d1, cmds))
         prev = d1
@@ -120,26 +58,25 @@ def main(argv=None):
     ap.add_argument("--student", default="xfeat-s170k-s2d", help="student preset")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--multiples", default="1,2,4,8")
-    ap.add_argument("--photos", default=os.path.relpath(chain.DEFAULT_PHOTOS))
+    ap.add_argument("--photos", default=os.path.relpath(DEFAULT_PHOTOS))
     ap.add_argument("--split", default="train")
-    ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE")
     ap.add_argument("--from-scratch", action="store_true",
                     help="train the first multiple's phase 1 from step 0 even when an "
                          "earlier multiple's phase-1 workdir exists")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
-    a = ap.parse_args(argv)
+    a, overrides = ap.parse_known_args(argv)
     try:
         multiples = [int(m) for m in a.multiples.split(",")]
         data.select_files(a.photos, os.path.join(a.photos, "MANIFEST.tsv"), a.split)
-        sets = chain.parse_sets(a.set)
-        check_schedule(sets)
-        source = None if a.from_scratch or not multiples else earlier_first_phase(
+        sets = chain.override_pairs(overrides)
+        chain.check_schedule(sets)
+        source = None if a.from_scratch or not multiples else chain.earlier_first_phase(
             a.workdir, multiples[0])
         if source is not None:
-            check_source(source, a.method, a.student, a.seed, sets)
+            chain.check_source(source, a.method, a.student, a.seed, sets)
         steps = plan(a.workdir, multiples, source=source, method=a.method,
                      student=a.student, seed=a.seed, photos=a.photos, split=a.split,
-                     sets=sets)
+                     overrides=overrides)
         for _, _, _, cmds in steps:
             chain.check_keys(cmds)
     except (ValueError, KeyError, FileNotFoundError) as e:

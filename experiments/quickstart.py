@@ -14,11 +14,14 @@ shares of tt with the paired s.e., the trained student beside the shipped one. `
 scratch first: no SiLK weights can be had without torch, see docs/training.md).
 """
 
+import os
+
 from asymloc_jax.train import config_lib
 
 
 def get_config(arg=None):
-    c = config_lib.xfeat_recipe(arg)
+    c = config_lib.recipe(os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                       "xfeat.py"), arg)
     c.name = "quickstart"
     c.train.steps = 1200
     c.train.log_every = 50

@@ -16,7 +16,8 @@ import os
 import sys
 
 from asymloc_jax.evaluation import compare
-from asymloc_jax.evaluation.cli import default_shared
+from asymloc_jax.evaluation.sets import default_shared
+from asymloc_jax.reporting.markdown import compare_report
 
 SCALES = "map_scales=1,0.7071,0.5,1.4142"
 ROTATIONS = "map_rotations=0,90,180,270"
@@ -54,7 +55,8 @@ def main(argv=None):
     res = compare.run(compare.parse_models(keep), a.bench, shared=a.shared or default_shared(),
                       baseline=baseline if any(m.startswith(f"{baseline}=") for m in keep)
                       else None)
-    print(compare.write(res, os.path.join(a.out, f"{a.table}_{a.bench}")))
+    print(compare.write(res, os.path.join(a.out, f"{a.table}_{a.bench}"),
+                        compare_report(res)))
     return 0
 
 

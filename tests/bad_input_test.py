@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import cli, outputs
-from asymloc_jax.evaluation import cli as evaluate
+from asymloc_jax import evaluate
 
 
 def _hpatches(root, seqs=("v_a", "v_b"), n=3, size=(48, 64)):
@@ -319,7 +319,8 @@ def test_metrics_of_replayed_steps_replace_the_earlier_lines(tmp_path):
 # ----------------------------------------------------------------------------- pose
 
 
-def test_pose_refuses_missing_images_first_and_records_a_later_failure(tmp_path):
+def test_pose_refuses_missing_and_undecodable_images_before_any_pair(tmp_path):
+    from asymloc_jax.cli import BadInput
     from asymloc_jax.evaluation import pose
 
     class Fake:  # an extractor that must never be reached for the refused list
@@ -337,14 +338,16 @@ def test_pose_refuses_missing_images_first_and_records_a_later_failure(tmp_path)
     cv2.imwrite(str(tmp_path / "a.png"), np.full((48, 64), 100, np.uint8))
     (tmp_path / "bad.png").write_text("not an image")
     pair = lambda n0, n1: {"name0": n0, "name1": n1, "K0": K, "K1": K, "T_0to1": T}  # noqa
-    with pytest.raises(FileNotFoundError, match="nope.png"):
+    with pytest.raises(BadInput, match="nope.png"):
         pose.evaluate_pairs(Fake(), Fake(), [pair("a.png", "a.png"), pair("a.png", "nope.png")],
                             str(tmp_path), resize=None, progress=False)
-    assert Fake.calls == 0
-    res = pose.evaluate_pairs(Fake(), Fake(), [pair("a.png", "a.png"), pair("a.png", "bad.png")],
-                              str(tmp_path), resize=None, progress=False)
-    assert len(res["pairs"]) == 1 and len(res["failures"]) == 1
-    assert res["failures"][0]["name1"] == "bad.png"
+    with pytest.raises(BadInput, match="bad.png cannot be decoded"):
+        pose.evaluate_pairs(Fake(), Fake(), [pair("a.png", "a.png"), pair("a.png", "bad.png")],
+                            str(tmp_path), resize=None, progress=False)
+    assert Fake.calls == 0  # both refused before any pair is extracted
+    res = pose.evaluate_pairs(Fake(), Fake(), [pair("a.png", "a.png")], str(tmp_path),
+                              resize=None, progress=False)
+    assert len(res["pairs"]) == 1 and Fake.calls == 2
 
 
 def test_extract_warns_about_names_an_hloc_pairs_file_cannot_hold(tmp_path):

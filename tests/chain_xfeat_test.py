@@ -20,50 +20,65 @@ def _keys(cmd):
     return {k: v for k, _, v in pairs}
 
 
+def _config(cmd):
+    from asymloc_jax.train import config_lib
+
+    return config_lib.load_config(cmd[cmd.index("--config") + 1],
+                                  [a for a in cmd if a.startswith("--config.")])[0]
+
+
 def test_the_two_phases_are_the_recorded_table1_chain():
     c = _module()
     p1, p2 = c.commands("runs/x", photos="P", python="py")
-    # RESULTS.md, "Regenerating the tables": phase 1 12k steps, phase 2 2k from its student
-    assert p1[:6] == ["py", "-m", "asymloc_jax.train", "--config",
-                      f"{c.CONFIG}:steps=12000,method=asymloc,student=xfeat-s170k",
-                      "--workdir"] and p1[6] == "runs/x_12k"
-    assert p2[4].endswith(":steps=2000,method=asymloc,student=xfeat-s170k")
-    assert p2[6] == "runs/x_14k"
-    corpus = {"data.folder": "P", "data.list": "P/MANIFEST.tsv", "data.split": "train",
-              "seed": "0", "loss.tau_desc": "0.0", "train.eval_every": "0",
-              "eval.num_pairs": "0"}
-    assert _keys(p1) == corpus
-    assert _keys(p2) == {**corpus, "student.init": "runs/x_12k", "data.crop": "256,256",
-                         "data.batch_size": "2", "loss.num_positions": "1024"}
+    assert p1[:4] == ["py", "-m", "asymloc_jax.train", "--config"]
+    assert p1[p1.index("--workdir") + 1] == "runs/x_12k"
+    assert p2[p2.index("--workdir") + 1] == "runs/x_14k"
+    # the configs the trainer builds are the recorded chain (RESULTS.md): phase 1 12k
+    # steps at 128x128, batch 4, 512 positions; phase 2 2k at 256x256, batch 2, 1,024
+    # positions from phase 1's student; no validation; AsymLoc's tau_desc = 0
+    c1, c2 = _config(p1), _config(p2)
+    for cfg in (c1, c2):
+        assert (cfg.data.folder, cfg.data.list, cfg.data.split, cfg.seed) == (
+            "P", "P/MANIFEST.tsv", "train", 0)
+        assert (cfg.loss.method, cfg.loss.tau_desc, cfg.train.eval_every,
+                cfg.eval.num_pairs, cfg.student.preset) == ("asymloc", 0.0, 0, 0,
+                                                             "xfeat-s170k")
+    assert (c1.train.steps, c1.data.crop, c1.data.batch_size, c1.loss.num_positions,
+            c1.student.init) == (12000, (128, 128), 4, 512, "")
+    assert (c2.train.steps, c2.data.crop, c2.data.batch_size, c2.loss.num_positions,
+            c2.student.init) == (2000, (256, 256), 2, 1024, "runs/x_12k")
 
 
-def test_set_overrides_a_default_in_both_phases_and_names_follow_the_steps():
+def test_overrides_reach_both_phases_and_names_follow_the_steps():
     c = _module()
     p1, p2 = c.commands("runs/k", method="csd", seed=1, steps=(500, 250), photos="P",
-                        sets=c.parse_sets(["loss.tau_desc=-1", "loss.lambda_kd=0"]))
+                        overrides=["--config.loss.lambda_kd=0", "--config.data.split=val"])
     for cmd in (p1, p2):
-        k = _keys(cmd)
-        assert k["loss.tau_desc"] == "-1" and k["loss.lambda_kd"] == "0" and k["seed"] == "1"
-        assert ",method=csd," in cmd[4]
+        cfg = _config(cmd)
+        assert cfg.loss.lambda_kd == 0.0 and cfg.seed == 1 and cfg.loss.method == "csd"
+        assert cfg.data.split == "val"  # the user's override wins over the chain's
+        assert cfg.loss.tau_desc == -1.0  # AsymLoc's threshold is AsymLoc's alone
     assert p1[6] == "runs/k_500" and p2[6] == "runs/k_750"
-    # AsymLoc's descriptor threshold is AsymLoc's alone: never passed to another method
-    assert all("loss.tau_desc" not in _keys(cmd) for cmd in c.commands("r", method="csd"))
-    assert _keys(p2)["student.init"] == "runs/k_500"
-    assert c.phase_dir("w", 14000) == "w_14k"
-    with pytest.raises(ValueError, match="KEY=VALUE"):
-        c.parse_sets(["loss.lambda_kd"])
+    assert _config(p2).student.init == "runs/k_500"
+    assert c.chain.phase_dir("w", 14000) == "w_14k"
+    for bad in (["loss.lambda_kd=0"], ["--config.loss.lambda_kd"],
+                ["--config.a=1", "--config.a=2"]):
+        with pytest.raises(ValueError, match="KEY=VALUE|twice"):
+            c.commands("w", overrides=bad)
     with pytest.raises(ValueError, match="two positive"):
         c.commands("w", steps=(12000,))
 
 
 def test_keys_are_checked_as_the_trainer_reads_them_before_any_phase_runs():
     c = _module()
-    good = c.commands("runs/x", photos="P", sets={"loss.lambda_kd": "1"})
-    c.check_keys(good)  # every default key exists and every value has its field's type
-    with pytest.raises(KeyError, match="loss.lambda_kdd"):
-        c.check_keys(c.commands("runs/x", photos="P", sets={"loss.lambda_kdd": "1"}))
+    c.chain.check_keys(c.commands("runs/x", photos="P",
+                                  overrides=["--config.loss.lambda_kd=1"]))
+    with pytest.raises(ValueError, match="lambda_kdd"):
+        c.chain.check_keys(c.commands("runs/x", photos="P",
+                                      overrides=["--config.loss.lambda_kdd=1"]))
     with pytest.raises(ValueError):
-        c.check_keys(c.commands("runs/x", photos="P", sets={"loss.lambda_kd": "two"}))
+        c.chain.check_keys(c.commands("runs/x", photos="P",
+                                      overrides=["--config.loss.lambda_kd=two"]))
 
 
 def _manifest(folder, rows):
@@ -80,7 +95,7 @@ def test_main_refuses_a_folder_without_manifest_an_unknown_split_or_key(tmp_path
             (["--photos", str(tmp_path / "none")], "does not exist"),
             (["--photos", str(tmp_path)], "MANIFEST.tsv' does not exist"),
             (["--photos", str(tmp_path / "p"), "--split", "test"], "unknown data.split='test'"),
-            (["--photos", str(tmp_path / "p"), "--set", "nope=1"], "unknown config key")):
+            (["--photos", str(tmp_path / "p"), "--config.nope=1"], "nope")):
         _manifest(tmp_path / "p", [("a.jpg", "train"), ("b.jpg", "val")])
         with pytest.raises(SystemExit) as e:
             c.main(["--workdir", str(tmp_path / "w"), "--dry-run", *argv])
@@ -92,19 +107,18 @@ def test_main_refuses_a_folder_without_manifest_an_unknown_split_or_key(tmp_path
     assert out.count("phase ") == 2 and not (tmp_path / "w_12k").exists()
 
 
-def test_a_repeated_set_adds_its_overrides_and_a_key_given_twice_is_refused(tmp_path, capsys):
-    # `--set a=1 --set b=2` once kept only b=2: the first flag's override was dropped
+def test_several_overrides_add_up_and_a_key_given_twice_is_refused(tmp_path, capsys):
     c = _module()
     _manifest(tmp_path / "p", [("a.jpg", "train")])
     base = ["--workdir", str(tmp_path / "w"), "--dry-run", "--photos", str(tmp_path / "p")]
-    assert c.main([*base, "--set", "loss.tau_s=0.1", "--set", "loss.tau_t=0.2"]) == 0
+    assert c.main([*base, "--config.loss.tau_s=0.1", "--config.loss.tau_t=0.2"]) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("phase ")]
     assert len(lines) == 2
     for ln in lines:
         assert "--config.loss.tau_s=0.1" in ln.split() and "--config.loss.tau_t=0.2" in ln.split()
     with pytest.raises(SystemExit) as e:
-        c.main([*base, "--set", "loss.tau_s=0.1", "--set", "loss.tau_s=0.5"])
-    assert e.value.code == 2 and "loss.tau_s twice" in capsys.readouterr().err
+        c.main([*base, "--config.loss.tau_s=0.1", "--config.loss.tau_s=0.5"])
+    assert e.value.code == 2 and "loss.tau_s given twice" in capsys.readouterr().err
 
 
 def test_the_curve_extends_one_first_phase_and_runs_each_point_s_second_phase(tmp_path):
@@ -133,7 +147,7 @@ def test_a_later_multiple_extends_the_largest_earlier_first_phase_unless_told_no
     w = str(tmp_path / "w")
     _manifest(tmp_path / "p", [("a.jpg", "train")])
     base = ["--workdir", w, "--dry-run", "--photos", str(tmp_path / "p"), "--method", "csd"]
-    assert cv.earlier_first_phase(w, 4) is None
+    assert cv.chain.earlier_first_phase(w, 4) is None
     assert cv.main([*base, "--multiples", "4,8"]) == 0
     assert "4x: phase 1 extends" not in capsys.readouterr().out
     (tmp_path / "w_36k").mkdir()  # no ckpt/: not a source
@@ -142,8 +156,8 @@ def test_a_later_multiple_extends_the_largest_earlier_first_phase_unless_told_no
         (tmp_path / f"w_{k}k" / "config.json").write_text(json.dumps(
             {"seed": 0, "loss": {"method": "csd", "tau_s": 0.5},
              "student": {"preset": "xfeat-s170k-s2d"}}))
-    assert cv.earlier_first_phase(w, 4) == f"{w}_24k"
-    assert cv.earlier_first_phase(w, 2) == f"{w}_12k"
+    assert cv.chain.earlier_first_phase(w, 4) == f"{w}_24k"
+    assert cv.chain.earlier_first_phase(w, 2) == f"{w}_12k"
     assert cv.main([*base, "--multiples", "4,8"]) == 0
     out = capsys.readouterr().out
     assert f"4x: phase 1 extends {w}_24k -> {w}_48k" in out
@@ -152,11 +166,11 @@ def test_a_later_multiple_extends_the_largest_earlier_first_phase_unless_told_no
     assert cv.main([*base, "--multiples", "4,8", "--from-scratch"]) == 0
     assert "4x: phase 1 extends" not in capsys.readouterr().out
     # a source trained with another method, seed or override is not this curve's run
-    for other in (["--method", "asymloc"], ["--seed", "1"], ["--set", "loss.tau_s=0.1"]):
+    for other in (["--method", "asymloc"], ["--seed", "1"], ["--config.loss.tau_s=0.1"]):
         with pytest.raises(SystemExit):
             cv.main([*base, "--multiples", "4,8", *other])
         assert "another recipe" in capsys.readouterr().err
-    assert cv.main([*base, "--multiples", "4,8", "--set", "loss.tau_s=0.50"]) == 0
+    assert cv.main([*base, "--multiples", "4,8", "--config.loss.tau_s=0.50"]) == 0
     capsys.readouterr()
     (tmp_path / "w_24k" / "config.json").unlink()
     with pytest.raises(SystemExit):
@@ -171,8 +185,8 @@ def test_the_curve_refuses_a_schedule_that_decays_over_each_run_s_own_steps(tmp_
     _manifest(tmp_path / "p", [("a.jpg", "train")])
     base = ["--workdir", str(tmp_path / "w"), "--dry-run", "--photos", str(tmp_path / "p")]
     with pytest.raises(SystemExit) as e:
-        cv.main([*base, "--set", "opt.schedule=cosine"])
+        cv.main([*base, "--config.opt.schedule=cosine"])
     assert e.value.code == 2 and "opt.decay_steps" in capsys.readouterr().err
     # a fixed end (the longest run's steps) or the constant rate is one run throughout
-    assert cv.main([*base, "--set", "opt.schedule=cosine", "--set", "opt.decay_steps=96000"]) == 0
-    assert cv.main([*base, "--set", "opt.schedule=constant"]) == 0
+    assert cv.main([*base, "--config.opt.schedule=cosine", "--config.opt.decay_steps=96000"]) == 0
+    assert cv.main([*base, "--config.opt.schedule=constant"]) == 0

@@ -1,4 +1,4 @@
-"""The paired real-pair benchmark (evaluation/sets.py, paired.py, compare.py) against
+"""The paired real-pair benchmark (evaluation/sets.py, runner.py, compare.py) against
 hand-computed cases: exact features give zero error, a known keypoint shift gives its
 corner error, a failed pose estimate counts as a miss; the whole `evaluate compare`
 command on a tiny self-made `shared/data` tree (no ../shared needed); bad input
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from asymloc_jax import cli
-from asymloc_jax.evaluation import cli as evaluate
-from asymloc_jax.evaluation import compare, paired, sets
+from asymloc_jax import evaluate
+from asymloc_jax.evaluation import compare, runner, scoring, sets, stats
 from conftest import require_xfeat_weights
 
 RNG = np.random.default_rng(0)
@@ -73,20 +73,20 @@ def test_exact_features_give_zero_error_and_a_known_shift_its_corner_error(tmp_p
     assert [p.k for p in bset.pairs] == [2, 3, 4]
     exact = TableExtractor(table)
     off = TableExtractor(table, shift=(1.5, 2.0))  # |s| = 2.5 px
-    tt = paired.run_set(exact, exact, bset, orders=3)
-    st = paired.run_set(off, exact, bset, orders=3)
+    tt = runner.run_set(exact, exact, bset, orders=3)
+    st = runner.run_set(off, exact, bset, orders=3)
     assert all(len(r["errors"]) == 3 for r in tt)
     np.testing.assert_allclose([e for r in tt for e in r["errors"]], 0, atol=1e-3)
     np.testing.assert_allclose([e for r in st for e in r["errors"]], 2.5, atol=1e-3)
-    s = paired.summary(st, "planar")
+    s = stats.summary(st, "planar")
     assert (s["acc@1"], s["acc@3"], s["acc@5"], s["mma@3"]) == (0.0, 1.0, 1.0, 1.0)
-    np.testing.assert_allclose(paired.values(st, "auc@5"), 0.5, atol=1e-3)
-    d = paired.difference(st, tt, "auc@5")
+    np.testing.assert_allclose(stats.values(st, "auc@5"), 0.5, atol=1e-3)
+    d = stats.difference(st, tt, "auc@5")
     assert d["diff"] == pytest.approx(-0.5, abs=1e-3) and d["se"] == pytest.approx(0, abs=1e-3)
     assert d["b_better"] == 3
     # the assignment is the seeded draw, the same for every pairing
     assert [r["db_image"] for r in st] == [r["db_image"] for r in tt]
-    assert [r["db_image"] == 1 for r in st] == paired.assignment(3, 0)
+    assert [r["db_image"] == 1 for r in st] == runner.assignment(3, 0)
 
 
 def test_pose_pairs_exact_and_a_failed_estimate_counts_as_a_miss():
@@ -108,16 +108,16 @@ def test_pose_pairs_exact_and_a_failed_estimate_counts_as_a_miss():
     D /= np.linalg.norm(D, axis=1, keepdims=True)
     f0 = {"keypoints": project(X), "descriptors": D}
     f1 = {"keypoints": project(X @ R.T + t), "descriptors": D}
-    pair = sets.PosePair("s", "a", "b", "a", "b", K, K, T)
-    good = paired.pose_record(f0, f1, pair, orders=2, threshold=1.0)
+    good, few = scoring.score_pose([
+        scoring.pose_estimate(f0, f1, K, K, T, orders=2, threshold=1.0),
+        scoring.pose_estimate({k: v[:4] for k, v in f0.items()},
+                              {k: v[:4] for k, v in f1.items()}, K, K, T, orders=2)])
     assert max(good["errors"]) < 0.1 and good["matches"] == 200
-    few = paired.pose_record({k: v[:4] for k, v in f0.items()},
-                             {k: v[:4] for k, v in f1.items()}, pair, 2, 1.0)
     assert few["errors"] == [np.inf, np.inf]
     recs = [{**good, "errors": [0.0, 0.0]}, {**good, "errors": [0.0, 0.0]}, few]
-    s = paired.summary(recs, "pose")
+    s = stats.summary(recs, "pose")
     assert s["auc@5"] == pytest.approx(2 / 3) and s["failures"] == pytest.approx(1 / 3)
-    np.testing.assert_allclose(paired.values(recs, "auc@10"), [1, 1, 0])
+    np.testing.assert_allclose(stats.values(recs, "auc@10"), [1, 1, 0])
 
 
 def test_pose_pairs_file_errors_name_the_file_and_line(tmp_path):

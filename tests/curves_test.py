@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from asymloc_jax.evaluation import curves
+from asymloc_jax.evaluation import stats
+from asymloc_jax.reporting import curves
 
 
 def _planar(errors, correct=5, matches=10):
@@ -73,11 +74,11 @@ def test_shares_and_changes_are_the_hand_computed_ratios():
 
 def test_slope_per_doubling_and_its_error():
     # two points: the paired change over the doublings between them
-    assert curves.slope([1, 4], [0.8, 0.9], [(0.1, 0.02)]) == pytest.approx((0.05, 0.01))
+    assert stats.slope([1, 4], [0.8, 0.9], [(0.1, 0.02)]) == pytest.approx((0.05, 0.01))
     # three points a doubling apart: least squares slope (y2 - y0) / 2 = (c0 + c1) / 2,
     # so its error is sqrt(se0^2 + se1^2) / 2
     y = [0.80, 0.84, 0.86]
-    s, se = curves.slope([1, 2, 4], y, [(0.04, 0.01), (0.02, 0.02)])
+    s, se = stats.slope([1, 2, 4], y, [(0.04, 0.01), (0.02, 0.02)])
     assert s == pytest.approx(np.polyfit([0, 1, 2], y, 1)[0])
     assert se == pytest.approx(np.sqrt(0.01 ** 2 + 0.02 ** 2) / 2)
     # 95% from 85% at 100k pairs, 5 points per doubling: two doublings -> 400k

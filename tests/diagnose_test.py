@@ -136,7 +136,7 @@ def test_teacher_against_itself_on_a_real_pair_and_the_swap():
 
 def test_cli_refuses_a_model_that_does_not_resolve(capsys):
     from asymloc_jax import cli
-    from asymloc_jax.evaluation import cli as ecli
+    from asymloc_jax import evaluate as ecli
 
     root = require_shared("data", "photos")
     rc = cli.run(ecli.main, prog="evaluate", argv=[

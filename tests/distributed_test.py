@@ -216,9 +216,7 @@ def test_a_coordinator_that_never_answers_is_an_error_not_a_hang(tmp_path):
 def test_bad_dist_settings_are_refused_naming_the_key(flags, message):
     from asymloc_jax.train import config_lib, distributed
 
-    cfg, _ = config_lib.load_config(os.path.join(ROOT, "experiments", "xfeat.py:smoke"))
-    for f in flags:
-        k, _, v = f[len("--config."):].partition("=")
-        config_lib.set_override(cfg, k, v)
+    cfg, _ = config_lib.load_config(os.path.join(ROOT, "experiments", "xfeat.py:smoke"),
+                                    flags)
     with pytest.raises(ValueError, match=message.replace(".", r"\.")):
         distributed.check_config(cfg.dist)

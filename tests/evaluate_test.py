@@ -8,25 +8,37 @@ import numpy as np
 import pytest
 
 from asymloc_jax import data
-from asymloc_jax.evaluation import metrics
-from asymloc_jax.evaluation import hpatches
+from asymloc_jax.evaluation import runner, scoring, stats
+from asymloc_jax.evaluation import hpatches, sets
 from conftest import require_shared, require_xfeat_weights
+
+
+def _np_corner_error(H_est, H_gt, w, h):
+    """Independent NumPy re-derivation: the mean over the (w-1, h-1) corners."""
+    c = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
+    a, b = c @ np.asarray(H_est, float).T, c @ np.asarray(H_gt, float).T
+    return float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).mean())
+
+
+def _pair_eval(f0, f1, H, size, ransac_orders=1, seed=0):
+    return runner.score_planar_features([f0], [f1], [H], [size], orders=ransac_orders,
+                                        seed=seed)[0]
 
 
 def test_corner_error_accuracy_and_auc_hand_cases():
     H = np.eye(3)
     T = np.array([[1, 0, 2.0], [0, 1, 0], [0, 0, 1]])
-    assert metrics.corner_error(T, H, 10, 10) == pytest.approx(2.0)
-    assert metrics.corner_error(None, H, 10, 10) == np.inf
-    s = metrics.homography_summary([0.5, 2.0, 4.0, np.inf])
+    assert scoring.corner_error(T, H, 10, 10) == pytest.approx(2.0)
+    assert scoring.corner_error(None, H, 10, 10) == np.inf
+    s = stats.homography_summary([0.5, 2.0, 4.0, np.inf])
     assert s["acc@1"] == 0.25 and s["acc@3"] == 0.5 and s["acc@5"] == 0.75
     # errors uniform on [0, 1] (many pairs): recall(e) = e -> AUC@1 = 0.5
     e = np.linspace(0, 1, 10001)[1:]
-    assert metrics.error_auc(e, [1])[1] == pytest.approx(0.5, abs=1e-3)
+    assert stats.error_auc(e, [1])[1] == pytest.approx(0.5, abs=1e-3)
     # all perfect -> AUC 1; failures stay in the denominator
-    assert metrics.error_auc([0.0, 0.0], [3])[3] == pytest.approx(1.0)
-    assert metrics.error_auc([0.0, np.inf], [3])[3] == pytest.approx(0.5)
-    assert metrics.estimate_homography(np.zeros((3, 2)), np.zeros((3, 2)),
+    assert stats.error_auc([0.0, 0.0], [3])[3] == pytest.approx(1.0)
+    assert stats.error_auc([0.0, np.inf], [3])[3] == pytest.approx(0.5)
+    assert scoring.estimate_homography(np.zeros((3, 2)), np.zeros((3, 2)),
                                           np.array([[0, 0], [1, 1], [2, 2]])) is None
 
 
@@ -37,14 +49,14 @@ def test_correct_matches_and_mma_hand_cases():
     k0 = np.array([[0, 0], [1, 1], [2, 2], [3, 3]], np.float32)
     k1 = np.array([[10, 0], [11, 4.9], [12 + 3.1, 4], [13, 11]], np.float32)
     pairs = np.array([[0, 0], [1, 1], [2, 2], [3, 3]])
-    assert metrics.correct_matches(k0, k1, pairs, H) == 2
+    assert scoring.correct_matches(k0, k1, pairs, H) == 2
     import cv2  # warp_points against OpenCV on a projective H
     Hp = np.array([[1.1, 0.2, 3.0], [-0.1, 0.9, 5.0], [1e-3, 2e-3, 1.0]])
     ref = cv2.perspectiveTransform(k1[None].astype(np.float64), Hp)[0]
-    np.testing.assert_allclose(metrics.warp_points(Hp, k1), ref, rtol=1e-9)
-    assert metrics.correct_matches(k0, k1, pairs[:1], H, threshold=0.5) == 1
-    assert metrics.correct_matches(k0, k1, pairs[:0], H) == 0
-    s = metrics.matching_summary([{"matches": 4, "correct": 2},
+    np.testing.assert_allclose(scoring.warp(Hp, k1), ref, rtol=1e-9)
+    assert scoring.correct_matches(k0, k1, pairs[:1], H, threshold=0.5) == 1
+    assert scoring.correct_matches(k0, k1, pairs[:0], H) == 0
+    s = stats.matching_summary([{"matches": 4, "correct": 2},
                                      {"matches": 0, "correct": 0},
                                      {"matches": 10, "correct": 10}])
     assert s["mma@3"] == pytest.approx((0.5 + 0 + 1) / 3)
@@ -52,45 +64,47 @@ def test_correct_matches_and_mma_hand_cases():
     assert s["matches"] == pytest.approx(14 / 3)
     # per-pair MMA 0.5, 0, 1: sample sd 0.5, so s.e. 0.5 / sqrt(3)
     assert s["mma@3_se"] == pytest.approx(0.5 / 3 ** 0.5)
-    assert metrics.matching_summary([{"matches": 2, "correct": 1}])["mma@3_se"] == 0.0
+    assert stats.matching_summary([{"matches": 2, "correct": 1}])["mma@3_se"] == 0.0
 
 
 def test_per_pair_values_and_paired_difference_hand_cases():
     recs = [{"error": 0.5, "matches": 4, "correct": 2}, {"error": 4.0, "matches": 0, "correct": 0},
             {"error": np.inf, "matches": 10, "correct": 1}, {"error": 3.0, "matches": 5, "correct": 5}]
-    np.testing.assert_array_equal(metrics.per_pair_values(recs, "acc@3"), [1, 0, 0, 1])
-    np.testing.assert_array_equal(metrics.per_pair_values(recs, "acc@5"), [1, 1, 0, 1])
-    np.testing.assert_allclose(metrics.per_pair_values(recs, "mma@3"), [0.5, 0, 0.1, 1])
+    np.testing.assert_array_equal(stats.values(recs, "acc@3"), [1, 0, 0, 1])
+    np.testing.assert_array_equal(stats.values(recs, "acc@5"), [1, 1, 0, 1])
+    np.testing.assert_allclose(stats.values(recs, "mma@3"), [0.5, 0, 0.1, 1])
     # AUC@5 shares: 1 - 0.5 / 5, 1 - 4 / 5, 0 (inf), 1 - 3 / 5
-    np.testing.assert_allclose(metrics.per_pair_values(recs, "auc@5"), [0.9, 0.2, 0, 0.4])
+    np.testing.assert_allclose(stats.values(recs, "auc@5"), [0.9, 0.2, 0, 0.4])
     with pytest.raises(ValueError, match="unknown per-pair metric 'pck@3'"):
-        metrics.per_pair_values(recs, "pck@3")
+        stats.values(recs, "pck@3")
     # the mean share is the area under the step recall curve: within 1 / (2N) of the
     # trapezoid AUC (error_auc) on random errors
     e = np.random.default_rng(0).exponential(3.0, 200)
-    share = metrics.per_pair_values([{"error": x} for x in e], "auc@5").mean()
-    assert abs(share - metrics.error_auc(e, [5])[5]) <= 1 / (2 * len(e))
+    share = stats.values([{"error": x} for x in e], "auc@5").mean()
+    assert abs(share - stats.error_auc(e, [5])[5]) <= 1 / (2 * len(e))
     # differences 1, 0, 0, 1: mean 0.5, sample sd sqrt(1 / 3), s.e. sqrt(1 / 3) / 2
-    d = metrics.paired_difference([1, 0, 1, 1], [0, 0, 1, 0])
+    d = stats.paired_difference([1, 0, 1, 1], [0, 0, 1, 0])
     assert d["diff"] == 0.5 and d["se"] == pytest.approx((1 / 3) ** 0.5 / 2)
     assert (d["a_better"], d["b_better"], d["n"]) == (2, 0, 4)
     # a shared per-pair offset cancels: the paired s.e. is 0 where the unpaired is not
-    assert metrics.paired_difference([0.9, 0.1, 0.5], [0.8, 0.0, 0.4])["se"] == \
+    assert stats.paired_difference([0.9, 0.1, 0.5], [0.8, 0.0, 0.4])["se"] == \
         pytest.approx(0.0, abs=1e-12)
-    assert metrics.paired_difference([0.3], [0.1])["se"] == 0.0
+    assert stats.paired_difference([0.3], [0.1])["se"] == 0.0
     with pytest.raises(ValueError, match="same pairs"):
-        metrics.paired_difference([1, 0], [1, 0, 1])
+        stats.paired_difference([1, 0], [1, 0, 1])
 
 
 def test_synthetic_hpatches_through_loader_and_cli(tmp_path):
     require_xfeat_weights()
     imgs, names = data.builtin_images("heldout")
-    root = hpatches.write_synthetic(str(tmp_path / "hp"), imgs[:2], names[:2],
+    root = sets.write_synthetic(str(tmp_path / "hp"), imgs[:2], names[:2],
                                     pairs_per_seq=2, size=(240, 320))
-    pairs = hpatches.list_pairs(root)
+    pairs = sets.list_pairs(root)
     assert len(pairs) == 4
-    i1, ik, H, size = hpatches.load_pair(*pairs[0][2:], resize="short480")
-    assert min(i1.shape) == 480 and size == (640, 480)
+    from asymloc_jax.evaluation import protocols
+
+    i1, S = protocols.resizer(hpatches.RESIZES["short480"])(data.read_image(pairs[0][2]))
+    assert i1.shape == (480, 640) and S[0, 0] == S[1, 1] == 2.0
     out = tmp_path / "r.json"
     subprocess.run([sys.executable, "-m", "asymloc_jax.evaluate", "hpatches", "--query",
                     "xfeat", "--db", "xfeat", "--data", root, "--out", str(out),
@@ -102,7 +116,7 @@ def test_synthetic_hpatches_through_loader_and_cli(tmp_path):
     assert min(p["error"] for p in r["pairs"]) < 10.0
     os.remove(os.path.join(root, "v_" + names[0], "2.png"))
     with pytest.raises(FileNotFoundError, match="image 2 is missing"):
-        hpatches.list_pairs(root)
+        sets.list_pairs(root)
 
 
 def test_boat_pair_in_hpatches_layout(tmp_path):
@@ -114,7 +128,7 @@ def test_boat_pair_in_hpatches_layout(tmp_path):
     shutil.copy(f"{d}/img2.pgm", seq / "2.pgm")
     shutil.copy(f"{d}/H1to2p", seq / "H_1_2")
     import asymloc_jax
-    from asymloc_jax.evaluation.cli import hpatches_eval
+    from asymloc_jax.evaluation.hpatches import evaluate as hpatches_eval
 
     x = asymloc_jax.load_extractor("xfeat")
     r = hpatches_eval(x, x, str(tmp_path / "hp"), resize="none", progress=False)
@@ -125,16 +139,16 @@ def test_seed_group_difference_hand_case():
     # a's seeds [1 0 1] and [1 1 1] -> per-pair means [1 .5 1]; b's [0 0 1], [1 0 0] ->
     # [.5 0 .5]: differences .5 everywhere (s.e. 0); seed 0: [1 0 0] -> 1/3, seed 1:
     # [0 1 1] -> 2/3; a's overall means 2/3 and 1 -> sd sqrt(1/18), spread 1/6
-    g = metrics.seed_group_difference([[1, 0, 1], [1, 1, 1]], [[0, 0, 1], [1, 0, 0]])
+    g = stats.seed_group_difference([[1, 0, 1], [1, 1, 1]], [[0, 0, 1], [1, 0, 0]])
     assert g["diff"] == pytest.approx(0.5) and g["se"] == pytest.approx(0.0, abs=1e-12)
     assert g["per_seed"] == pytest.approx([1 / 3, 2 / 3]) and g["consistent"]
     assert g["a_spread"] == pytest.approx(1 / 6) and g["b_spread"] == 0.0 and g["n"] == 3
     # a seed that goes the other way makes the groups' order inconsistent
-    g = metrics.seed_group_difference([[1, 1, 1], [0, 0, 0]], [[0, 0, 0], [0, 1, 0]])
+    g = stats.seed_group_difference([[1, 1, 1], [0, 0, 0]], [[0, 0, 0], [0, 1, 0]])
     assert g["per_seed"] == pytest.approx([1.0, -1 / 3]) and not g["consistent"]
-    assert not metrics.seed_group_difference([[1, 0]], [[1, 0]])["consistent"]  # a tie
+    assert not stats.seed_group_difference([[1, 0]], [[1, 0]])["consistent"]  # a tie
     with pytest.raises(ValueError, match="same pairs"):
-        metrics.seed_group_difference([[1, 0]], [[1, 0, 1]])
+        stats.seed_group_difference([[1, 0]], [[1, 0, 1]])
 
 
 class _Recorder:
@@ -154,10 +168,10 @@ class _Recorder:
 
 
 def test_hpatches_eval_gives_the_map_side_its_own_keypoint_budget(tmp_path):
-    from asymloc_jax.evaluation.cli import hpatches_eval
+    from asymloc_jax.evaluation.hpatches import evaluate as hpatches_eval
 
     imgs, names = data.builtin_images("heldout")
-    root = hpatches.write_synthetic(str(tmp_path / "hp"), imgs[:1], names[:1],
+    root = sets.write_synthetic(str(tmp_path / "hp"), imgs[:1], names[:1],
                                     pairs_per_seq=3, size=(96, 128))
     q, d = _Recorder(), _Recorder()
     r = hpatches_eval(q, d, root, resize="none", max_keypoints=64, db_keypoints=256,
@@ -171,26 +185,15 @@ def test_hpatches_eval_gives_the_map_side_its_own_keypoint_budget(tmp_path):
         hpatches_eval(q, d, root, resize="none", db_keypoints=0, progress=False)
 
 
-def test_ablation_verdict_needs_both_two_standard_errors_and_the_seed_twin():
-    v = metrics.ablation_verdict
-    assert v(0.03, 0.01, 0.012) == "above"     # 3 s.e. and beyond the twin
-    assert v(-0.03, 0.01, 0.012) == "below"
-    assert v(0.015, 0.01, 0.012) == "level"    # beyond the twin, only 1.5 s.e.
-    assert v(-0.0085, 0.0018, -0.012) == "level"  # run K's first arm: 4.7 s.e., within the twin
-    assert v(0.021, 0.01, 0.0, z=2.0) == "above" and v(0.02, 0.01, 0.0) == "level"
-    with pytest.raises(ValueError, match="se is nan"):
-        v(0.1, float("nan"), 0.0)
-    with pytest.raises(ValueError, match=">= 0"):
-        v(0.1, -0.01, 0.0)
-
-
 def _outlier_matches(seed=0, n=300, inliers=0.4, noise=1.2):
     """Features whose MNN matches are the identity: a share `inliers` of image 0's
     points map under H with Gaussian noise, the rest land anywhere in the image."""
+    import cv2
+
     rng = np.random.default_rng(seed)
     H = np.array([[0.9, 0.05, 12.0], [-0.04, 1.05, -6.0], [2e-4, -1e-4, 1.0]])
     k0 = rng.uniform([0, 0], [319, 239], (n, 2))
-    k1 = metrics.warp_points(H, k0) + rng.normal(0, noise, (n, 2))
+    k1 = cv2.perspectiveTransform(k0[None], H)[0] + rng.normal(0, noise, (n, 2))
     out = rng.random(n) > inliers
     k1[out] = rng.uniform([0, 0], [319, 239], (out.sum(), 2))
     d = np.eye(n, dtype=np.float32)  # descriptor i matches only i: MNN = identity
@@ -201,7 +204,7 @@ def test_ransac_orders_average_opencv_over_seeded_orders_of_the_matches():
     import cv2
 
     f0, f1, H = _outlier_matches()
-    r = metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3)
+    r = _pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3)
     assert r["matches"] == 300 and len(r["errors"]) == 5
     # independent re-derivation: the given order, then default_rng(3)'s permutations
     rng = np.random.default_rng(3)
@@ -209,46 +212,47 @@ def test_ransac_orders_average_opencv_over_seeded_orders_of_the_matches():
     ref = []
     for o in orders:
         Hh, _ = cv2.findHomography(f0["keypoints"][o], f1["keypoints"][o], cv2.RANSAC, 3.0)
-        ref.append(metrics.corner_error(Hh, H, 320, 240))
+        ref.append(_np_corner_error(Hh, H, 320, 240))
     np.testing.assert_allclose(r["errors"], ref, rtol=1e-12)
-    assert r["error"] == ref[0]
+    assert r["error"] == r["errors"][0] == pytest.approx(ref[0], rel=1e-12)
     # OpenCV's RANSAC is deterministic for one order and differs between orders
-    assert metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3) == r
+    assert _pair_eval(f0, f1, H, (320, 240), ransac_orders=5, seed=3) == r
     assert len(set(np.round(ref, 9))) > 1
-    # one order is the protocol's record, with no "errors"
-    assert "errors" not in metrics.pair_eval(f0, f1, H, (320, 240))
+    # one order is the protocol's record: errors == [error]
+    one = _pair_eval(f0, f1, H, (320, 240))
+    assert one["errors"] == [one["error"]] and one["error"] == pytest.approx(ref[0], rel=1e-12)
     with pytest.raises(ValueError, match="ransac_orders must be a positive integer"):
-        metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=0)
+        _pair_eval(f0, f1, H, (320, 240), ransac_orders=0)
 
 
 def test_ransac_orders_metrics_are_means_over_orders_hand_case():
     recs = [{"error": 1.0, "errors": [1.0, 7.0], "matches": 4, "correct": 2},
             {"error": 3.0, "errors": [3.0, 3.0], "matches": 4, "correct": 4},
             {"error": np.inf, "errors": [np.inf, 0.0], "matches": 4, "correct": 1}]
-    np.testing.assert_allclose(metrics.per_pair_values(recs, "acc@3"), [0.5, 1, 0.5])
+    np.testing.assert_allclose(stats.values(recs, "acc@3"), [0.5, 1, 0.5])
     # AUC@5 shares: (0.8 + 0) / 2, (0.4 + 0.4) / 2, (0 + 1) / 2
-    np.testing.assert_allclose(metrics.per_pair_values(recs, "auc@5"), [0.4, 0.4, 0.5])
-    s = metrics.homography_summary(metrics.pair_errors(recs))
+    np.testing.assert_allclose(stats.values(recs, "auc@5"), [0.4, 0.4, 0.5])
+    s = stats.homography_summary(stats.pair_errors(recs))
     assert s["num_pairs"] == 3 and s["acc@3"] == pytest.approx(4 / 6)
     assert s["acc@1"] == pytest.approx(2 / 6)
     # MMA does not involve RANSAC
-    np.testing.assert_allclose(metrics.per_pair_values(recs, "mma@3"), [0.5, 1, 0.25])
-    assert metrics.pair_errors([{"error": 2.0}]).shape == (1, 1)
+    np.testing.assert_allclose(stats.values(recs, "mma@3"), [0.5, 1, 0.25])
+    assert stats.pair_errors([{"error": 2.0}]).shape == (1, 1)
     with pytest.raises(ValueError, match="different ransac_orders"):
-        metrics.pair_errors(recs + [{"error": 1.0}])
+        stats.pair_errors(recs + [{"error": 1.0}])
 
 
 def test_ransac_orders_shrink_the_paired_noise_of_one_feature_set_reordered():
     # the same matches in two orders: one RANSAC run per pair differs by sampling alone;
-    # averaged over 8 orders the two agree far better (the noise paired_xfeat removes;
+    # averaged over 8 orders the two agree far better (the noise the runner's orders remove;
     # independent orders would shrink the spread by 1 / sqrt(8) = 0.35)
     d1, d8 = [], []
     for seed in range(24):
         f0, f1, H = _outlier_matches(seed, n=150, inliers=0.5, noise=1.5)
         rev = {k: v[::-1] for k, v in f0.items()}, {k: v[::-1] for k, v in f1.items()}
-        a = metrics.pair_eval(f0, f1, H, (320, 240), ransac_orders=8)
-        b = metrics.pair_eval(*rev, H, (320, 240), ransac_orders=8, seed=1)
-        auc = [metrics.per_pair_values([x], "auc@5")[0] for x in (a, b)]
+        a = _pair_eval(f0, f1, H, (320, 240), ransac_orders=8)
+        b = _pair_eval(*rev, H, (320, 240), ransac_orders=8, seed=1)
+        auc = [stats.values([x], "auc@5")[0] for x in (a, b)]
         one = [max(0.0, 1 - x["error"] / 5) for x in (a, b)]
         d1.append(one[0] - one[1])
         d8.append(auc[0] - auc[1])
@@ -257,10 +261,10 @@ def test_ransac_orders_shrink_the_paired_noise_of_one_feature_set_reordered():
 
 
 def test_hpatches_eval_refuses_a_bad_ransac_orders_before_any_pair(tmp_path):
-    from asymloc_jax.evaluation.cli import hpatches_eval
+    from asymloc_jax.evaluation.hpatches import evaluate as hpatches_eval
 
     imgs, names = data.builtin_images("heldout")
-    root = hpatches.write_synthetic(str(tmp_path / "hp"), imgs[:1], names[:1],
+    root = sets.write_synthetic(str(tmp_path / "hp"), imgs[:1], names[:1],
                                     pairs_per_seq=2, size=(96, 128))
     q = _Recorder()
     with pytest.raises(ValueError, match="ransac_orders must be a positive integer"):

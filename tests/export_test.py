@@ -6,7 +6,7 @@ import pytest
 import jax.numpy as jnp
 import numpy as np
 
-from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import extractor as api
 from asymloc_jax.deploy import export
 
 

@@ -5,7 +5,7 @@ import pytest
 
 import asymloc_jax
 from asymloc_jax import keypoints
-from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import extractor as api
 from asymloc_jax.deploy.opencv import CV2Feature2D
 
 
@@ -193,7 +193,7 @@ def test_rotated_views_map_back_to_input_pixels_exactly():
 
 
 def test_rotate_view_against_opencv_and_numpy():
-    from asymloc_jax.deploy.extractor import check_rotations, rotate_view
+    from asymloc_jax.models.extractor import check_rotations, rotate_view
 
     x = np.random.default_rng(0).random((30, 50)).astype(np.float32)
     for a in (90, 180, 270, -90):
@@ -240,7 +240,7 @@ def _greedy_cross_scale_reference(xy, scores, sid, r):
 
 
 def test_cross_scale_nms_hand_case_and_brute_force_reference():
-    from asymloc_jax.deploy import multiscale
+    from asymloc_jax.models import multiscale
 
     # hand case, r = 2: B (scale 1) lies 1.5 px from A (scale 0, stronger) -> dropped;
     # C (scale 0) is 1 px from A but of the same scale -> kept; D (scale 1) is 2.5 px
@@ -260,7 +260,7 @@ def test_cross_scale_nms_hand_case_and_brute_force_reference():
 
 
 def test_multi_scale_merge_options_equal_budget_and_suppression():
-    from asymloc_jax.deploy import multiscale
+    from asymloc_jax.models import multiscale
 
     img = _boat_like(1)
     single = asymloc_jax.load_extractor("xfeat", max_num_keypoints=150)

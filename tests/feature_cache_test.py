@@ -1,6 +1,6 @@
 import numpy as np
 
-from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import extractor as api
 from asymloc_jax.deploy import feature_cache
 
 

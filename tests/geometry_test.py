@@ -167,7 +167,7 @@ def test_real_ground_truth_homographies_are_accepted():
 @pytest.mark.skipif(not os.path.isdir(os.path.join(SHARED, "hpatches-sample")),
                     reason="../shared/data/hpatches-sample not present (CI has it beside the clone)")
 def test_every_hpatches_sample_homography_is_accepted():
-    from asymloc_jax.evaluation import hpatches
+    from asymloc_jax.evaluation import sets
     root = os.path.join(SHARED, "hpatches-sample")
     n = 0
     for seq in sorted(os.listdir(root)):
@@ -176,7 +176,7 @@ def test_every_hpatches_sample_homography_is_accepted():
             continue
         h, w = cv2.imread(os.path.join(d, "1.ppm"), cv2.IMREAD_GRAYSCALE).shape
         for k in range(2, 7):
-            H = hpatches.read_homography(os.path.join(d, f"H_1_{k}"), image_size=(w, h))
+            H = sets.read_homography(os.path.join(d, f"H_1_{k}"), image_size=(w, h))
             # independent check: cv2 maps the image corners to finite points with the
             # same orientation (no fold), as a valid homography of a real pair must
             c = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64).reshape(-1, 1, 2)

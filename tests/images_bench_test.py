@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 
 from asymloc_jax import cli
-from asymloc_jax.evaluation import cli as ecli
+from asymloc_jax import evaluate as ecli
 from tests.conftest import require_xfeat_weights
 
 

@@ -2,6 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
+from asymloc_jax.deploy.localize import quaternion
 from asymloc_jax.evaluation import imc
 
 
@@ -17,7 +18,7 @@ def test_rotation_error_is_the_rotation_angle_and_translation_is_scaled():
                            2.0)
     assert t == pytest.approx(2 * np.sqrt(2))
     for v in (_rot(0.3, -1.2, 2.0), _rot(2.9, 0.1, 0.0), _rot(0, 3.1, 0)):
-        Rq = imc.quaternion(v)
+        Rq = quaternion(v)
         w, x, y, z = Rq
         back = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

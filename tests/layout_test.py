@@ -57,7 +57,7 @@ def test_no_import_cycles():
             visit(m, [m])
     assert not cycles, f"import cycles: {cycles}"
     # the known cycle of the flat layout (api -> models -> shipped -> api) stays broken
-    assert "asymloc_jax.deploy.extractor" not in graph["asymloc_jax.models.shipped"]
+    assert "asymloc_jax.models.extractor" not in graph["asymloc_jax.models.shipped"]
 
 
 def test_public_names_and_entry_points():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import data
+from asymloc_jax.deploy import localize as deploy_localize
 from asymloc_jax.evaluation import localize
 from conftest import require_xfeat_weights
 
@@ -71,10 +72,10 @@ def test_pycolmap_map_points_lie_on_the_rendered_plane(scene, tmp_path, capfd):
     x = asymloc_jax.load_extractor("xfeat")
     feats = {n: x.extract(imgs[n], 2048) for n in db}
     pairs = [(a, b) for i, a in enumerate(db) for b in db[i + 1:]]
-    m = localize.build_map_pycolmap(feats, cams, poses, pairs, str(tmp_path))
+    m = deploy_localize.build_map_pycolmap(feats, cams, poses, pairs, str(tmp_path))
     glog = re.compile(r"^[IW]\d{8} ", re.M)  # COLMAP's INFO / WARNING lines
     assert not glog.search(capfd.readouterr().err)  # quiet by default
-    localize.build_map_pycolmap(feats, cams, poses, pairs[:1], str(tmp_path / "v"),
+    deploy_localize.build_map_pycolmap(feats, cams, poses, pairs[:1], str(tmp_path / "v"),
                                 colmap_log_level=0)
     assert glog.search(capfd.readouterr().err)  # and the level is honoured
     P = m["points"]
@@ -143,7 +144,7 @@ def test_database_poses_from_an_existing_colmap_model(tmp_path):
 
     rec = pycolmap.synthesize_dataset(pycolmap.SyntheticDatasetOptions())
     rec.write(str(tmp_path))
-    cams, poses = localize.load_colmap_model(str(tmp_path))
+    cams, poses = deploy_localize.load_colmap_model(str(tmp_path))
     assert len(cams) == rec.num_images()
     im = next(iter(rec.images.values()))
     T = im.cam_from_world()
@@ -205,7 +206,7 @@ def test_localize_refuses_what_it_cannot_honour_and_bad_manifests(tmp_path, caps
     import json
 
     from asymloc_jax import cli
-    from asymloc_jax.evaluation import cli as evaluate
+    from asymloc_jax import evaluate
 
     with pytest.raises(SystemExit) as e:
         evaluate.main(["localize", "--data", str(tmp_path), "--manifest", "m.json",

@@ -90,7 +90,7 @@ def test_the_documented_python_lines_localise_a_real_query(tmp_path, monkeypatch
 
     from asymloc_jax import cli
     from asymloc_jax.deploy import export
-    from asymloc_jax.evaluation import metrics
+    from asymloc_jax.evaluation import scoring
 
     _need_onnx_extra()
     require_xfeat_weights()
@@ -112,5 +112,5 @@ def test_the_documented_python_lines_localise_a_real_query(tmp_path, monkeypatch
     S = np.diag([640 / w, 480 / h, 1.0])
     H_gt = np.loadtxt(os.path.join(boat, "H1to2p"))
     H_q_to_d = S @ np.linalg.inv(H_gt) @ np.linalg.inv(S)
-    err = metrics.corner_error(ns["H"], H_q_to_d, 640, 480)
+    err = scoring.corner_error(ns["H"], H_q_to_d, 640, 480)
     assert err < 5.0

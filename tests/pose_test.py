@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import data
-from asymloc_jax.evaluation import pose
+from asymloc_jax.evaluation import pose, protocols, scoring
 from conftest import require_xfeat_weights
 
 
@@ -29,19 +29,22 @@ def test_estimate_pose_recovers_known_motion():
     rng = np.random.default_rng(0)
     K, k0, k1, T = _scene(rng)
     k1 = k1 + rng.normal(0, 0.1, k1.shape)
-    est = pose.estimate_pose(k0, k1, K, K, threshold=1.0)
-    assert pose.pose_error(est, T) < 1.0
-    assert pose.pose_error(None, T) == np.inf
-    assert pose.estimate_pose(k0[:4], k1[:4], K, K) is None
+    est = scoring.estimate_pose(k0, k1, K, K, threshold=1.0)
+    assert scoring.pose_error(est, T) < 1.0
+    assert scoring.pose_error(None, T) == np.inf
+    assert scoring.estimate_pose(k0[:4], k1[:4], K, K) is None
 
 
 def test_angle_errors_hand_cases_and_auc():
     R = _rot(0, 0, np.radians(10))
-    assert pose.angle_error_rotation(R, np.eye(3)) == pytest.approx(10.0, abs=1e-6)
-    assert pose.angle_error_translation(np.array([1, 0, 0.0]),
-                                        np.array([-1, 0, 0.0])) == pytest.approx(0.0)
-    assert pose.angle_error_translation(np.array([1, 0, 0.0]),
-                                        np.array([0, 1, 0.0])) == pytest.approx(90.0)
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 0, 0]
+    x, y = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    # the pose error is max(rotation angle, translation angle up to sign), in degrees
+    assert scoring.pose_error((R, x, None), T) == pytest.approx(10.0, abs=1e-6)
+    assert scoring.pose_error((np.eye(3), -x, None), T) == pytest.approx(0.0, abs=1e-6)
+    assert scoring.pose_error((np.eye(3), y, None), T) == pytest.approx(90.0)
+    assert scoring.pose_error((np.eye(3), np.zeros(3), None), T) == np.inf
     s = pose.pose_summary(np.array([0.0, 0.0, np.inf, np.inf]))
     assert s["auc@5"] == pytest.approx(0.5) and s["failures"] == 2
 
@@ -60,7 +63,7 @@ def test_superglue_pair_file_and_intrinsics_scaling(tmp_path):
     p.write_text("a b 0\n")
     with pytest.raises(ValueError, match="38 fields"):
         pose.read_superglue_pairs(p)
-    Ks = pose.scale_intrinsics(K, 640 / 1296, 480 / 968)
+    Ks = protocols.scale_matrix(640 / 1296, 480 / 968) @ K
     np.testing.assert_allclose(Ks[0, 0], 1165.7 * 640 / 1296)
     # principal point moves with the pixel-centre convention: (c + 0.5) * s - 0.5
     np.testing.assert_allclose(Ks[0, 2], (649.1 + 0.5) * 640 / 1296 - 0.5)
@@ -141,5 +144,5 @@ def test_poselib_option_recovers_known_motion():
     rng = np.random.default_rng(0)
     K, k0, k1, T = _scene(rng)
     k1 = k1 + rng.normal(0, 0.1, k1.shape)
-    est = pose.estimate_pose_poselib(k0, k1, K, K, threshold=1.0)
-    assert pose.pose_error(est, T) < 1.0
+    est = scoring.estimate_pose_poselib(k0, k1, K, K, threshold=1.0)
+    assert scoring.pose_error(est, T) < 1.0

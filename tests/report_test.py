@@ -2,9 +2,8 @@ import json
 import os
 
 import numpy as np
-import pytest
 
-from asymloc_jax.evaluation import report
+from asymloc_jax.reporting import report
 from conftest import require_shared, require_xfeat_weights
 
 
@@ -31,19 +30,6 @@ def test_table_layout_and_pareto_png(tmp_path):
     assert "| method |" in md and "0.05M" in md and "0.66M" in md
     png = report.pareto_figure(rows, str(tmp_path / "p.png"))
     assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
-
-
-def test_ablation_figure_png_and_refusals(tmp_path):
-    arms = [("L_match only", {"auc@5": (0.001, 0.019), "mma@3": (-0.0085, 0.0018)}),
-            ("lambda 4", {"auc@5": (-0.02, 0.019), "mma@3": (0.004, 0.002)})]
-    png = report.ablation_figure(arms, {"auc@5": -0.003, "mma@3": -0.012},
-                                 str(tmp_path / "ab.png"), title="t")
-    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
-    with pytest.raises(ValueError, match="no arms"):
-        report.ablation_figure([], {}, str(tmp_path / "x.png"))
-    with pytest.raises(ValueError, match="has no \\['mma@3'\\]"):
-        report.ablation_figure([("a", {"auc@5": (0.0, 0.1)})], {}, str(tmp_path / "x.png"))
-    assert not (tmp_path / "x.png").exists()
 
 
 def test_figure5_panels_hand_computed(tmp_path):

@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import extractor as api
 from asymloc_jax.models import presets
 from asymloc_jax.models import registry, shipped
 
@@ -56,21 +56,25 @@ def test_ship_a_finished_workdir(tmp_path, monkeypatch):
 def test_ship_records_the_workdirs_validation_without_per_pair_records(tmp_path, monkeypatch):
     monkeypatch.setattr(shipped, "WEIGHTS_DIR", str(tmp_path / "w"))
     wd = _finished_workdir(tmp_path / "run")
+    res = tmp_path / "val.json"
     with pytest.raises(SystemExit):  # nothing evaluated yet: refused, nothing shipped
-        shipped.main(["--from", str(wd), "--name", "sp-val", "--validation"])
+        shipped.main(["--from", str(wd), "--name", "sp-val", "--validation", str(res), "a"])
     assert not shipped.has_weights("sp-val")
-    cached = {"keypoints=subpixel,ransac_orders=16": {"val (2 pairs)": {
-        "st": {"acc@3": 0.123456, "num_pairs": 2, "pairs": [{"seq": "a"}, {"seq": "b"}]},
-        "ss": {"mma@3": 2 / 3, "num_pairs": 2, "pairs": []}}}}
-    (wd / "heldout_eval.json").write_text(json.dumps(cached))
-    shipped.main(["--from", str(wd), "--name", "sp-val", "--validation"])
+    result = {"bench": "val", "protocol": {"name": "asymloc"}, "models": {"a": {}},
+              "summary": {"val": {"teacher": {"tt": {"auc@5": 0.5}}, "a": {
+                  "st": {"acc@3": 0.123456, "num_pairs": 2}, "ss": {"mma@3": 2 / 3}}}},
+              "records": {"tt": {"val": [{"seq": "x"}]}}}
+    res.write_text(json.dumps(result))
+    shipped.main(["--from", str(wd), "--name", "sp-val", "--validation", str(res), "a"])
     assert shipped.card("sp-val")["validation"] == {
-        "keypoints=subpixel,ransac_orders=16": {"val (2 pairs)": {
-            "st": {"acc@3": 0.1235, "num_pairs": 2}, "ss": {"mma@3": 0.6667, "num_pairs": 2}}}}
+        "bench": "val", "protocol": {"name": "asymloc"}, "groups": {"val": {
+            "tt": {"auc@5": 0.5}, "st": {"acc@3": 0.1235, "num_pairs": 2},
+            "ss": {"mma@3": 0.6667}}}}
     bad = tmp_path / "bad.json"
     bad.write_text("[1, 2]")
-    with pytest.raises(SystemExit):
-        shipped.main(["--from", str(wd), "--name", "sp-bad", "--validation", str(bad)])
+    for args in ([str(bad), "a"], [str(res), "nobody"]):
+        with pytest.raises(SystemExit):
+            shipped.main(["--from", str(wd), "--name", "sp-bad", "--validation", *args])
     assert not shipped.has_weights("sp-bad")
 
 

@@ -11,13 +11,19 @@ from conftest import require_xfeat_weights
 def test_grid_settings_and_overrides():
     s = sweep.grid_settings(["loss.tau_s=1,0.5", "loss.lambda_kd=0,2"])
     assert len(s) == 4 and s[0] == {"loss.tau_s": "1", "loss.lambda_kd": "0"}
-    cfg, _ = config_lib.load_config("experiments/xfeat.py:smoke")
-    config_lib.set_override(cfg, "loss.tau_s", "0.1")
-    config_lib.set_override(cfg, "data.crop", "32,48")
-    config_lib.set_override(cfg, "loss.use_kd", "false")
+    # the overrides go through ml_collections' parser (config_lib.load_config)
+    cfg, _ = config_lib.load_config("experiments/xfeat.py:smoke", [
+        "--config.loss.tau_s=0.1", "--config.data.crop=32,48", "--config.loss.use_kd=false"])
     assert cfg.loss.tau_s == 0.1 and cfg.data.crop == (32, 48) and cfg.loss.use_kd is False
-    with pytest.raises(KeyError, match="tau_x"):
-        config_lib.set_override(cfg, "loss.tau_x", "1")
+    with pytest.raises(ValueError, match="tau_x"):
+        config_lib.load_config("experiments/xfeat.py:smoke", ["--config.loss.tau_x=1"])
+    with pytest.raises(ValueError, match="loss.tau_s.*twice"):
+        config_lib.load_config("experiments/xfeat.py:smoke",
+                               ["--config.loss.tau_s=1", "--config.loss.tau_s=2"])
+    with pytest.raises(ValueError, match="--config.KEY=VALUE"):
+        config_lib.load_config("experiments/xfeat.py:smoke", ["loss.tau_s=1"])
+    with pytest.raises(ValueError):
+        config_lib.load_config("experiments/xfeat.py:smoke", ["--config.loss.tau_s=two"])
     with pytest.raises(ValueError, match="loss.tau_s twice"):
         sweep.grid_settings(["loss.tau_s=1", "loss.tau_s=0.5"])
 
@@ -25,8 +31,8 @@ def test_grid_settings_and_overrides():
 def test_repeated_grid_and_set_flags_add_up(capsys):
     # `--grid a=.. --grid b=..` once kept only the last flag's keys
     assert sweep.main(["--config", "experiments/xfeat.py:smoke", "--grid", "seed=0,1",
-                       "--grid", "loss.tau_s=1,0.5", "--set", "train.steps=1",
-                       "--set", "eval.num_pairs=1", "--list"]) == 0
+                       "--grid", "loss.tau_s=1,0.5", "--config.train.steps=1",
+                       "--config.eval.num_pairs=1", "--list"]) == 0
     rows = capsys.readouterr().out.splitlines()
     assert [r.split("\t")[1] for r in rows] == [
         "seed=0,tau_s=1", "seed=0,tau_s=0.5", "seed=1,tau_s=1", "seed=1,tau_s=0.5"]
@@ -38,7 +44,7 @@ def test_sweep_runs_each_setting_and_writes_tables(tmp_path):
     # setting is a constant of the program); the loss keys' parsing is tested above
     rows = sweep.run("experiments/xfeat.py:smoke,student=xfeat-s50k",
                      [{"seed": "0"}, {"seed": "1"}], str(tmp_path),
-                     overrides=["eval.num_pairs=1", "train.steps=1"])
+                     overrides=["--config.eval.num_pairs=1", "--config.train.steps=1"])
     assert len(rows) == 2 and all("val_st_acc@3" in r for r in rows)
     md = open(tmp_path / "sweep.md").read()
     assert "| seed |" in md and md.count("\n") == 4
@@ -52,8 +58,8 @@ def test_sweep_list_index_and_collect_for_job_arrays(tmp_path, capsys, monkeypat
     from asymloc_jax import cli
 
     grid = ["--config", "experiments/xfeat.py:smoke,student=xfeat-s50k", "--grid",
-            "seed=0,1,2", "--workdir", str(tmp_path), "--set",
-            "eval.num_pairs=1", "train.steps=1"]
+            "seed=0,1,2", "--workdir", str(tmp_path),
+            "--config.eval.num_pairs=1", "--config.train.steps=1"]
     assert sweep.main(grid + ["--list"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert [ln.split("\t")[:2] for ln in lines] == [["0", "seed=0"], ["1", "seed=1"],

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import extractor as api
 from asymloc_jax.models import presets
 from asymloc_jax.models import torch_weights
 

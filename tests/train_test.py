@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from asymloc_jax import data
-from asymloc_jax.deploy import extractor as api
+from asymloc_jax.models import extractor as api
 from asymloc_jax.models import presets
 from asymloc_jax.models import workdir as workdir_lib
 from asymloc_jax.train import sharding
@@ -416,7 +416,7 @@ def test_validation_pairs_come_from_the_photos_eval_photos_names(tmp_path):
 def test_validation_pools_its_homography_metrics_over_ransac_orders(monkeypatch):
     """eval.ransac_orders reaches every pair's RANSAC, and acc@t counts all N x T
     estimates: hand-made corner errors for 2 pairs x 4 orders."""
-    from asymloc_jax.evaluation import metrics
+    from asymloc_jax.evaluation import runner
     from asymloc_jax.train import validation
 
     c = silk_cfg.get_config("smoke")
@@ -427,18 +427,18 @@ def test_validation_pools_its_homography_metrics_over_ransac_orders(monkeypatch)
     errors = iter([[0.5, 4.0, 10.0, 2.0], [1.0, 1.0, 1.0, 6.0]])
     seen = []
 
-    def fake_pair_eval(a, b, H, size, ransac_orders=1, **kw):
-        seen.append(ransac_orders)
-        e = next(errors)
-        return {"error": e[0], "errors": e, "matches": 10, "correct": 5}
+    def fake_score(fa, fb, Hs, sizes, orders=1, **kw):
+        seen.append(orders)
+        return [{"error": e[0], "errors": e, "matches": 10, "correct": 5}
+                for e in (next(errors) for _ in fa)]
 
-    class Features:  # two images per pair, any features: pair_eval is replaced
+    class Features:  # two images per pair, any features: the scoring is replaced
         def extract_batch(self, imgs):
             return [{} for _ in imgs]
 
-    monkeypatch.setattr(metrics, "pair_eval", fake_pair_eval)
+    monkeypatch.setattr(runner, "score_planar_features", fake_score)
     out = val.evaluate(Features())
-    assert seen == [4, 4]
+    assert seen == [4]
     # acc@1: 0.5, 1, 1, 1 of 8; acc@3: also 2.0; acc@5: also 4.0
     assert out["val_ss_acc@1"] == pytest.approx(4 / 8)
     assert out["val_ss_acc@3"] == pytest.approx(5 / 8)
@@ -568,7 +568,9 @@ def test_the_teachers_frozen_keypoint_branch_stays_the_teachers(tmp_path):
     from tests.conftest import require_xfeat_weights
 
     require_xfeat_weights()
-    c = config_lib.xfeat_recipe("smoke,student=xfeat-s190k-s2d-tkp")
+    c = config_lib.recipe(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments",
+                     "xfeat.py"),
+                          "smoke,student=xfeat-s190k-s2d-tkp")
     with c.unlocked():
         c.eval.num_pairs = 0
         c.train.steps = 3

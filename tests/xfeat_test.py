@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asymloc_jax.deploy import extractor as api
-from asymloc_jax.evaluation import metrics
+from asymloc_jax.models import extractor as api
+from asymloc_jax.evaluation import runner
 from asymloc_jax.models import xfeat
 from conftest import require_shared, require_xfeat_weights
 
@@ -73,7 +73,8 @@ def test_boat_pair_under_one_pixel(variables):
     H = np.loadtxt(f"{d}/H1to2p")
     e = api.load_extractor("xfeat")
     f1, f2 = e.extract_batch([i1, i2])
-    err, n = metrics.pair_error(f1, f2, H, (i1.shape[1], i1.shape[0]))
+    r = runner.score_planar_features([f1], [f2], [H], [(i1.shape[1], i1.shape[0])])[0]
+    err, n = r["error"], r["matches"]
     assert n > 500 and err < 1.0, err
 
 

@@ -96,11 +96,11 @@ def run(model, images, out, *, resize_max=None, max_keypoints=4096, batch_size=8
     """Returns {"written": [names], "skipped": {name: reason}, "kept": n already done}.
     scales: a multi-scale map (Extractor._multi_scale), e.g. (1, 0.7071, 0.5, 1.4142),
     rotations: in-plane rotations in degrees of every scale, e.g. (0, 90, 180, 270),
-    merged by scale_budget / scale_nms (deploy/multiscale.py); subpixel: None for the
+    merged by scale_budget / scale_nms (models/multiscale.py); subpixel: None for the
     family's default, True / False to choose."""
     import asymloc_jax
-    from asymloc_jax.deploy import multiscale
-    from asymloc_jax.deploy.extractor import check_rotations, check_scales
+    from asymloc_jax.models import multiscale
+    from asymloc_jax.models.extractor import check_rotations, check_scales
     from tqdm import tqdm
 
     def checked(flag, fn, value):

@@ -7,7 +7,7 @@ pixels, shape, dtype and keypoint budget) without running the network again.
 
     teacher = CachedExtractor(asymloc_jax.load_extractor("xfeat"))
     for student in students:
-        hpatches_eval(student, teacher, root)   # teacher runs once per image in all
+        hpatches.evaluate(student, teacher, root)   # teacher runs once per image in all
 
 Entries are never evicted (a 2048-keypoint XFeat entry is about 0.5 MB); call `clear()`
 to drop them. Returned arrays are copies, so callers may modify them freely.

@@ -108,7 +108,7 @@ class OpenCVXFeat:
         return self._detectors[key]
 
     def extract(self, image, max_num_keypoints=None):
-        from asymloc_jax.deploy.extractor import _to_gray_float
+        from asymloc_jax.models.extractor import _to_gray_float
 
         k = self.max_num_keypoints if max_num_keypoints is None else int(max_num_keypoints)
         x = _to_gray_float(image)

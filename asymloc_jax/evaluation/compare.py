@@ -17,7 +17,7 @@ query side); options (each refused if unknown or malformed):
     map_subpixel=0|1   the map's sub-pixel refinement (default the teacher's)
 
 The map is the teacher's (`--teacher`, default the pretrained XFeat). For every model
-three pairings run on the same pairs and assignment (evaluation/paired.py): **tt** the
+three pairings run on the same pairs and assignment (evaluation/runner.py): **tt** the
 teacher's own single-scale pipeline (once, shared), **st** the model's query against the
 teacher's map built with the model's map options, **ss** the model on both sides (its
 query options, single view). Benchmarks (`--bench`, evaluation/sets.py): `real` = the
@@ -43,7 +43,7 @@ import numpy as np
 
 from asymloc_jax import outputs
 from asymloc_jax.cli import BadInput
-from asymloc_jax.evaluation import paired, protocols, sets
+from asymloc_jax.evaluation import protocols, runner, sets, stats
 
 QUERY_OPTIONS = ("keypoints", "subpixel", "runtime")
 RUNTIMES = ("jax", "opencv")
@@ -106,7 +106,7 @@ def _bool(name, v, where):
 def parse_model(text):
     """'LABEL=MODEL[:OPTION=VALUE...]' -> ModelSpec; malformed text, an unknown option
     or a bad value is refused naming it (the model itself is resolved later)."""
-    from asymloc_jax.deploy.extractor import check_rotations, check_scales
+    from asymloc_jax.models.extractor import check_rotations, check_scales
 
     where = f"--models {text!r}"
     label, eq, rest = text.partition("=")
@@ -246,7 +246,7 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None
         recs = {}
         for b in bsets:
             bar.set_postfix_str(f"{s.label if s else 'teacher'} {pairing} {b.name}")
-            recs[b.name] = paired.run_set(query, db, b, query_keypoints=kq,
+            recs[b.name] = runner.run_set(query, db, b, query_keypoints=kq,
                                           map_keypoints=kd, orders=orders,
                                           pose_orders=pose_orders,
                                           pose_threshold=pose_threshold, seed=seed,
@@ -295,7 +295,7 @@ def groups(result):
 
 def select(records_by_set, names, part=None):
     """The records of the sets `names` (pooled), or of one scene / sequence `part`."""
-    recs = paired.pooled(records_by_set, names)
+    recs = stats.pooled(records_by_set, names)
     return [r for r in recs if part is None or r.get("scene", r.get("seq")) == part]
 
 
@@ -314,140 +314,48 @@ def tabulate(result, baseline=None):
             parts = list(dict.fromkeys(r[field] for r in select(recs["tt"], names)))
             if 1 < len(parts) <= 12:
                 gl += [(f"{name} {sc}", kind, names, sc) for sc in parts]
-    pm = _planar_metrics(result)
+    pm = planar_metrics(result)
     for name, kind, names, scene in gl:
         tt = select(recs["tt"], names, scene)
-        metrics_ = pm if kind == "planar" else paired.POSE_METRICS
-        summ[name] = {"teacher": {"tt": paired.summary(tt, kind, pm)}}
+        metrics_ = pm if kind == "planar" else stats.POSE_METRICS
+        summ[name] = {"teacher": {"tt": stats.summary(tt, kind, pm)}}
         diffs[name] = {}
         for lb in labels:
             st = select(recs[lb]["st"], names, scene)
             ss = select(recs[lb]["ss"], names, scene)
-            summ[name][lb] = {"st": paired.summary(st, kind, pm),
-                              "ss": paired.summary(ss, kind, pm)}
-            d = {"vs_tt": {m: paired.difference(st, tt, m) for m in metrics_},
-                 "ss_vs_tt": {m: paired.difference(ss, tt, m) for m in metrics_}}
+            summ[name][lb] = {"st": stats.summary(st, kind, pm),
+                              "ss": stats.summary(ss, kind, pm)}
+            d = {"vs_tt": {m: stats.difference(st, tt, m) for m in metrics_},
+                 "ss_vs_tt": {m: stats.difference(ss, tt, m) for m in metrics_}}
             if baseline and baseline != lb:
                 bst = select(recs[baseline]["st"], names, scene)
-                d["vs_baseline"] = {m: paired.difference(st, bst, m) for m in metrics_}
+                d["vs_baseline"] = {m: stats.difference(st, bst, m) for m in metrics_}
             diffs[name][lb] = d
     return {"summary": summ, "paired": diffs, "baseline": baseline}
 
 
-def _planar_metrics(result):
+def planar_metrics(result):
     """The planar metrics a result reports (its protocol's; older results: asymloc's)."""
-    return tuple(result["protocol"].get("planar_metrics", paired.PLANAR_METRICS))
+    return tuple(result["protocol"].get("planar_metrics", stats.PLANAR_METRICS))
 
 
-def _headline(result, kind):
-    if kind == "planar":
-        return tuple(result["protocol"].get("planar_headline", HEADLINE["planar"]))
-    return HEADLINE[kind]
-
-
-def markdown(result):
-    """The report: a headline table (st, share of tt, paired differences), then each
-    set's / scene's metrics for tt, st and ss."""
-    base = result.get("baseline")
-    summ, diffs = result["summary"], result["paired"]
-    labels = list(result["models"])
-    p = result["protocol"]
-    est = {"ransac": "OpenCV RANSAC", "magsac": "OpenCV MAGSAC++"}[
-        p.get("homography_estimator", "ransac")]
-    lines = [f"# compare, bench {result['bench']}, protocol {p.get('name', 'asymloc')}",
-             "",
-             f"{p['keypoints']} keypoints per image, {p['resolution']}; MNN; "
-             f"homographies: {est} {p['homography_ransac_px']:g} px, mean corner "
-             f"error; poses: essential matrix, RANSAC {p['pose_ransac_px']:g} px, "
-             f"max(rotation, translation angle); every metric averaged over "
-             f"{p['ransac_orders']} (homographies) / {p['pose_ransac_orders']} (poses) "
-             f"RANSAC orders of each pair's matches; the map / "
-             f"query assignment drawn per pair (seed {p['assignment_seed']}), the same "
-             f"for every model. tt = teacher on both sides; st = the model's query "
-             f"against the teacher's map (with the model's map options); ss = the model "
-             f"on both sides. d = paired difference, mean +- its standard error over "
-             f"the pairs. {result['seconds']:.0f} s.",
-             "", "Models: " + "; ".join(f"`{lb}` = `{m['spec']}`"
-                                        for lb, m in result["models"].items()), ""]
-    pooled_ = [g for g in summ if g == "real planar, pooled"]
-    head_groups = pooled_ + [g for g in summ if not _is_scene(g, summ) and (
-        _kind(summ[g]) == "pose" or not pooled_)]
-    heads = [(g, m) for g in head_groups for m in _headline(result, _kind(summ[g]))]
-    per_set = [(g, _headline(result, _kind(summ[g]))[0]) for g in summ
-               if g not in head_groups]
-    for title, cols in (("Headline (st, share of tt)", heads),
-                        ("Per set and scene (st, share of tt)", per_set)):
-        if not cols:
-            continue
-        lines += [f"## {title}", "",
-                  "| model | " + " | ".join(f"{g} {m}" for g, m in cols) + " |",
-                  "|---|" + "---|" * len(cols)]
-        row = ["teacher (tt)"] + [f"{summ[g]['teacher']['tt'][m]:.3f}" for g, m in cols]
-        lines.append("| " + " | ".join(row) + " |")
-        for lb in labels:
-            cells = []
-            for g, m in cols:
-                v, t = summ[g][lb]["st"][m], summ[g]["teacher"]["tt"][m]
-                cells.append(f"{v:.3f} ({100 * v / t:.0f}%)" if t > 0 else f"{v:.3f}")
-            lines.append(f"| {lb} | " + " | ".join(cells) + " |")
-        lines.append("")
-    for ref in ("vs_tt",) + (("vs_baseline",) if base else ()):
-        title = "st - tt" if ref == "vs_tt" else f"st - {base}'s st"
-        lines += [f"## Paired differences, {title}", "",
-                  "| model | " + " | ".join(f"{g} d {m}" for g, m in heads) + " |",
-                  "|---|" + "---|" * len(heads)]
-        for lb in labels:
-            if ref not in diffs[heads[0][0]][lb]:
-                continue
-            cells = [_d(diffs[g][lb][ref][m]) for g, m in heads]
-            lines.append(f"| {lb} | " + " | ".join(cells) + " |")
-        lines.append("")
-    for g in summ:
-        kind = _kind(summ[g])
-        ms = _planar_metrics(result) if kind == "planar" else paired.POSE_METRICS
-        extra = ("failures",) if kind == "pose" else ()
-        n = summ[g]["teacher"]["tt"]["num_pairs"]
-        lines += [f"## {g} ({n} pairs)", "",
-                  "| model | pairing | " + " | ".join(ms + extra) + " | matches |",
-                  "|---|---|" + "---|" * (len(ms) + len(extra) + 1)]
-        for lb, by in summ[g].items():
-            for pairing, s in by.items():
-                cells = [f"{s[m]:.3f}" for m in ms + extra]
-                lines.append(f"| {lb} | {pairing} | " + " | ".join(cells)
-                             + f" | {s['matches']:.0f} |")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def _d(d):
-    return f"{d['diff']:+.3f} +- {d['se']:.3f}"
-
-
-def _kind(group_summary):
-    return "pose" if "auc@10" in group_summary["teacher"]["tt"] else "planar"
-
-
-def _is_scene(g, summ):
-    return any(g != o and g.startswith(o + " ") for o in summ)
-
-
-def write(result, out):
-    """<out>.md and <out>.json, each written whole or not at all."""
-    md = markdown(result)
+def write(result, out, md):
+    """<out>.md (the report `md`, reporting.markdown.compare_report) and <out>.json,
+    each written whole or not at all; returns md."""
     if out:
         base = out[:-5] if out.endswith(".json") else out[:-3] if out.endswith(".md") \
             else out
         with outputs.atomic_path(base + ".md") as tmp, open(tmp, "w") as f:
             f.write(md)
-        outputs.write_json(base + ".json", _jsonable(result))
+        outputs.write_json(base + ".json", jsonable(result))
     return md
 
 
-def _jsonable(x):
+def jsonable(x):
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, (np.floating, float)):
         return None if not np.isfinite(x) else float(x)  # inf (a failed estimate): null
     if isinstance(x, np.integer):

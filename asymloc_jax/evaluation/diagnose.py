@@ -40,6 +40,7 @@ value), pair by pair.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import jax
@@ -49,7 +50,7 @@ import numpy as np
 
 from asymloc_jax import data, objectives
 from asymloc_jax.cli import BadInput
-from asymloc_jax.evaluation import metrics, paired, sets
+from asymloc_jax.evaluation import runner, scoring, sets, stats
 from asymloc_jax.extraction import split_dense
 from asymloc_jax.models import xfeat as xfeat_lib
 
@@ -57,8 +58,10 @@ DETECTOR = ("det@1", "det@3", "cell_argmax")
 DESCRIPTOR = ("cosine", "nn@0", "nn@2")
 SWAPS = ("st", "st_kpT", "st_descT")
 SWAP_METRICS = ("acc@3", "auc@5", "mma@3")
-# name -> loss-section overrides of the XFeat recipe's (train/config_lib.xfeat_recipe),
-# with tau_desc = 0 as the shipped AsymLoc students were trained
+# name -> loss-section overrides of the XFeat recipe's (experiments/xfeat.py, the
+# repository's), with tau_desc = 0 as the shipped AsymLoc students were trained
+XFEAT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(
+    os.path.abspath(__file__)))), "experiments", "xfeat.py")
 OBJECTIVES = {
     "asymloc": {"method": "asymloc"},
     "asymloc_match": {"method": "asymloc", "use_kd": False, "cell_detector_weight": 0.0},
@@ -71,7 +74,10 @@ def loss_config(name):
     """The `loss` section that objective `name` is evaluated with."""
     from asymloc_jax.train import config_lib
 
-    cfg = config_lib.xfeat_recipe().loss
+    if not os.path.isfile(XFEAT_CONFIG):
+        raise BadInput(f"the objective values need the XFeat recipe {XFEAT_CONFIG} "
+                       "(run from a clone of the repository, or --no-objectives)")
+    cfg = config_lib.recipe(XFEAT_CONFIG).loss
     cfg.tau_desc = 0.0
     for k, v in OBJECTIVES[name].items():
         cfg[k] = v
@@ -125,7 +131,7 @@ def nn_across(q_desc, q_xy, t_desc_other, t_xy_other, H, radius=2.0):
     the true point."""
     if len(q_xy) == 0 or len(t_xy_other) == 0:
         return float("nan"), 0
-    true = metrics.warp_points(np.asarray(H, np.float64), np.asarray(q_xy, np.float64))
+    true = scoring.warp(H, q_xy)
     ok = _nearest_distance(true, t_xy_other) <= radius
     if not ok.any():
         return float("nan"), 0
@@ -189,7 +195,7 @@ def _valid_b(Hn, shape_a, shape_b):
     h, w = shape_b
     ys, xs = np.mgrid[0:h, 0:w]
     pts = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float64)
-    back = metrics.warp_points(np.linalg.inv(Hn), pts)
+    back = scoring.warp(np.linalg.inv(Hn), pts)
     ha, wa = shape_a
     ok = (back[:, 0] >= 0) & (back[:, 0] <= wa - 1) & (back[:, 1] >= 0) & \
         (back[:, 1] <= ha - 1)
@@ -290,7 +296,7 @@ def pair_diagnostics(t, s, img_a, img_b, H, *, db_first, orders, objs, seed, tt_
             q_xy, q_d = views["a"][q_name]
             fa = _feats(_to_input(q_xy, r_a), q_d, size_a)
             fb = _feats(tb_xy, views["b"]["TT"][1], size_a)
-        return paired.planar_record(fa, fb, H, size_a, orders)
+        return runner.score_planar_features([fa], [fb], [H], [size_a], orders=orders)[0]
 
     swaps = {"st": pairing("SS"), "st_kpT": pairing("TS"), "st_descT": pairing("ST")}
     if "tt" not in tt_cache:
@@ -330,7 +336,7 @@ def run(models, bench, *, shared, cache_dir, teacher="xfeat", keypoints=2048, or
     t = _Net(asymloc_jax.load_extractor(teacher), keypoints)
     objs = _Objectives() if with_objectives else None
     pairs = [(b.name, p, db) for b in bsets
-             for p, db in zip(b.pairs, paired.assignment(len(b.pairs), seed))]
+             for p, db in zip(b.pairs, runner.assignment(len(b.pairs), seed))]
     images = {}
 
     def load(path):
@@ -373,18 +379,11 @@ def run(models, bench, *, shared, cache_dir, teacher="xfeat", keypoints=2048, or
     return result
 
 
-def _mean_se(v):
-    v = np.asarray(v, np.float64)
-    v = v[np.isfinite(v)]
-    n = len(v)
-    return {"mean": float(v.mean()) if n else float("nan"),
-            "se": float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0, "n": n}
+_mean_se = stats.mean_se
 
 
 def _paired(a, b):
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    ok = np.isfinite(a) & np.isfinite(b)
-    return metrics.paired_difference(a[ok], b[ok])
+    return stats.paired_difference(a, b, finite_only=True)
 
 
 def summarize(result, baseline=None):
@@ -394,85 +393,25 @@ def summarize(result, baseline=None):
     tv = result["teacher_values"]
     out = {"teacher": {k: _mean_se([t.get(k, np.nan) for t in tv])
                        for k in ("nn@2",) + tuple(f"obj:{n}" for n in OBJECTIVES)}}
-    out["teacher"]["swap"] = {"tt": {m: _mean_se(paired.values(result["tt"], m))
+    out["teacher"]["swap"] = {"tt": {m: _mean_se(stats.values(result["tt"], m))
                                      for m in SWAP_METRICS}}
     for label, recs in result["per_pair"].items():
         row = {k: _mean_se([r.get(k, np.nan) for r in recs]) for k in keys}
-        row["swap"] = {n: {m: _mean_se(paired.values(result["swaps"][label][n], m))
+        row["swap"] = {n: {m: _mean_se(stats.values(result["swaps"][label][n], m))
                            for m in SWAP_METRICS} for n in SWAPS}
         row["vs_teacher"] = {k: _paired([r.get(k, np.nan) for r in recs],
                                         [t.get(k, np.nan) for t in tv])
                              for k in ("nn@2",) + tuple(f"obj:{n}" for n in OBJECTIVES)}
-        row["vs_teacher"].update({f"{n}:{m}": metrics.paired_difference(
-            paired.values(result["swaps"][label][n], m), paired.values(result["tt"], m))
+        row["vs_teacher"].update({f"{n}:{m}": stats.paired_difference(
+            stats.values(result["swaps"][label][n], m), stats.values(result["tt"], m))
             for n in SWAPS for m in SWAP_METRICS})
         if baseline and label != baseline:
             base = result["per_pair"][baseline]
             row["vs_baseline"] = {k: _paired([r.get(k, np.nan) for r in recs],
                                              [b.get(k, np.nan) for b in base]) for k in keys}
-            row["vs_baseline"].update({f"{n}:{m}": metrics.paired_difference(
-                paired.values(result["swaps"][label][n], m),
-                paired.values(result["swaps"][baseline][n], m))
+            row["vs_baseline"].update({f"{n}:{m}": stats.paired_difference(
+                stats.values(result["swaps"][label][n], m),
+                stats.values(result["swaps"][baseline][n], m))
                 for n in SWAPS for m in SWAP_METRICS})
         out[label] = row
     return out
-
-
-def _ms(d, digits=3):
-    if not np.isfinite(d["mean"]):
-        return "-"
-    return f"{d['mean']:.{digits}f} +- {d['se']:.{digits}f}"
-
-
-def _pd(d, digits=3):
-    return f"{d['diff']:+.{digits}f} +- {d['se']:.{digits}f}"
-
-
-def markdown(result, baseline=None):
-    s = result["summary"]
-    n = sum(result["sets"].values())
-    lines = [f"# Diagnostics, {result['bench']} ({n} planar pairs; "
-             f"{result['protocol']['keypoints']} keypoints, teacher "
-             f"{result['protocol']['teacher']})", "",
-             "## Detector agreement and descriptor fidelity (mean +- s.e. over pairs)", "",
-             "| model | det@1 | det@3 | cell argmax | cosine | nn@0 | nn@2 |",
-             "|---|---|---|---|---|---|---|"]
-    lines.append(f"| teacher | 1 | 1 | 1 | 1 | 1 | {_ms(s['teacher']['nn@2'])} |")
-    labels = [k for k in s if k != "teacher"]
-    for lab in labels:
-        r = s[lab]
-        lines.append(f"| {lab} | " + " | ".join(_ms(r[k]) for k in DETECTOR + DESCRIPTOR)
-                     + " |")
-    lines += ["", "## The swap (query against the teacher's map; acc@3 / AUC@5 / MMA@3)",
-              "", "| model | pairing | acc@3 | AUC@5 | MMA@3 | d AUC@5 vs tt |",
-              "|---|---|---|---|---|---|"]
-    tt = s["teacher"]["swap"]["tt"]
-    lines.append("| teacher | tt | " + " | ".join(_ms(tt[m]) for m in SWAP_METRICS)
-                 + " | - |")
-    for lab in labels:
-        for p in SWAPS:
-            r = s[lab]["swap"][p]
-            lines.append(f"| {lab} | {p} | " + " | ".join(_ms(r[m]) for m in SWAP_METRICS)
-                         + f" | {_pd(s[lab]['vs_teacher'][f'{p}:auc@5'])} |")
-    lines += ["", "## Objectives with the model, and with the teacher, in the student's "
-              "place (lower is better for the objective)", "",
-              "| objective | teacher | " + " | ".join(labels) + " |",
-              "|---|---|" + "---|" * len(labels)]
-    for o in OBJECTIVES:
-        k = f"obj:{o}"
-        lines.append(f"| {o} | {_ms(s['teacher'][k])} | " + " | ".join(
-            f"{_ms(s[lab][k])} (model - teacher {_pd(s[lab]['vs_teacher'][k])})"
-            for lab in labels) + " |")
-    if baseline:
-        lines += ["", f"## Paired differences from {baseline}", "",
-                  "| model | " + " | ".join(DETECTOR + DESCRIPTOR) +
-                  " | st_kpT AUC@5 | st_descT AUC@5 | st AUC@5 | st MMA@3 |",
-                  "|---|" + "---|" * (len(DETECTOR + DESCRIPTOR) + 4)]
-        for lab in labels:
-            if lab == baseline:
-                continue
-            vb = s[lab]["vs_baseline"]
-            lines.append(f"| {lab} | " + " | ".join(_pd(vb[k]) for k in DETECTOR + DESCRIPTOR)
-                         + f" | {_pd(vb['st_kpT:auc@5'])} | {_pd(vb['st_descT:auc@5'])} | "
-                         f"{_pd(vb['st:auc@5'])} | {_pd(vb['st:mma@3'])} |")
-    return "\n".join(lines) + "\n"

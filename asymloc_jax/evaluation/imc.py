@@ -21,27 +21,10 @@ import os
 import cv2
 import numpy as np
 
+from asymloc_jax.deploy.localize import quaternion
+
 ROT_THRESHOLDS = np.linspace(1, 10, 10)
 TRANS_THRESHOLDS = np.geomspace(0.2, 5, 10)
-
-
-def quaternion(R):
-    """Rotation matrix -> unit quaternion (w, x, y, z)."""
-    q = np.empty(4)
-    tr = np.trace(R)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q[:] = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s,
-                (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    return q / np.linalg.norm(q)
 
 
 def pose_errors(R_est, t_est, R_gt, t_gt, scale):

@@ -3,13 +3,13 @@
 
 | name | images | keypoints | estimator | reported | source |
 |---|---|---|---|---|---|
-| `asymloc` | each at its own size | 2,048 | OpenCV RANSAC 3 px | acc@1/3/5, AUC@5, MMA@3 | this project's real benchmark (RESULTS.md, Protocols) |
+| `asymloc` | each at its own size | 2,048 | OpenCV RANSAC 3 px | acc@1/3/5, AUC@5, MMA@3 | this project's real benchmark |
 | `xfeat` | each at its own size | 4,096 | OpenCV MAGSAC++ (`USAC_MAGSAC`) 3 px | MHA@3/5/7 (acc@3/5/7), MMA@3 | XFeat (Potje et al., CVPR 2024), its HPatches evaluation (docs/xfeat.md) |
 | `silk` | short side resized to 480 (area-averaged) | 2,048 | OpenCV RANSAC 3 px | AUC@1/3/5 px, MMA@3 | SiLK (Gleize et al., ICCV 2023) and glue-factory's HPatches: short side 480, AUC of the mean corner error (shared docs/evaluation.md 3.2) |
 
 Every protocol matches by mutual nearest neighbours and scores the mean corner error
 over the four image corners (the SuperPoint convention, (w - 1, h - 1)); `--keypoints`
-overrides a protocol's budget (the budget sweeps of RESULTS.md). Pose pairs keep the
+overrides a protocol's budget (for budget sweeps). Pose pairs keep the
 project's pose protocol (essential matrix, RANSAC, AUC of max(rotation, translation)
 error) under every name; only their keypoint budget follows the protocol.
 """
@@ -31,7 +31,7 @@ class Protocol:
     short_side: int | None    # None: each image at its own size
     estimator: str            # "ransac" | "magsac"
     ransac_px: float
-    metrics: tuple            # the planar metrics reported (paired.values names)
+    metrics: tuple            # the planar metrics reported (stats.values names)
     headline: tuple           # the planar metrics of the headline table
     source: str
 
@@ -53,9 +53,6 @@ PROTOCOLS = {p.name: p for p in [
              ("auc@1", "auc@3", "auc@5"),
              "SiLK (Gleize et al. 2023) / glue-factory, HPatches AUC@1/3/5 at short side 480"),
 ]}
-
-ESTIMATORS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
-
 
 def get(name):
     if name not in PROTOCOLS:
@@ -79,3 +76,21 @@ def resize_short_side(img, short):
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     out = cv2.resize(img, (nw, nh), interpolation=interp)
     return out, scale_matrix(nw / w, nh / h)
+
+
+def resize_to(img, size):
+    """(image resized to size = (w, h), area-averaged; S [3, 3] as resize_short_side)."""
+    h, w = img.shape[:2]
+    out = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+    return out, scale_matrix(size[0] / w, size[1] / h)
+
+
+def resizer(spec):
+    """What a protocol does to each image before extraction, as img -> (img', S): None
+    (each image at its own size), an int (the short side resized to it, resize_short_side)
+    or (w, h) (every image resized to that size, resize_to)."""
+    if spec is None:
+        return None
+    if isinstance(spec, int):
+        return lambda img: resize_short_side(img, spec)
+    return lambda img: resize_to(img, spec)

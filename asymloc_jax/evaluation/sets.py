@@ -14,7 +14,11 @@
   `data/photos` (328 pairs, 240x320 crops under homographies of scale 0.7-1.0, tilt and
   rotation +-0.3 rad, seed 0), written once into `<cache_dir>/val-pairs`.
 * **images** (`--images DIR`): the val protocol on a folder of the user's own photos,
-  one pair per image file (`images_set`).
+  one pair per image file (`images_set`); `synthetic_set` does it for any photo list.
+
+The HPatches layout (`list_pairs`, `read_homography`, `write_synthetic`): one folder per
+sequence holding 1.<ext> ... N.<ext> (ppm, pgm, png, jpg) and the text files H_1_k (3x3,
+image-1 pixels -> image k), as in HPatches and the Oxford affine sets.
 
 Every image and ground-truth file is opened and checked when a set is loaded, before any
 model runs: a missing or unreadable image, a malformed pairs line or an unusable
@@ -31,8 +35,8 @@ import os
 import cv2
 import numpy as np
 
+from asymloc_jax import data, geometry
 from asymloc_jax.cli import BadInput
-from asymloc_jax.evaluation import hpatches
 
 BENCHES = ("real", "val", "planar", "pose")  # real = planar + pose
 
@@ -75,6 +79,117 @@ class PoseSet:
         return list(dict.fromkeys(p.scene for p in self.pairs))
 
 
+# ----------------------------------------------------------------------------- the HPatches layout
+EXTS = (".ppm", ".pgm", ".png", ".jpg", ".jpeg")
+
+
+def _find_image(seq_dir, idx):
+    for e in EXTS:
+        p = os.path.join(seq_dir, f"{idx}{e}")
+        if os.path.exists(p):
+            return p
+    return None
+
+
+def list_pairs(root, alteration="all"):
+    """[(seq, k, path1, pathk, H_1_k path)] for every sequence folder below root."""
+    if not os.path.isdir(root):
+        raise FileNotFoundError(f"HPatches folder {root!r} does not exist")
+    out = []
+    for seq in sorted(os.listdir(root)):
+        d = os.path.join(root, seq)
+        if not os.path.isdir(d):
+            continue
+        if alteration != "all" and not seq.startswith(alteration + "_"):
+            continue
+        p1 = _find_image(d, 1)
+        if p1 is None:
+            raise FileNotFoundError(f"sequence {d}: image 1 (1.ppm / 1.png ...) is missing")
+        ks = sorted(int(f[4:]) for f in os.listdir(d) if f.startswith("H_1_") and
+                    f[4:].isdigit())
+        if not ks:
+            raise FileNotFoundError(f"sequence {d}: no H_1_k ground-truth files")
+        imgs = sorted(int(os.path.splitext(f)[0]) for f in os.listdir(d)
+                      if os.path.splitext(f)[1].lower() in EXTS
+                      and os.path.splitext(f)[0].isdigit())
+        orphans = [k for k in imgs if k > 1 and k not in ks]
+        if orphans:
+            raise FileNotFoundError(
+                f"sequence {d}: image(s) {orphans} have no H_1_k ground truth "
+                f"(H_1_{orphans[0]} is missing)")
+        for k in ks:
+            pk = _find_image(d, k)
+            if pk is None:
+                raise FileNotFoundError(f"sequence {d}: image {k} is missing but H_1_{k} "
+                                        "exists")
+            out.append((seq, k, p1, pk, os.path.join(d, f"H_1_{k}")))
+    if not out:
+        raise ValueError(f"no HPatches-format sequences below {root!r}")
+    return out
+
+
+def check_pairs(pairs):
+    """Reads and checks every pair's ground truth before any image is matched; raises
+    ValueError naming every bad H file (unreadable, not 3x3, non-finite, degenerate)."""
+    sizes, bad = {}, []
+    for seq, k, p1, pk, hp in pairs:
+        if p1 not in sizes:
+            img = cv2.imread(p1, cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                bad.append(f"{p1}: unreadable image")
+                sizes[p1] = None
+                continue
+            sizes[p1] = (img.shape[1], img.shape[0])
+        if sizes[p1] is None:
+            continue
+        try:
+            read_homography(hp, image_size=sizes[p1])
+        except ValueError as e:
+            bad.append(str(e))
+    if bad:
+        raise ValueError(f"{len(bad)} bad ground-truth file(s): " + "; ".join(bad))
+
+
+def read_homography(h_path, image_size=None):
+    """The 3x3 homography of a text file (HPatches / Oxford layout), checked by
+    geometry.check_homography for an image of `image_size` (width, height)."""
+    try:
+        H = np.loadtxt(h_path)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read homography {h_path}: {e}") from e
+    if H.size != 9:
+        raise ValueError(f"homography {h_path} holds {H.size} numbers, not 3x3")
+    return geometry.check_homography(H.reshape(3, 3), name=h_path, image_size=image_size)
+
+
+def write_synthetic(root, images, names, *, pairs_per_seq=5, seed=0, size=(480, 640),
+                    homography=None, seqs_per_image=1):
+    """Writes HPatches-format sequences v_<name> from photos under known homographies.
+
+    With seqs_per_image > 1 each photo gives that many sequences v_<name>-<k> (a new random
+    crop and new homographies each), so a few photos give a larger evaluation set.
+    """
+    import jax
+
+    homography = homography or dict(scale=(0.7, 1.0), tilt=0.3, rotation=0.3)
+    rng = np.random.default_rng(seed)
+    jobs = [(img, name if seqs_per_image == 1 else f"{name}-{k}")
+            for img, name in zip(images, names) for k in range(seqs_per_image)]
+    for img, name in jobs:
+        d = os.path.join(root, f"v_{name}")
+        os.makedirs(d, exist_ok=True)
+        base = data.random_crop(rng, img, size)
+        cv2.imwrite(os.path.join(d, "1.png"), np.round(base * 255).astype(np.uint8))
+        for k in range(2, pairs_per_seq + 2):
+            key = jax.random.key(int(rng.integers(1 << 30)))
+            H = np.asarray(geometry.sample_homography(key, size, **homography), np.float64)
+            warped = cv2.warpPerspective(base, H, (size[1], size[0]), flags=cv2.INTER_LINEAR)
+            cv2.imwrite(os.path.join(d, f"{k}.png"), np.round(warped * 255).astype(np.uint8))
+            np.savetxt(os.path.join(d, f"H_1_{k}"), H)
+    return root
+
+
+# ----------------------------------------------------------------------------- sets
 def _check_image(path, what):
     if not os.path.isfile(path):
         raise BadInput(f"{what}: image {path} does not exist")
@@ -86,15 +201,15 @@ def planar_set(name, root):
     """Every (1, k) pair of the HPatches-layout sequences below `root`, ground truth read
     and checked (hpatches.check_pairs)."""
     try:
-        listed = hpatches.list_pairs(root)
-        hpatches.check_pairs(listed)
+        listed = list_pairs(root)
+        check_pairs(listed)
     except (OSError, ValueError) as e:
         raise BadInput(f"{name} set {root}: {e}") from None
     pairs = []
     for seq, k, p1, pk, hp in listed:
         _check_image(pk, f"{name} set")
         w, h = _size(p1)
-        pairs.append(PlanarPair(seq, k, p1, pk, hpatches.read_homography(hp, (w, h))))
+        pairs.append(PlanarPair(seq, k, p1, pk, read_homography(hp, (w, h))))
     return PlanarSet(name, tuple(pairs))
 
 
@@ -113,7 +228,7 @@ def boat_set(folder):
     if not os.path.isfile(hp):
         raise BadInput(f"boat set: ground truth {hp} does not exist")
     try:
-        H = hpatches.read_homography(hp, _size(p1))
+        H = read_homography(hp, _size(p1))
     except ValueError as e:
         raise BadInput(f"boat set: {e}") from None
     return PlanarSet("boat", (PlanarPair("boat", 2, p1, p2, H),))
@@ -174,82 +289,85 @@ def strecha_set(folder):
 VAL_SIZE = (240, 320)
 
 
-def val_photos(shared):
-    """(grey float images, unique names) of the `val` split of shared/data/photos."""
-    from asymloc_jax import data
-
-    folder = os.path.join(shared, "data", "photos")
-    files = data.select_files(folder, os.path.join(folder, "MANIFEST.tsv"), "val",
-                              what="eval")
-    names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
-             for i, f in enumerate(files)]
-    return [data.read_image(os.path.join(folder, f)) for f in files], names
-
-
-def write_val_pairs(root, shared, seed=0):
-    """One synthetic HPatches-format pair per `val` photo below `root` (the protocol of
-    the validation tables: 240x320 crops, scale 0.7-1.0, tilt and rotation +-0.3 rad)."""
-    imgs, names = val_photos(shared)
-    return hpatches.write_synthetic(root, imgs, names, pairs_per_seq=1, seed=seed,
-                                    size=VAL_SIZE, seqs_per_image=1)
-
-
 def _written_once(root, write):
     """`write(tmp)` into a temporary folder renamed to `root` when complete; a complete
     `root` is kept as it is (an interrupted write is redone)."""
+    import shutil
+
     if not os.path.exists(os.path.join(root, "COMPLETE")):
         tmp = root + f".tmp{os.getpid()}"
-        write(tmp)
+        try:
+            write(tmp)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         with open(os.path.join(tmp, "COMPLETE"), "w") as f:
             f.write("complete\n")
         if os.path.exists(root):  # an interrupted earlier write
-            import shutil
-
             shutil.rmtree(root)
         os.replace(tmp, root)
     return root
 
 
+def synthetic_set(name, files, root, seed=0):
+    """The val protocol on any photo list: one synthetic HPatches-format pair per file
+    (240x320 crops under homographies of scale 0.7-1.0, tilt and rotation +-0.3 rad,
+    `seed`), pair i named f"{i:03d}_{stem}", written once into `root`; a file that does
+    not decode is refused naming it, before any model runs."""
+    def write(tmp):
+        imgs = []
+        for f in files:
+            try:
+                imgs.append(data.read_image(f))
+            except (ValueError, OSError) as e:
+                raise BadInput(f"{name} set: {f} cannot be read ({e})") from None
+        names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}"
+                 for i, f in enumerate(files)]
+        write_synthetic(tmp, imgs, names, pairs_per_seq=1, seed=seed,
+                                 size=VAL_SIZE, seqs_per_image=1)
+    return planar_set(name, _written_once(root, write))
+
+
 def val_set(shared, cache_dir):
-    """The 328 synthetic validation pairs (see module docstring), written once."""
-    manifest = os.path.join(shared, "data", "photos", "MANIFEST.tsv")
+    """The 328 synthetic validation pairs: synthetic_set of the `val` split of
+    shared/data/photos, in <cache_dir>/val-pairs."""
+    folder = os.path.join(shared, "data", "photos")
+    manifest = os.path.join(folder, "MANIFEST.tsv")
     if not os.path.isfile(manifest):
         raise BadInput(f"val set: {manifest} does not exist (the shared photo corpus)")
-    root = _written_once(os.path.join(cache_dir, "val-pairs"),
-                         lambda tmp: write_val_pairs(tmp, shared))
-    return planar_set("val", root)
+    files = data.select_files(folder, manifest, "val", what="eval")
+    return synthetic_set("val", [os.path.join(folder, f) for f in files],
+                         os.path.join(cache_dir, "val-pairs"))
 
 
 def images_set(folder, cache_dir, seed=0):
-    """The val protocol on a user's own photos: one synthetic pair per image file below
-    `folder` (240x320 crops under the val homographies, seed 0), written once into
-    `<cache_dir>/images-<hash of the files' names, sizes and times>`. A missing or empty
-    folder, or a file that does not decode, is refused naming it before any model runs."""
+    """synthetic_set of every image file below a user's `folder`, in
+    `<cache_dir>/images-<hash of the files' names, sizes and times>`; a missing or empty
+    folder is refused naming it."""
     import hashlib
-
-    from asymloc_jax import data
 
     if not os.path.isdir(folder):
         raise BadInput(f"--images {folder}: not a folder")
     files = data.list_images(folder)
     if not files:
         raise BadInput(f"--images {folder}: no image files ({', '.join(data.IMAGE_EXTS)})")
-    imgs = []
-    for f in files:
-        try:
-            imgs.append(data.read_image(f))
-        except (ValueError, OSError) as e:
-            raise BadInput(f"--images {folder}: {f} cannot be read ({e})") from None
     h = hashlib.sha256()
     for f in files:
         st = os.stat(f)
         h.update(f"{os.path.relpath(f, folder)}\t{st.st_size}\t{st.st_mtime_ns}\n".encode())
-    names = [f"{i:03d}_{os.path.splitext(os.path.basename(f))[0]}" for i, f in enumerate(files)]
-    root = _written_once(
-        os.path.join(cache_dir, f"images-{h.hexdigest()[:16]}"),
-        lambda tmp: hpatches.write_synthetic(tmp, imgs, names, pairs_per_seq=1, seed=seed,
-                                             size=VAL_SIZE, seqs_per_image=1))
-    return planar_set("images", root)
+    return synthetic_set("images", files,
+                         os.path.join(cache_dir, f"images-{h.hexdigest()[:16]}"), seed)
+
+
+def default_shared():
+    """The folder holding data/: ../shared beside the repository, else ../shared or
+    ./shared of the working directory (the first that exists)."""
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    for cand in (os.path.join(here, "..", "shared"), os.path.join(os.getcwd(), "..", "shared"),
+                 os.path.join(os.getcwd(), "shared")):
+        if os.path.isdir(os.path.join(cand, "data")):
+            return os.path.normpath(cand)
+    return os.path.normpath(os.path.join(here, "..", "shared"))
 
 
 def load(bench, shared, cache_dir=None, images=None):

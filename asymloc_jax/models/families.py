@@ -40,10 +40,10 @@ class Family:
     threshold: float | None
     border: int
     # the extractor's default keypoint mode (subpixel=False is XFeat's exact-parity
-    # mode). XFeat: chosen by measurement on the 328 `val` pairs (2026-12-18): the
-    # teacher pair's AUC@5 0.414 -> 0.464 (+0.049 +- 0.019 paired), the shipped 0.17M
-    # student's query against the teacher's map 0.337 -> 0.410 (RESULTS.md). SiLK and
-    # SuperPoint keep refinement on: no official weights here to measure with.
+    # mode). XFeat: chosen by measurement on the 328 `val` pairs, where refinement
+    # raised the teacher pair's AUC@5 by 0.049 +- 0.019 (paired) and the 0.17M
+    # student's query against the teacher's map by more. SiLK and SuperPoint keep
+    # refinement on: no official weights here to measure with.
     subpixel: bool = True
 
     def offsets(self, net):

@@ -133,20 +133,22 @@ def ship_workdir(workdir, name, note="", extra=None, directory=None):
     return card
 
 
-def validation_summary(evaluations, digits=4):
-    """A workdir's cached evaluations ({protocol key: {set: {pairing: metrics}}}, the
-    heldout_eval.json that experiments/paired_xfeat.py writes) -> the same without the
-    per-pair records, floats rounded to `digits`, for a card's "validation" block."""
+def validation_summary(result, label, digits=4):
+    """An `evaluate compare` result (its OUT.json) -> the card's "validation" block:
+    the protocol and, per group, tt and `label`'s st / ss metrics (no per-pair
+    records), floats rounded to `digits`."""
     def metrics(m):
-        return {k: round(v, digits) if isinstance(v, float) else v
-                for k, v in m.items() if k != "pairs"}
+        return {k: round(v, digits) if isinstance(v, float) else v for k, v in m.items()}
     try:
-        return {key: {s: {pairing: metrics(m) for pairing, m in rows.items()}
-                      for s, rows in sets.items()}
-                for key, sets in evaluations.items()}
-    except (AttributeError, TypeError) as e:
-        raise ValueError("not a cached evaluation ({protocol: {set: {pairing: metrics}}}, "
-                         f"the heldout_eval.json of a workdir): {e}") from None
+        if label not in result["models"]:
+            raise ValueError(f"label {label!r} is not in the result "
+                             f"({sorted(result['models'])})")
+        return {"bench": result["bench"], "protocol": result["protocol"], "groups": {
+            g: {"tt": metrics(by["teacher"]["tt"]),
+                **{p: metrics(m) for p, m in by[label].items()}}
+            for g, by in result["summary"].items()}}
+    except (AttributeError, TypeError, KeyError) as e:
+        raise ValueError(f"not an `evaluate compare` result: {e!r}") from None
 
 
 def main(argv=None):
@@ -159,10 +161,9 @@ def main(argv=None):
     ap.add_argument("--note", default="")
     ap.add_argument("--evaluation", default=None,
                     help="JSON file with evaluation results to record in the card")
-    ap.add_argument("--validation", nargs="?", const="", default=None, metavar="JSON",
-                    help="record the workdir's cached evaluations (its heldout_eval.json, "
-                         "or this file) without per-pair records as the card's "
-                         "validation block")
+    ap.add_argument("--validation", nargs=2, default=None, metavar=("JSON", "LABEL"),
+                    help="record LABEL's metrics of an `evaluate compare` OUT.json "
+                         "(without per-pair records) as the card's validation block")
     a = ap.parse_args(argv)
     if a.workdir:
         if not a.name:
@@ -172,14 +173,14 @@ def main(argv=None):
             with open(a.evaluation) as f:
                 extra["evaluation"] = json.load(f)
         if a.validation is not None:
-            path = a.validation or os.path.join(a.workdir, "heldout_eval.json")
+            path, label = a.validation
             if not os.path.exists(path):
-                ap.error(f"--validation: {path} does not exist (evaluate the workdir "
-                         "with experiments/paired_xfeat.py first)")
+                ap.error(f"--validation: {path} does not exist (write it with "
+                         "`evaluate compare --out`)")
             with open(path) as f:
                 try:
-                    extra["validation"] = validation_summary(json.load(f))
-                except ValueError as e:
+                    extra["validation"] = validation_summary(json.load(f), label)
+                except (ValueError, json.JSONDecodeError) as e:
                     ap.error(f"--validation {path}: {e}")
         ship_workdir(a.workdir, a.name, a.note, extra or None)
         print(f"shipped {a.name} -> {WEIGHTS_DIR}")

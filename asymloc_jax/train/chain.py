@@ -1,29 +1,17 @@
-"""The Table-1 chain as trainer commands (experiments/chain_xfeat.py and
-experiments/curve_xfeat.py run them): a 0.17M XFeat-family student distilled from the
-frozen XFeat teacher for 12,000 steps at 128x128 (batch 4), then 2,000 more at 256x256
-(batch 2, 1,024 positions) from the first phase's student; each phase one `python -m
-asymloc_jax.train` process into its own workdir (`<workdir>_12k`, `<workdir>_14k`:
-the names follow the cumulative steps), so a rerun resumes from its checkpoints.
+"""Helpers for runs made of several `python -m asymloc_jax.train` processes (the Table-1
+chain of experiments/chain_xfeat.py, the learning curves of experiments/curve_xfeat.py):
+workdir names, overrides as pairs, every command's config checked before the first
+runs, and `extend`.
 
-`extend(src, dst)` starts a longer first phase from a finished shorter one: the
-checkpoints and config of `src` copied to `dst`, so the trainer resumes there at
-src's step with the same optimiser state and the same batch stream (a batch is a
-function of (seed, step)): the same run as one started for the longer budget.
+`extend(src, dst)` starts a longer run from a finished shorter one: the checkpoints and
+config of `src` copied to `dst`, so the trainer resumes there at src's step with the
+same optimiser state and the same batch stream (a batch is a function of (seed, step)):
+the same run as one started for the longer budget.
 """
 
+import json
 import os
 import shutil
-import sys
-
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-DEFAULT_PHOTOS = os.path.join(os.path.dirname(ROOT), "shared", "data", "photos")
-CONFIG = os.path.relpath(os.path.join(ROOT, "experiments", "xfeat.py"))
-# every phase: no validation while training; AsymLoc's: the shipped recipe's descriptor
-# threshold (the other methods have no such setting, so it is not passed to them)
-COMMON = {"train.eval_every": "0", "eval.num_pairs": "0"}
-ASYMLOC = {"loss.tau_desc": "0.0"}
-# the second phase only: larger crops, smaller batches
-PHASE2 = {"data.crop": "256,256", "data.batch_size": "2", "loss.num_positions": "1024"}
 
 
 def phase_dir(workdir, total_steps):
@@ -32,54 +20,30 @@ def phase_dir(workdir, total_steps):
     return f"{workdir}_{tag}"
 
 
-def parse_sets(items):
-    """['loss.lambda_kd=0', ...] -> {'loss.lambda_kd': '0', ...}; a malformed item or a
-    key given twice is refused."""
+def override_pairs(overrides):
+    """['--config.loss.lambda_kd=0', ...] -> {'loss.lambda_kd': '0', ...} (the text as
+    given: values are parsed by ml_collections, config_lib.load_config); a malformed item
+    or a key given twice is refused."""
     out = {}
-    for item in items:
+    for item in overrides:
         key, sep, value = item.partition("=")
-        if not sep or not key or not value:
-            raise ValueError(f"--set takes KEY=VALUE, got {item!r}")
+        if not key.startswith("--config.") or not sep or key == "--config.":
+            raise ValueError(f"overrides take --config.KEY=VALUE, got {item!r}")
+        key = key[len("--config."):]
         if key in out:
-            raise ValueError(f"--set gives {key} twice ({out[key]!r} and {value!r})")
+            raise ValueError(f"--config.{key} given twice ({out[key]!r} and {value!r})")
         out[key] = value
     return out
 
 
-def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12000, 2000),
-             photos=DEFAULT_PHOTOS, split="train", sets=None, python=sys.executable):
-    """The chain's two `asymloc_jax.train` argument lists, phase 1 then phase 2."""
-    if len(steps) != 2 or any(int(s) <= 0 for s in steps):
-        raise ValueError(f"--steps takes two positive step counts, got {steps}")
-    s1, s2 = (int(s) for s in steps)
-    d1, d2 = phase_dir(workdir, s1), phase_dir(workdir, s1 + s2)
-    corpus = {"data.folder": photos, "data.list": os.path.join(photos, "MANIFEST.tsv"),
-              "data.split": split, "seed": str(seed)}
-    sets = dict(sets or {})
-    cmds = []
-    for n, wd, extra in ((s1, d1, {}), (s2, d2, {"student.init": d1, **PHASE2})):
-        own = ASYMLOC if method == "asymloc" else {}
-        keys = {**corpus, **own, **COMMON, **extra, **sets}
-        spec = f"{CONFIG}:steps={n},method={method},student={student}"
-        cmd = [python, "-m", "asymloc_jax.train", "--config", spec, "--workdir", wd]
-        cmd += [f"--config.{k}={v}" for k, v in keys.items()]
-        cmds.append(cmd)
-    return cmds
-
-
 def check_keys(cmds):
-    """Builds each phase's config as the trainer will, so an unknown key or a value of the
-    wrong type fails before phase 1 starts (not after it, for a phase-2 key)."""
+    """Builds each command's config as the trainer will (config_lib.load_config), so an
+    unknown key or a value of the wrong type fails before the first command runs."""
     from asymloc_jax.train import config_lib
 
     for cmd in cmds:
-        cfg, _ = config_lib.load_config(cmd[cmd.index("--config") + 1])
-        for arg in cmd:
-            if arg.startswith("--config."):
-                key, _, value = arg[len("--config."):].partition("=")
-                config_lib.set_override(cfg, key, value)
-
-
+        config_lib.load_config(cmd[cmd.index("--config") + 1],
+                               [a for a in cmd if a.startswith("--config.")])
 
 
 def extend(src, dst):
@@ -99,3 +63,65 @@ def extend(src, dst):
             shutil.copy2(os.path.join(src, name), os.path.join(tmp, name))
     os.replace(tmp, dst)
     return True
+
+
+def earlier_first_phase(workdir, first, base=12000):
+    """The phase-1 workdir of the largest multiple below `first` that holds checkpoints
+    (`<workdir>_<12k>k` ...), or None: where the first planned multiple can extend from."""
+    for k in range(first - 1, 0, -1):
+        d = phase_dir(workdir, k * base)
+        if os.path.isdir(os.path.join(d, "ckpt")):
+            return d
+    return None
+
+
+def _same(recorded, given):
+    """A recorded config value against a command-line string (numbers by value)."""
+    if str(recorded) == given:
+        return True
+    try:
+        return float(recorded) == float(given)
+    except (TypeError, ValueError):
+        return False
+
+
+def check_source(src, method, student, seed, sets):
+    """Refuses to extend the workdir `src` unless its config.json was trained with this
+    run's method, student preset, seed and every override ({key: text}): an extension
+    continues that run, so another recipe's checkpoints would give a point of neither
+    curve."""
+    path = os.path.join(src, "config.json")
+    if not os.path.exists(path):
+        raise ValueError(f"{src} has no config.json: cannot tell what its checkpoints "
+                         "were trained with (use --from-scratch)")
+    with open(path) as f:
+        cfg = json.load(f)
+
+    def get(key):
+        node = cfg
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return "<unset>"
+            node = node[part]
+        return node
+
+    want = {"loss.method": method, "student.preset": student, "seed": str(seed), **sets}
+    bad = [f"{k}: {get(k)!r} there, {v!r} here" for k, v in want.items()
+           if not _same(get(k), v)]
+    if bad:
+        raise ValueError(f"{src} was trained with another recipe, so extending it would "
+                         f"not be this curve's run ({'; '.join(bad)}); use --from-scratch "
+                         "or another --workdir")
+
+
+def check_schedule(sets):
+    """Refuses overrides whose learning rate decays over each run's own steps
+    (opt.schedule cosine / linear with opt.decay_steps 0): a first phase extended from
+    multiple to multiple would then not be the run trained for the longer budget."""
+    kind = sets.get("opt.schedule", "constant")
+    if kind != "constant" and int(sets.get("opt.decay_steps", "0")) == 0:
+        raise ValueError(
+            f"opt.schedule={kind} decays over each run's own steps, so an extended first "
+            "phase would not be the run trained for the longer budget; set "
+            "opt.decay_steps (e.g. the largest multiple's phase-1 steps) or keep "
+            "opt.schedule=constant")

@@ -1,4 +1,6 @@
-"""Helpers shared by experiments/*.py: the `:variant,key=value` argument and defaults."""
+"""The configs' library: the base config (every key and its default), the variant
+argument of a config file (`experiments/x.py:variant,key=value`, `parse_arg`), and
+`load_config`, where every `--config.KEY=VALUE` override is parsed (by ml_collections)."""
 
 from __future__ import annotations
 
@@ -148,10 +150,18 @@ def apply_variant(c, a, smoke_crop):
     return c
 
 
-def load_config(spec):
-    """'experiments/xfeat.py:smoke' -> the locked ConfigDict its get_config returns."""
+def load_config(spec, overrides=()):
+    """('experiments/xfeat.py:variant', ['--config.loss.tau_s=0.1', ...]) -> (the locked
+    ConfigDict, the config module). The overrides are parsed by ml_collections' own
+    flag parser (config_flags), the one parser of every override: `python -m
+    asymloc_jax.train --config.KEY=VALUE`, the sweep's settings and the chain's phases
+    all go through it. An unknown key or a value of the wrong type raises ValueError
+    naming it."""
     import importlib.util
     import os
+
+    from absl import flags
+    from ml_collections import config_flags
 
     path, _, arg = spec.partition(":")
     if not os.path.exists(path):
@@ -159,56 +169,52 @@ def load_config(spec):
     mod_spec = importlib.util.spec_from_file_location("_asymloc_config", path)
     mod = importlib.util.module_from_spec(mod_spec)
     mod_spec.loader.exec_module(mod)
+    bad = [o for o in overrides if not o.startswith("--config.") or "=" not in o]
+    if bad:
+        raise ValueError(f"overrides take --config.KEY=VALUE, got {bad}")
+    keys = [o.partition("=")[0] for o in overrides]
+    twice = sorted({k[len("--config."):] for k in keys if keys.count(k) > 1})
+    if twice:
+        raise ValueError(f"config key(s) {twice} given twice")
+    fv = flags.FlagValues()
+    argv = ["load_config", *overrides]
     cfg = mod.get_config(arg or None)
+    try:
+        config_flags.DEFINE_config_dict("config", cfg, flag_values=fv, lock_config=True,
+                                        sys_argv=argv)
+        fv(argv)
+        cfg = fv.config
+    except Exception as e:  # noqa: BLE001 - absl / ml_collections raise several kinds
+        msg = flag_error(e)
+        raise ValueError(f"unknown config key {msg}" if "Did you mean" in msg or
+                         "Unknown command line flag" in msg else msg) from None
     cfg.lock()
     return cfg, mod
 
 
-def _coerce(old, text):
-    if isinstance(old, bool):
-        if text.lower() in ("1", "true", "yes"):
-            return True
-        if text.lower() in ("0", "false", "no"):
-            return False
-        raise ValueError(f"not a boolean: {text!r}")
-    if isinstance(old, int):
-        return int(text)
-    if isinstance(old, float):
-        return float(text)
-    if isinstance(old, tuple):
-        return tuple(type(old[0])(t) for t in text.strip("()").split(",") if t)
-    return text
+def flag_error(e):
+    """One line for a config / flag error (ml_collections' 'Did you mean' included)."""
+    import ast
+
+    text = str(e.args[0]) if isinstance(e, (KeyError, AttributeError)) and e.args else str(e)
+    for _ in range(3):  # KeyError inside AttributeError: quoted reprs nest
+        t = text.strip()
+        if len(t) > 1 and t[0] == t[-1] and t[0] in "'\"":
+            try:
+                text = ast.literal_eval(t)
+                continue
+            except (ValueError, SyntaxError):
+                pass
+        break
+    return "; ".join(ln.strip() for ln in str(text).splitlines() if ln.strip())
 
 
-def set_override(cfg, key, value):
-    """cfg['a.b'] = value (text coerced to the field's type); unknown keys raise."""
-    parts = key.split(".")
-    node = cfg
-    for p in parts[:-1]:
-        if p not in node:
-            raise KeyError(f"unknown config key {key!r} ({p!r} not found)")
-        node = node[p]
-    if parts[-1] not in node:
-        raise KeyError(f"unknown config key {key!r}")
-    old = node[parts[-1]]
-    node[parts[-1]] = _coerce(old, value) if isinstance(value, str) else type(old)(value) \
-        if isinstance(old, (int, float)) and not isinstance(old, bool) else value
+def recipe(path, arg=None):
+    """The unlocked config `get_config(arg)` of the config file at `path` (a recipe that
+    another config, a benchmark or a test builds on)."""
+    import importlib.util
 
-
-def xfeat_recipe(arg=None):
-    """The XFeat family's recipe (experiments/xfeat.py and experiments/quickstart.py):
-    the official XFeat frozen as the teacher, a 0.17M student by default; `arg` is the
-    config string (`student=xfeat-s50k,method=csd`, `smoke`)."""
-    a = parse_arg(arg, smoke=False, student="xfeat-s170k", method="asymloc", steps=0)
-    c = base_config(name="xfeat", teacher="xfeat", student=a.student, method=a.method,
-                    crop=(128, 128), batch_size=4, steps=300, stages="student")
-    # XFeat's confidence w = (1 - dustbin) x reliability has median ~0.12 and 75th
-    # percentile ~0.27 on real photos; the paper's tau_d = 0.65 (set for SiLK's sigmoid)
-    # would select almost nothing, so we keep roughly the top quarter.
-    c.loss.tau_d = 0.25
-    c.loss.temperature = 0.1
-    # XFeat's w is per 8x8 cell; the 65-way cell distribution (which pixel of the cell)
-    # and the reliability head are distilled by an extra SoftBCE-style term.
-    c.loss.cell_detector_weight = 1.0
-    c.eval.size = (384, 512)
-    return apply_variant(c, a, smoke_crop=(64, 64))
+    spec = importlib.util.spec_from_file_location("_asymloc_recipe", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config(arg)

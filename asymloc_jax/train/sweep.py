@@ -2,7 +2,7 @@ r"""Run a grid of settings and tabulate the validation metrics.
 
     python -m asymloc_jax.sweep --config experiments/xfeat.py \
         --grid loss.tau_s=1,0.5,0.1 loss.tau_t=1,0.5,0.1 loss.lambda_kd=0,1,2,4 \
-        [--workdir runs/sweep] [--set train.steps=500 ...]
+        [--workdir runs/sweep] [--config.train.steps=500 ...]
 
 Without --grid the config's own `sweep()` list is used. Each setting trains in its own
 sub-folder (so an interrupted sweep resumes, finished settings are skipped), then
@@ -25,7 +25,7 @@ import sys
 
 from asymloc_jax import cli
 from asymloc_jax.cli import BadInput
-from asymloc_jax.train import config_lib
+from asymloc_jax.train import chain, config_lib
 
 
 def grid_settings(items):
@@ -57,13 +57,11 @@ def last_validation(workdir):
 
 
 def build_config(config_spec, setting, overrides=()):
-    """The config of one setting: the file's config, then --set, then the setting."""
-    cfg, _ = config_lib.load_config(config_spec)
-    for item in overrides:
-        k, _, v = item.partition("=")
-        config_lib.set_override(cfg, k, v)
-    for k, v in setting.items():
-        config_lib.set_override(cfg, k, v)
+    """The config of one setting: the file's config with the fixed `--config.KEY=VALUE`
+    overrides and the setting's (config_lib.load_config: ml_collections parses them)."""
+    fixed = {k: v for k, v in chain.override_pairs(overrides).items() if k not in setting}
+    cfg, _ = config_lib.load_config(config_spec, [
+        f"--config.{k}={v}" for k, v in {**fixed, **setting}.items()])
     return cfg
 
 
@@ -108,7 +106,7 @@ def collect(settings, workdir):
 
 
 def write_tables(rows, workdir, missing=()):
-    from asymloc_jax.evaluation import tables
+    from asymloc_jax.reporting import tables
 
     cols = list(dict.fromkeys(k for r in rows for k in r))
     show = [c for c in cols if not c.startswith("val_") or "acc@" in c]
@@ -127,8 +125,6 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m asymloc_jax.sweep")
     ap.add_argument("--config", required=True, help="experiments/x.py[:variant]")
     ap.add_argument("--grid", nargs="*", action="extend", default=None, help="key=v1,v2 ...")
-    ap.add_argument("--set", nargs="*", action="extend", default=[],
-                    help="fixed overrides key=value (repeatable)")
     ap.add_argument("--workdir", default=None)
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--list", action="store_true", help="print the numbered settings")
@@ -137,7 +133,7 @@ def main(argv=None):
                            "for a job array; a rerun resumes it")
     mode.add_argument("--collect", action="store_true",
                       help="write sweep.csv / sweep.md from the finished settings")
-    args = ap.parse_args(argv)
+    args, overrides = ap.parse_known_args(argv)
     cfg, mod = config_lib.load_config(args.config)
     if args.grid:
         settings = grid_settings(args.grid)
@@ -152,7 +148,7 @@ def main(argv=None):
         return 0
     if args.collect:
         for st in settings:
-            build_config(args.config, st, args.set)  # bad keys are refused here too
+            build_config(args.config, st, overrides)  # bad keys are refused here too
         collect(settings, workdir)
         return 0
     index = args.index
@@ -161,7 +157,7 @@ def main(argv=None):
     if index is not None and not 0 <= index < len(settings):
         raise BadInput(f"--index {index} is out of range: the sweep has {len(settings)} "
                        f"settings (0-{len(settings) - 1}; --list prints them)")
-    run(args.config, settings, workdir, args.set, index=index)
+    run(args.config, settings, workdir, overrides, index=index)
     return 0
 
 

@@ -47,19 +47,19 @@ def make_schedule(opt_cfg, steps=None):
     The count is the optimiser's own (kept in its state and checkpoint), so a resumed
     run continues the schedule, and a run started from `student.init` starts it afresh.
     """
-    kind, lr = opt_cfg.get("schedule", "constant"), opt_cfg.lr
+    kind, lr = opt_cfg.schedule, opt_cfg.lr
     if kind not in SCHEDULES:
         raise ValueError(f"unknown opt.schedule {kind!r} ({', '.join(SCHEDULES)})")
-    warm = int(opt_cfg.get("warmup_steps", 0))
+    warm = int(opt_cfg.warmup_steps)
     if kind == "constant":
         if warm <= 0:
             return optax.constant_schedule(lr)
         return optax.linear_schedule(0.0, lr, warm)
-    total = int(opt_cfg.get("decay_steps", 0)) or int(steps or 0)
+    total = int(opt_cfg.decay_steps) or int(steps or 0)
     if total <= warm:
         raise ValueError(f"opt.schedule={kind!r} needs decay_steps (or the stage's steps, "
                          f"{steps}) greater than warmup_steps ({warm})")
-    end = lr * float(opt_cfg.get("end_lr_frac", 0.0))
+    end = lr * float(opt_cfg.end_lr_frac)
     if kind == "cosine":
         return optax.warmup_cosine_decay_schedule(0.0, lr, warm, total, end)
     decay = optax.linear_schedule(lr, end, total - warm)
@@ -120,7 +120,7 @@ def make_optimizer(opt_cfg, steps=None):
     with make_schedule(opt_cfg, steps) as its learning rate, and track_ema last when
     opt.ema_decay > 0."""
     lr = opt_cfg.lr  # a plain float keeps the optimiser state of constant-rate checkpoints
-    if opt_cfg.get("schedule", "constant") != "constant" or opt_cfg.get("warmup_steps", 0):
+    if opt_cfg.schedule != "constant" or opt_cfg.warmup_steps:
         lr = make_schedule(opt_cfg, steps)
     if opt_cfg.name == "adam":
         tx = optax.adam(lr, b1=opt_cfg.b1, b2=opt_cfg.b2)
@@ -130,7 +130,7 @@ def make_optimizer(opt_cfg, steps=None):
         raise ValueError(f"unknown opt.name {opt_cfg.name!r} (adam, sgd)")
     if opt_cfg.clip_norm and opt_cfg.clip_norm > 0:
         tx = optax.chain(optax.clip_by_global_norm(opt_cfg.clip_norm), tx)
-    decay = float(opt_cfg.get("ema_decay", 0.0))
+    decay = float(opt_cfg.ema_decay)
     if decay:
         tx = optax.chain(tx, track_ema(decay))
     return tx

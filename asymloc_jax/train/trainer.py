@@ -12,7 +12,6 @@ metrics.jsonl, results.json and export/student.{msgpack,json} (`load_extractor(w
 
 from __future__ import annotations
 
-import ast
 import json
 import logging
 import math
@@ -24,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from asymloc_jax import cli, data, outputs
-from asymloc_jax.train import checkpointing, distributed
+from asymloc_jax.train import checkpointing, config_lib, distributed
 from asymloc_jax.models import presets, registry
 from asymloc_jax.nets import native
 from asymloc_jax.train import sharding
@@ -394,7 +393,7 @@ def check_loop(cfg):
               for key, least in (("steps", 1), ("log_every", 1), ("ckpt_every", 1),
                                  ("keep", 1), ("eval_every", 0), ("stop_after", 0))]
     for name, key, least in checks + [("eval", "ransac_orders", 1)]:
-        v = cfg[name].get(key, least)
+        v = cfg[name][key]
         if not isinstance(v, int) or isinstance(v, bool) or v < least:
             raise ValueError(f"{name}.{key} must be an integer >= {least}, got {v!r}")
 
@@ -434,10 +433,10 @@ def train_and_evaluate(cfg, workdir, *, stop_after=None):
 def pipeline_report(cfg, workdir):
     """The closing table of eval.report_val_pairs (evaluation/compare.share_report), or
     a line saying why it is missing (no ../shared beside the repository)."""
-    from asymloc_jax.evaluation import cli as eval_cli
+    from asymloc_jax.evaluation import sets as eval_sets
     from asymloc_jax.evaluation import compare
 
-    shared = eval_cli.default_shared()
+    shared = eval_sets.default_shared()
     if not os.path.isdir(os.path.join(shared, "data", "photos")):
         return (f"(no benchmark report: the real pairs and the val photos are not at "
                 f"{shared})")
@@ -474,10 +473,10 @@ def match_figure(cfg, workdir, val_source):
     """<workdir>/matches.png: teacher-teacher, student-teacher and student-student MNN
     matches of validation pair 0, correct ones (<= 3 px under its H) in green."""
     import asymloc_jax
-    from asymloc_jax.evaluation import report
+    from asymloc_jax.reporting import report
 
     pair = validation.validation_pairs(cfg, val_source)[0]
-    from asymloc_jax.deploy.extractor import Extractor
+    from asymloc_jax.models.extractor import Extractor
 
     teacher = Extractor(cfg.teacher.preset, load_teacher(cfg, workdir))
     student = asymloc_jax.load_extractor(workdir)
@@ -518,21 +517,6 @@ def main(argv):
     return 0
 
 
-def flag_error(e):
-    """One line for a config / flag error (ml_collections' 'Did you mean' included)."""
-    text = str(e.args[0]) if isinstance(e, (KeyError, AttributeError)) and e.args else str(e)
-    for _ in range(3):  # KeyError inside AttributeError: quoted reprs nest
-        t = text.strip()
-        if len(t) > 1 and t[0] == t[-1] and t[0] in "'\"":
-            try:
-                text = ast.literal_eval(t)
-                continue
-            except (ValueError, SyntaxError):
-                pass
-        break
-    return "; ".join(ln.strip() for ln in str(text).splitlines() if ln.strip())
-
-
 def _run(argv=None):
     """`python -m asymloc_jax.train`: flags and config checked in one line (exit 2) before
     anything else; `--debug` keeps tracebacks."""
@@ -554,9 +538,9 @@ def _run(argv=None):
         if debug:
             raise
         cause = e.__cause__ or e.__context__
-        msg = flag_error(e)
+        msg = config_lib.flag_error(e)
         if cause is not None and "Did you mean" in str(cause) and "Did you mean" not in msg:
-            msg += "; " + flag_error(cause)
+            msg += "; " + config_lib.flag_error(cause)
         if "Did you mean" in msg and msg.startswith("'"):
             msg = f"unknown config key {msg}"
         print(f"{prog}: error: {msg}", file=sys.stderr)

@@ -12,7 +12,7 @@ import os
 import jax
 
 from asymloc_jax import data, outputs
-from asymloc_jax.evaluation import metrics
+from asymloc_jax.evaluation import runner, stats
 
 
 def validation_source(cfg):
@@ -54,7 +54,7 @@ class Validator:
         self._teacher_feats = None
 
     def _extractor(self, preset, variables):
-        from asymloc_jax.deploy.extractor import Extractor
+        from asymloc_jax.models.extractor import Extractor
 
         return Extractor(preset, jax.device_get(variables),
                          max_num_keypoints=self.cfg.eval.max_keypoints)
@@ -91,14 +91,14 @@ class Validator:
         h, w = self.pairs[0]["image_a"].shape[:2]
         orders = self.cfg.eval.ransac_orders
         for name, (fa, fb) in combos.items():
-            recs = [metrics.pair_eval(a, b, p["H_ab"], (w, h), ransac_orders=orders)
-                    for a, b, p in zip(fa, fb, self.pairs)]
-            s = metrics.homography_summary(metrics.pair_errors(recs))
+            recs = runner.score_planar_features(fa, fb, [p["H_ab"] for p in self.pairs],
+                                                [(w, h)] * len(fa), orders=orders)
+            s = stats.homography_summary(stats.pair_errors(recs))
             out.update({f"val_{name}_{k}": v for k, v in s.items() if k != "num_pairs"})
             # MNN matches per pair and the correct ones: a student can be as precise as
-            # another against the teacher yet form fewer mutual matches (RESULTS.md),
+            # another against the teacher yet form fewer mutual matches,
             # which costs RANSAC accuracy
-            m = metrics.matching_summary(recs)
+            m = stats.matching_summary(recs)
             out.update({f"val_{name}_{k}": m[k] for k in ("mma@3", "correct@3", "matches")})
         return out
 

@@ -1,6 +1,6 @@
 """Merging the features of several image scales into one map (host side, NumPy).
 
-The per-scale extraction is the jitted single-scale path (deploy/extractor.py); this
+The per-scale extraction is the jitted single-scale path (models/extractor.py); this
 module only decides which keypoints of the union are kept:
 
 * budget "score": every scale is extracted with the full budget k and the union is

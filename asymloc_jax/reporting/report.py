@@ -20,7 +20,6 @@ import sys
 import numpy as np
 
 from asymloc_jax import cli, outputs
-from asymloc_jax.evaluation import metrics as metrics_lib
 
 
 def model_info(name):
@@ -71,7 +70,7 @@ def table_rows(result_files, latency=None):
 
 
 def write_table(rows, out_dir):
-    from asymloc_jax.evaluation import tables
+    from asymloc_jax.reporting import tables
 
     fmt = {"asym": lambda v: "yes" if v else "no",
            "params_online": lambda v: f"{v / 1e6:.2f}M",
@@ -185,72 +184,6 @@ def pareto_figure(rows, path, panels=PANELS, annotate=True, legend="panel"):
     return path
 
 
-VERDICT_COLORS = {"above": "C2", "below": "C3", "level": "C0"}
-
-
-def ablation_figure(arms, twin, path, metrics=("auc@5", "mma@3"), z=2.0, title=None,
-                    notes=None):
-    """The ablation arms' paired differences from the reference recipe, one panel per
-    metric: each arm's difference with a bar of +- z paired s.e., the band +- the seed
-    twin's own difference (the seed noise) shaded, zero marked. arms: [(label, {metric:
-    (diff, se)})], top to bottom; twin: {metric: diff}. Each point is coloured by its
-    verdict (metrics.ablation_verdict: above / below only outside both its bar and the
-    band). notes: {label: text} written right of the last panel (e.g. the paper's
-    number for that arm)."""
-    if not arms:
-        raise ValueError("ablation_figure: no arms to draw")
-    for label, d in arms:
-        missing = [m for m in metrics if m not in d]
-        if missing:
-            raise ValueError(f"ablation_figure: arm {label!r} has no {missing}")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(arms)
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 0.9 + 0.38 * n),
-                             sharey=True, squeeze=False)
-    y = np.arange(n)[::-1]
-    for ax, m in zip(axes[0], metrics):
-        band = abs(twin.get(m, 0.0))
-        if band:
-            ax.axvspan(-band, band, color="0.85", lw=0, label="+- seed twin's difference")
-        ax.axvline(0.0, color="0.4", lw=0.8)
-        for yi, (_, d) in zip(y, arms):
-            verdict = metrics_lib.ablation_verdict(d[m][0], d[m][1], band, z)
-            ax.errorbar([d[m][0]], [yi], xerr=[z * d[m][1]], fmt="o", capsize=3, ms=4,
-                        color=VERDICT_COLORS[verdict], label=verdict)
-        ax.set_title(f"d {m} against the reference", fontsize=8)
-        ax.grid(axis="x", alpha=0.3)
-        ax.tick_params(labelsize=7)
-    notes = notes or {}
-    unknown = sorted(set(notes) - {label for label, _ in arms})
-    if unknown:
-        raise ValueError(f"ablation_figure: notes for arms it does not draw: {unknown}")
-    last = axes[0][-1]
-    for yi, (label, _) in zip(y, arms):
-        if label in notes:
-            last.annotate(notes[label], (1.03, yi), xycoords=("axes fraction", "data"),
-                          fontsize=7, va="center", annotation_clip=False)
-    axes[0][0].set_yticks(y)
-    axes[0][0].set_yticklabels([label for label, _ in arms], fontsize=7)
-    handles = {}
-    for ax in axes[0]:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
-            handles.setdefault(lab, h)
-    fig.legend(list(handles.values()), [f"{lab} (+- {z:g} s.e.)" if lab in VERDICT_COLORS
-                                        else lab for lab in handles],
-               loc="lower center", ncol=len(handles), fontsize=6, frameon=False)
-    if title:
-        fig.suptitle(title, fontsize=8)
-    # room for the legend below and the notes on the right
-    fig.tight_layout(rect=(0, 0.3 / (0.9 + 0.38 * n), 0.9 if notes else 1, 1))
-    outputs.savefig(fig, path, dpi=150)
-    plt.close(fig)
-    return path
-
-
 def match_figure(img0, img1, H_0to1, teacher, student, path, max_keypoints=1024,
                  threshold=3.0, dpi=80):
     """Teacher-teacher, student-teacher and student-student matches of one pair, correct
@@ -316,9 +249,9 @@ def main(argv=None):
         t = asymloc_jax.load_extractor(a.teacher)
         s = asymloc_jax.load_extractor(a.student)
         i0, i1 = data.read_image(a.matches[0]), data.read_image(a.matches[1])
-        from asymloc_jax.evaluation import hpatches
+        from asymloc_jax.evaluation import sets
 
-        H = hpatches.read_homography(a.matches[2], image_size=(i0.shape[1], i0.shape[0]))
+        H = sets.read_homography(a.matches[2], image_size=(i0.shape[1], i0.shape[0]))
         print("wrote", match_figure(i0, i1, H, t, s, os.path.join(a.out, "matches.png")))
     return 0
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asymloc_jax import extraction
-from asymloc_jax.deploy import multiscale
+from asymloc_jax.models import multiscale
 from asymloc_jax.extraction import split_dense
 from asymloc_jax.models import presets
 from asymloc_jax.models import registry

@@ -1,8 +1,8 @@
 r"""Learning curves from `evaluate compare` results: each point's share of the teacher,
 the paired change between neighbouring points, the slope per doubling of the training
-pairs, and the figure (RESULTS.md, "Is the gap the budget?").
+pairs, and the figure.
 
-    python -m asymloc_jax.evaluation.curves --real real.json --val val.json \
+    python -m asymloc_jax.reporting.curves --real real.json --val val.json \
         --curve asymloc=52000:a1,104000:a2 --marker "CSD shipped=60000:csd" \
         --out docs/figures/learning_curve
 
@@ -50,9 +50,9 @@ import sys
 import numpy as np
 
 from asymloc_jax import cli, outputs
-from asymloc_jax.evaluation import compare, paired
+from asymloc_jax.evaluation import compare, stats
 
-PAPER_PAIRS = 6_000_000  # the paper's training budget (RESULTS.md: about 6M pairs)
+PAPER_PAIRS = 6_000_000  # the paper's training budget (about 6M pairs)
 # (panel title, result: "real" | "val", group, metric); the first three are drawn
 HEADLINE = (("real planar AUC@5", "real", "real planar, pooled", "auc@5"),
             ("Strecha pose AUC@10", "real", "strecha", "auc@10"),
@@ -102,7 +102,7 @@ def merge(results):
 
 
 def _errors(records_by_set):
-    return {n: [(paired.pair_key(x), list(x["errors"])) for x in recs]
+    return {n: [(stats.pair_key(x), list(x["errors"])) for x in recs]
             for n, recs in records_by_set.items()}
 
 
@@ -114,7 +114,7 @@ def share(results, label):
         if label not in recs:
             raise KeyError(f"label {label!r} is not in the {which} result (labels: "
                            f"{[k for k in recs if k != 'tt']})")
-        d = paired.difference(recs[label], recs["tt"], metric)
+        d = stats.difference(recs[label], recs["tt"], metric)
         tt = d["b"]
         out[title] = {"st": d["a"], "tt": tt, "share": d["a"] / tt if tt else math.nan,
                       "se": d["se"] / tt if tt else math.nan}
@@ -126,8 +126,8 @@ def change(results, a, b):
     out = {}
     for title, which, group, metric in HEADLINE:
         recs = _records(results[which], group)
-        d = paired.difference(recs[b], recs[a], metric)
-        tt = float(np.mean(paired.values(recs["tt"], metric)))
+        d = stats.difference(recs[b], recs[a], metric)
+        tt = float(np.mean(stats.values(recs["tt"], metric)))
         out[title] = {"diff": d["diff"] / tt, "se": d["se"] / tt}
     return out
 
@@ -140,34 +140,16 @@ def gap_change(results, a0, b0, a1, b1):
     out = {}
     for title, which, group, metric in HEADLINE:
         recs = _records(results[which], group)
-        keys = [paired.pair_key(r) for r in recs["tt"]]
+        keys = [stats.pair_key(r) for r in recs["tt"]]
         for lb in (a0, b0, a1, b1):
-            if [paired.pair_key(r) for r in recs[lb]] != keys:
+            if [stats.pair_key(r) for r in recs[lb]] != keys:
                 raise ValueError(f"{lb!r}'s {group} records are not tt's pairs")
-        v = {lb: paired.values(recs[lb], metric) for lb in (a0, b0, a1, b1)}
+        v = {lb: stats.values(recs[lb], metric) for lb in (a0, b0, a1, b1)}
         d = (v[a1] - v[b1]) - (v[a0] - v[b0])
-        tt = float(np.mean(paired.values(recs["tt"], metric)))
+        tt = float(np.mean(stats.values(recs["tt"], metric)))
         se = float(np.std(d, ddof=1) / np.sqrt(len(d))) if len(d) > 1 else math.nan
         out[title] = {"diff": float(np.mean(d)) / tt, "se": se / tt}
     return out
-
-
-def slope(pairs, shares, neighbour_changes):
-    """(slope per doubling, its s.e.) of shares [K] against log2(pairs) [K], the error
-    from the K - 1 neighbours' paired changes (each (diff, se))."""
-    x = np.log2(np.asarray(pairs, float))
-    y = np.asarray(shares, float)
-    if len(x) < 2:
-        return math.nan, math.nan
-    if len(x) == 2:
-        d, se = neighbour_changes[0]
-        return d / (x[1] - x[0]), se / (x[1] - x[0])
-    # y_k = y_0 + sum of the first k changes: the slope is linear in the changes
-    xc = x - x.mean()
-    w = xc / np.sum(xc ** 2)  # slope = w . y
-    cw = np.cumsum(w[::-1])[::-1][1:]  # weight of change j (it enters y_{j+1..K-1})
-    ses = np.array([se for _, se in neighbour_changes])
-    return float(w @ y), float(np.sqrt(np.sum((cw * ses) ** 2)))
 
 
 def budget_for(target, pairs, share_now, per_doubling):
@@ -183,7 +165,7 @@ def _tt_means(results):
     out = {}
     for title, which, group, metric in HEADLINE:
         recs = _records(results[which], group)
-        out[title] = float(np.mean(paired.values(recs["tt"], metric)))
+        out[title] = float(np.mean(stats.values(recs["tt"], metric)))
     return out
 
 
@@ -287,7 +269,7 @@ def build(results, curves, markers=(), base=None):
             sources.append(src)
         slopes = {}
         for title in rec["headline"]:
-            s, se = slope([p for p, _ in pts], [sh[title]["share"] for sh in shares],
+            s, se = stats.slope([p for p, _ in pts], [sh[title]["share"] for sh in shares],
                           [(c[title]["diff"], c[title]["se"]) for c in changes])
             last = shares[-1][title]["share"]
             slopes[title] = {"per_doubling": s, "se": se,
