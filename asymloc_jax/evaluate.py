@@ -116,6 +116,11 @@ def parser():
                         "map_keypoints, map_subpixel (evaluation/compare.py)")
     c.add_argument("--baseline", default=None, metavar="LABEL",
                    help="compare every model's st with this model's st, pair by pair")
+    c.add_argument("--groups", nargs="+", default=None, metavar="NAME=LABEL,LABEL",
+                   help="methods over seeds: one label per seed, in the same seed order "
+                        "in every group; each group's st against --group-baseline's, "
+                        "pair by pair, with the seeds' spread (stats.seed_group_difference)")
+    c.add_argument("--group-baseline", default=None, metavar="NAME")
     c.add_argument("--bench", default="real", choices=["real", "val", "planar", "pose"])
     c.add_argument("--shared", default=None,
                    help="the folder holding data/ (default: ../shared beside the "
@@ -194,6 +199,17 @@ def _diagnose_main(args):
     return 0
 
 
+def _groups(items):
+    """['asymloc=a0,a1', ...] -> {'asymloc': ['a0', 'a1']}; malformed items refused."""
+    out = {}
+    for item in items or ():
+        name, eq, labels = item.partition("=")
+        if not eq or not name or not labels or name in out:
+            raise BadInput(f"--groups takes NAME=LABEL,LABEL... once per name, got {item!r}")
+        out[name] = [lb for lb in labels.split(",") if lb]
+    return out or None
+
+
 def _compare_main(args):
     from asymloc_jax.evaluation import compare
 
@@ -207,7 +223,8 @@ def _compare_main(args):
                       pose_threshold=args.pose_threshold,
                       seed=args.seed, baseline=args.baseline,
                       progress=not args.no_progress, images=args.images,
-                      protocol=args.protocol)
+                      protocol=args.protocol, seed_groups_=_groups(args.groups),
+                      group_baseline=args.group_baseline)
     from asymloc_jax.reporting.markdown import compare_report
 
     print(compare.write(res, args.out, compare_report(res)), end="")

@@ -278,3 +278,26 @@ def test_share_report_gives_st_and_ss_as_shares_of_tt(tmp_path):
         if float(tt) > 0:
             assert abs(int(st_pct) - 100 * float(st) / float(tt)) <= 1
             assert abs(int(ss_pct) - 100 * float(ss) / float(tt)) <= 1
+
+
+def test_seed_groups_pair_the_seed_means_hand_computed():
+    """Per-pair AUC@5 (errors 0 / 2.5 / 5 px -> 1 / 0.5 / 0): a0 [1, .5], a1 [.5, .5],
+    b0 [.5, 0], b1 [.5, .5]. Seed means a [.75, .5], b [.5, .25]: d = +0.25 on both
+    pairs (s.e. 0); same-seed differences a0 - b0 = +0.5, a1 - b1 = 0: not consistent;
+    a's seed-mean spread: means 0.75, 0.5 -> sd 0.177 / sqrt(2) = 0.125."""
+    def recs(errors):
+        return [{"seq": "s", "k": k, "db_image": 1, "errors": [e], "error": e,
+                 "matches": 4, "correct": 2} for k, e in zip((2, 3), errors)]
+    errs = {"a0": [0.0, 2.5], "a1": [2.5, 2.5], "b0": [2.5, 5.0], "b1": [2.5, 2.5]}
+    res = {"sets": {"s": {"kind": "planar", "pairs": 2}}, "protocol": {},
+           "records": {"tt": {"s": recs([0.0, 0.0])},
+                       **{lb: {"st": {"s": recs(e)}} for lb, e in errs.items()}}}
+    g = compare.seed_groups(res, {"a": ["a0", "a1"], "b": ["b0", "b1"]}, "b")
+    d = g["a"]["s"]["auc@5"]
+    assert d["diff"] == pytest.approx(0.25) and d["se"] == pytest.approx(0.0, abs=1e-12)
+    assert d["per_seed"] == pytest.approx([0.5, 0.0]) and not d["consistent"]
+    assert d["a_spread"] == pytest.approx(0.125) and "b" not in g
+    with pytest.raises(cli.BadInput, match="not among"):
+        compare.seed_groups(res, {"a": ["a0", "zz"], "b": ["b0"]}, "b")
+    with pytest.raises(cli.BadInput, match="--group-baseline"):
+        compare.seed_groups(res, {"a": ["a0"]}, "b")

@@ -200,10 +200,12 @@ def check_models(specs, teacher):
 
 def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None,
         orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
-        progress=True, images=None, protocol="asymloc", max_pairs=None):
+        progress=True, images=None, protocol="asymloc", max_pairs=None, seed_groups_=None,
+        group_baseline=None):
     """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
     that `markdown` renders and --out stores (see the module docstring). `baseline`:
-    the label every model's st is also compared with, pair by pair."""
+    the label every model's st is also compared with, pair by pair. `seed_groups_`
+    {name: [labels]} with `group_baseline`: methods over seeds (`seed_groups`)."""
     from tqdm import tqdm
 
     t0 = time.time()
@@ -220,6 +222,12 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None
     if not (np.isfinite(pose_threshold) and pose_threshold > 0):
         raise BadInput(f"--pose-threshold must be a positive number of pixels, got "
                        f"{pose_threshold!r}")
+    if seed_groups_:  # checked before anything runs
+        labels = [s.label for s in specs]
+        bad = sorted({lb for g in seed_groups_.values() for lb in g} - set(labels))
+        if bad or group_baseline not in seed_groups_:
+            raise BadInput(f"--groups: labels {bad} are not --models labels, or "
+                           f"--group-baseline {group_baseline!r} is not a group")
     bsets = sets.load(bench, shared, cache_dir, images=images)  # before any model loads
     if max_pairs:  # the first pairs of each set (a quick look, not a number of record)
         bsets = [dataclasses.replace(b, pairs=b.pairs[:max_pairs]) for b in bsets]
@@ -278,6 +286,9 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None
         "seconds": round(time.time() - t0, 1),
     }
     result.update(tabulate(result, baseline))
+    if seed_groups_:
+        result["seed_groups"] = seed_groups(result, seed_groups_, group_baseline)
+        result["group_baseline"] = group_baseline
     return result
 
 
@@ -332,6 +343,35 @@ def tabulate(result, baseline=None):
                 d["vs_baseline"] = {m: stats.difference(st, bst, m) for m in metrics_}
             diffs[name][lb] = d
     return {"summary": summ, "paired": diffs, "baseline": baseline}
+
+
+def seed_groups(result, groups_, baseline):
+    """Methods trained with several seeds: groups_ {name: [labels, one per seed, in the
+    same seed order in every group]} -> {name: {group: {metric:
+    stats.seed_group_difference of its st against the `baseline` group's}}} on every set
+    and pooled group (the paired s.e. over pairs, the seeds' spread, the same-seed
+    differences and whether they agree in sign)."""
+    known = [lb for lb in result["records"] if lb != "tt"]
+    for name, labels in groups_.items():
+        missing = [lb for lb in labels if lb not in known]
+        if missing or not labels:
+            raise BadInput(f"--groups {name}: {missing or 'no labels'} not among the "
+                           f"--models labels {known}")
+    if baseline not in groups_:
+        raise BadInput(f"--group-baseline {baseline!r} is not one of the --groups "
+                       f"{sorted(groups_)}")
+    recs, out = result["records"], {}
+    for name, labels in groups_.items():
+        if name == baseline:
+            continue
+        out[name] = {}
+        for g, kind, names in groups(result):
+            ms = HEADLINE[kind] if kind == "pose" else planar_metrics(result)
+            out[name][g] = {m: stats.seed_group_difference(
+                [stats.values(select(recs[lb]["st"], names), m) for lb in labels],
+                [stats.values(select(recs[lb]["st"], names), m) for lb in groups_[baseline]])
+                for m in ms}
+    return out
 
 
 def planar_metrics(result):

@@ -72,6 +72,8 @@ def compare_report(result):
             cells = [_d(diffs[g][lb][ref][m]) for g, m in heads]
             lines.append(f"| {lb} | " + " | ".join(cells) + " |")
         lines.append("")
+    if result.get("seed_groups"):
+        lines += _seed_group_lines(result)
     for g in summ:
         kind = _kind(summ[g])
         ms = compare.planar_metrics(result) if kind == "planar" else stats.POSE_METRICS
@@ -87,6 +89,22 @@ def compare_report(result):
                              + f" | {s['matches']:.0f} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _seed_group_lines(result):
+    """The methods-over-seeds table of a result with seed groups."""
+    sg, base = result["seed_groups"], result["group_baseline"]
+    lines = [f"## Methods over seeds, st - {base}'s st (seed means, paired over pairs)", "",
+             "| group | set | metric | d +- s.e. | same-seed d | seeds agree | spread |",
+             "|---|---|---|---|---|---|---|"]
+    for name, by_set in sg.items():
+        for g, by_m in by_set.items():
+            for m, d in by_m.items():
+                lines.append(f"| {name} | {g} | {m} | {d['diff']:+.3f} +- {d['se']:.3f} | "
+                             + ", ".join(f"{x:+.3f}" for x in d["per_seed"])
+                             + f" | {'yes' if d['consistent'] else 'no'} | "
+                             f"{d['a_spread']:.3f} / {d['b_spread']:.3f} |")
+    return lines + [""]
 
 
 def _d(d):
