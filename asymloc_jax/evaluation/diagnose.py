@@ -370,7 +370,8 @@ def run(models, bench, *, shared, cache_dir, teacher="xfeat", keypoints=2048, or
     result = {"bench": bench, "protocol": {
         "keypoints": keypoints, "ransac_orders": orders, "assignment_seed": seed,
         "teacher": teacher, "resolution": "each image floored to a multiple of 32",
-        "objectives": {n: dict(v) for n, v in OBJECTIVES.items()}},
+        "objectives": {n: dict(v) for n, v in OBJECTIVES.items()} if with_objectives
+        else None},
         "sets": {b.name: len(b.pairs) for b in bsets},
         "models": dict(models), "per_pair": per_model, "swaps": swaps, "tt": tt,
         "teacher_values": [{"nn@2": c["nn@2"], **c.get("obj", {})} for c in teacher_rec],

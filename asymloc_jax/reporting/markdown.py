@@ -155,11 +155,13 @@ def diagnose_report(result, baseline=None):
             r = s[lab]["swap"][p]
             lines.append(f"| {lab} | {p} | " + " | ".join(_ms(r[m]) for m in diagnose.SWAP_METRICS)
                          + f" | {_pd(s[lab]['vs_teacher'][f'{p}:auc@5'])} |")
-    lines += ["", "## Objectives with the model, and with the teacher, in the student's "
-              "place (lower is better for the objective)", "",
-              "| objective | teacher | " + " | ".join(labels) + " |",
-              "|---|---|" + "---|" * len(labels)]
-    for o in diagnose.OBJECTIVES:
+    objectives = result["protocol"].get("objectives", diagnose.OBJECTIVES) or {}
+    if objectives:
+        lines += ["", "## Objectives with the model, and with the teacher, in the "
+                  "student's place (lower is better for the objective)", "",
+                  "| objective | teacher | " + " | ".join(labels) + " |",
+                  "|---|---|" + "---|" * len(labels)]
+    for o in objectives:
         k = f"obj:{o}"
         lines.append(f"| {o} | {_ms(s['teacher'][k])} | " + " | ".join(
             f"{_ms(s[lab][k])} (model - teacher {_pd(s[lab]['vs_teacher'][k])})"
