@@ -223,7 +223,7 @@ def _compare_main(args):
                       pose_threshold=args.pose_threshold,
                       seed=args.seed, baseline=args.baseline,
                       progress=not args.no_progress, images=args.images,
-                      protocol=args.protocol, seed_groups_=_groups(args.groups),
+                      protocol=args.protocol, method_groups=_groups(args.groups),
                       group_baseline=args.group_baseline)
     from asymloc_jax.reporting.markdown import compare_report
 
@@ -243,8 +243,8 @@ def main(argv=None):
         args.max_keypoints = 4096
     if args.out and os.path.isdir(args.out):
         raise BadInput(f"--out {args.out} is a folder; give a .json file path")
-    if args.benchmark == "hpatches":  # every ground-truth file, before any model loads
-        sets.check_pairs(sets.list_pairs(args.data))
+    if args.benchmark == "hpatches":  # every image and ground truth, before any model
+        hp_set = sets.planar_set("hpatches", args.data)
     if args.benchmark == "localize":  # the manifest and every image, before any model
         from asymloc_jax.deploy.localize import write_poses
         from asymloc_jax.evaluation import localize
@@ -313,9 +313,9 @@ def main(argv=None):
                   max_keypoints=args.max_keypoints or pr.keypoints,
                   ransac_threshold=pr.ransac_px, estimator=pr.estimator)
         thresholds = tuple(sorted({int(m[4:]) for m in pr.metrics if m[:4] in ("acc@", "auc@")}))
-    res = hpatches.evaluate(q, d, args.data, assign=args.assign, seed=args.seed,
-                        db_keypoints=args.db_keypoints, ransac_orders=args.ransac_orders,
-                        thresholds=thresholds, **kw)
+    res = hpatches.evaluate(q, d, hp_set, assign=args.assign, seed=args.seed,
+                            db_keypoints=args.db_keypoints, ransac_orders=args.ransac_orders,
+                            thresholds=thresholds, **kw)
     res["protocol"] = args.protocol
     res["query"], res["db"], res["benchmark"] = args.query, args.db, args.benchmark
     res["ransac_orders"] = args.ransac_orders

@@ -36,10 +36,6 @@ json.dump(out, open(sys.argv[2], "w"))
 """
 
 
-def _restore(recs):
-    return [{**r, "errors": [np.inf if e is None else e for e in r["errors"]]} for r in recs]
-
-
 def test_numbers_of_record_are_unchanged(tmp_path):
     require_xfeat_weights()
     require_shared("data", "photos")
@@ -49,7 +45,8 @@ def test_numbers_of_record_are_unchanged(tmp_path):
     out = tmp_path / "new.json"
     subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / "cache"), str(out)],
                    check=True, env=env, cwd=ROOT, timeout=900)
-    new = json.load(open(out))
+    with open(out) as f:
+        new = {b: compare.from_json(r) for b, r in json.load(f).items()}
     checked = 0
     for bench in ("real", "val"):
         record = compare.load(os.path.join(ROOT, "results", "val_gap",
@@ -61,7 +58,7 @@ def test_numbers_of_record_are_unchanged(tmp_path):
             if pairing:
                 got, ref = got[pairing], ref[pairing]
             for name, recs in got.items():
-                recs, old = _restore(recs), ref[name][:len(recs)]
+                old = ref[name][:len(recs)]
                 kind = new[bench]["sets"][name]["kind"]
                 where = f"{bench} {label} {pairing} {name}"
                 assert [stats.pair_key(r) for r in recs] == \

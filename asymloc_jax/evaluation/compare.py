@@ -200,11 +200,11 @@ def check_models(specs, teacher):
 
 def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None,
         orders=16, pose_orders=4, pose_threshold=1.0, seed=0, baseline=None,
-        progress=True, images=None, protocol="asymloc", max_pairs=None, seed_groups_=None,
+        progress=True, images=None, protocol="asymloc", max_pairs=None, method_groups=None,
         group_baseline=None):
     """Evaluates every model (tt, st, ss) on the bench's sets. Returns the result dict
     that `markdown` renders and --out stores (see the module docstring). `baseline`:
-    the label every model's st is also compared with, pair by pair. `seed_groups_`
+    the label every model's st is also compared with, pair by pair. `method_groups`
     {name: [labels]} with `group_baseline`: methods over seeds (`seed_groups`)."""
     from tqdm import tqdm
 
@@ -222,10 +222,10 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None
     if not (np.isfinite(pose_threshold) and pose_threshold > 0):
         raise BadInput(f"--pose-threshold must be a positive number of pixels, got "
                        f"{pose_threshold!r}")
-    if seed_groups_:  # checked before anything runs
+    if method_groups:  # checked before anything runs
         labels = [s.label for s in specs]
-        bad = sorted({lb for g in seed_groups_.values() for lb in g} - set(labels))
-        if bad or group_baseline not in seed_groups_:
+        bad = sorted({lb for g in method_groups.values() for lb in g} - set(labels))
+        if bad or group_baseline not in method_groups:
             raise BadInput(f"--groups: labels {bad} are not --models labels, or "
                            f"--group-baseline {group_baseline!r} is not a group")
     bsets = sets.load(bench, shared, cache_dir, images=images)  # before any model loads
@@ -286,8 +286,8 @@ def run(specs, bench, *, shared, cache_dir=None, teacher="xfeat", keypoints=None
         "seconds": round(time.time() - t0, 1),
     }
     result.update(tabulate(result, baseline))
-    if seed_groups_:
-        result["seed_groups"] = seed_groups(result, seed_groups_, group_baseline)
+    if method_groups:
+        result["seed_groups"] = seed_groups(result, method_groups, group_baseline)
         result["group_baseline"] = group_baseline
     return result
 
@@ -409,7 +409,12 @@ def load(path):
     import json
 
     with open(path) as f:
-        res = json.load(f)
+        return from_json(json.load(f))
+
+
+def from_json(res):
+    """A result read from JSON (`jsonable`'s form) with each failed estimate's error
+    (null) restored to inf, in place; returns it."""
     for by in res["records"].values():
         for recs_by_set in ([by] if "st" not in by else by.values()):
             for recs in recs_by_set.values():

@@ -380,36 +380,30 @@ def run(models, bench, *, shared, cache_dir, teacher="xfeat", keypoints=2048, or
     return result
 
 
-_mean_se = stats.mean_se
-
-
-def _paired(a, b):
-    return stats.paired_difference(a, b, finite_only=True)
-
-
 def summarize(result, baseline=None):
     """{label: {metric: {mean, se, n}, "swap": {pairing: {metric: ...}},
     "vs_teacher": {metric: paired diff}, "vs_baseline": {...}}} and the teacher's row."""
     keys = DETECTOR + DESCRIPTOR + tuple(f"obj:{n}" for n in OBJECTIVES)
     tv = result["teacher_values"]
-    out = {"teacher": {k: _mean_se([t.get(k, np.nan) for t in tv])
+    out = {"teacher": {k: stats.mean_se([t.get(k, np.nan) for t in tv])
                        for k in ("nn@2",) + tuple(f"obj:{n}" for n in OBJECTIVES)}}
-    out["teacher"]["swap"] = {"tt": {m: _mean_se(stats.values(result["tt"], m))
+    out["teacher"]["swap"] = {"tt": {m: stats.mean_se(stats.values(result["tt"], m))
                                      for m in SWAP_METRICS}}
     for label, recs in result["per_pair"].items():
-        row = {k: _mean_se([r.get(k, np.nan) for r in recs]) for k in keys}
-        row["swap"] = {n: {m: _mean_se(stats.values(result["swaps"][label][n], m))
+        row = {k: stats.mean_se([r.get(k, np.nan) for r in recs]) for k in keys}
+        row["swap"] = {n: {m: stats.mean_se(stats.values(result["swaps"][label][n], m))
                            for m in SWAP_METRICS} for n in SWAPS}
-        row["vs_teacher"] = {k: _paired([r.get(k, np.nan) for r in recs],
-                                        [t.get(k, np.nan) for t in tv])
-                             for k in ("nn@2",) + tuple(f"obj:{n}" for n in OBJECTIVES)}
+        row["vs_teacher"] = {k: stats.paired_difference(
+            [r.get(k, np.nan) for r in recs], [t.get(k, np.nan) for t in tv],
+            finite_only=True) for k in ("nn@2",) + tuple(f"obj:{n}" for n in OBJECTIVES)}
         row["vs_teacher"].update({f"{n}:{m}": stats.paired_difference(
             stats.values(result["swaps"][label][n], m), stats.values(result["tt"], m))
             for n in SWAPS for m in SWAP_METRICS})
         if baseline and label != baseline:
             base = result["per_pair"][baseline]
-            row["vs_baseline"] = {k: _paired([r.get(k, np.nan) for r in recs],
-                                             [b.get(k, np.nan) for b in base]) for k in keys}
+            row["vs_baseline"] = {k: stats.paired_difference(
+                [r.get(k, np.nan) for r in recs], [b.get(k, np.nan) for b in base],
+                finite_only=True) for k in keys}
             row["vs_baseline"].update({f"{n}:{m}": stats.paired_difference(
                 stats.values(result["swaps"][label][n], m),
                 stats.values(result["swaps"][baseline][n], m))

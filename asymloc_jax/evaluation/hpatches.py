@@ -8,12 +8,12 @@ RESIZES = {"short480": 480, "480x640": (640, 480), "none": None}
 
 
 def evaluate(query, db, root, *, assign="random", seed=0, resize="short480",
-                  max_keypoints=4096, ransac_threshold=3.0, progress=True,
-                  db_keypoints=None, ransac_orders=1, estimator="ransac",
-                  thresholds=(1, 3, 5)):
+             max_keypoints=4096, ransac_threshold=3.0, progress=True,
+             db_keypoints=None, ransac_orders=1, estimator="ransac", thresholds=(1, 3, 5)):
     """Returns {"overall": {...}, "i": {...}, "v": {...}, "pairs": [...]} through the
     one runner (evaluation/runner.py) on the set below `root` (sets.planar_set: every
-    image and ground-truth file is checked before the first pair is matched).
+    image and ground-truth file is checked before the first pair is matched), or on
+    `root` itself when it is that sets.PlanarSet already.
 
     The query extracts `max_keypoints`, the map `db_keypoints` (default the same).
     `resize`: short480 (short side 480), 480x640 (every image) or none. `ransac_orders`
@@ -35,7 +35,7 @@ def evaluate(query, db, root, *, assign="random", seed=0, resize="short480",
             raise BadInput(f"{name} must be a positive integer, got {k!r}")
     if resize not in RESIZES:
         raise BadInput(f"unknown resize {resize!r} ({', '.join(RESIZES)})")
-    bset = sets.planar_set("hpatches", root)
+    bset = root if isinstance(root, sets.PlanarSet) else sets.planar_set("hpatches", root)
     proto = dataclasses.replace(protocols.PROTOCOLS["asymloc"], estimator=estimator,
                                 ransac_px=ransac_threshold)
     with tqdm(total=len(bset.pairs), desc="hpatches pairs", disable=not progress) as bar:

@@ -41,8 +41,9 @@ def _records(path, cache):
         full = os.path.join(ROOT, "results", path)
         if not os.path.exists(full):
             raise FileNotFoundError(f"record results/{path} does not exist")
-        cache[path] = compare.load(full) if "records" in json.load(open(full)) else \
-            json.load(open(full))
+        with open(full) as f:
+            res = json.load(f)
+        cache[path] = compare.from_json(res) if "records" in res else res  # or diagnose
     return cache[path]
 
 
