@@ -15,6 +15,8 @@ again. Training reads `--photos` (default ../shared/data/photos) through its
 MANIFEST.tsv, `split=train` only. `--config.KEY=VALUE` overrides a key in both phases
 (`--config.loss.tau_desc=-1` restores the paper's single threshold); every phase's config
 is built before phase 1 starts, so an unknown key or a bad value is refused first.
+`--anneal` decays phase 2's learning rate to 0 on a cosine over its steps (the
+`anneal` variant; phase 1 keeps its constant rate, so it can still be extended).
 `--dry-run` checks and prints the two commands.
 """
 
@@ -33,7 +35,8 @@ DEFAULT_PHOTOS = os.path.join(os.path.dirname(ROOT), "shared", "data", "photos")
 
 
 def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12000, 2000),
-             photos=DEFAULT_PHOTOS, split="train", overrides=(), python=sys.executable):
+             photos=DEFAULT_PHOTOS, split="train", overrides=(), anneal=False,
+             python=sys.executable):
     """The chain's two `asymloc_jax.train` argument lists, phase 1 then phase 2."""
     if len(steps) != 2 or any(int(s) <= 0 for s in steps):
         raise ValueError(f"--steps takes two positive step counts, got {steps}")
@@ -45,6 +48,7 @@ def commands(workdir, method="asymloc", student="xfeat-s170k", seed=0, steps=(12
     cmds = []
     for phase, n, wd, extra in ((1, s1, d1, {}), (2, s2, d2, {"student.init": d1})):
         spec = f"{CONFIG}:chain={phase},steps={n},method={method},student={student}"
+        spec += ",anneal" if anneal and phase == 2 else ""
         keys = {**corpus, **extra, **user}
         cmds.append([python, "-m", "asymloc_jax.train", "--config", spec, "--workdir", wd]
                     + [f"--config.{k}={v}" for k, v in keys.items()])
@@ -61,6 +65,8 @@ def main(argv=None):
     ap.add_argument("--steps", default="12000,2000", help="phase 1, phase 2 steps")
     ap.add_argument("--photos", default=os.path.relpath(DEFAULT_PHOTOS))
     ap.add_argument("--split", default="train")
+    ap.add_argument("--anneal", action="store_true",
+                    help="phase 2's learning rate decays to 0 (cosine)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     a, overrides = ap.parse_known_args(argv)
     try:
@@ -68,7 +74,7 @@ def main(argv=None):
         # the trainer's own selection: a missing folder, list or file, an unknown split
         data.select_files(a.photos, os.path.join(a.photos, "MANIFEST.tsv"), a.split)
         cmds = commands(a.workdir, a.method, a.student, a.seed, steps, a.photos, a.split,
-                        overrides)
+                        overrides, anneal=a.anneal)
         chain.check_keys(cmds)
     except (ValueError, KeyError, FileNotFoundError) as e:
         ap.error(str(e))

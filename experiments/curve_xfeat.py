@@ -19,7 +19,8 @@ with `--from-scratch` (the same run either way, by the test of `chain.extend`, s
 extending saves the steps already trained); a source trained with another method,
 student, seed or `--config.KEY=VALUE` override is refused. Extending needs a learning rate that does
 not decay over each run's own steps: a decaying `opt.schedule` is refused unless
-`opt.decay_steps` fixes where it ends. Judge each point with `python -m
+`opt.decay_steps` fixes where it ends (`--anneal` decays only each phase 2, which is never
+extended). Judge each point with `python -m
 asymloc_jax.evaluate compare`, then draw the curve with `python -m
 asymloc_jax.reporting.curves` (docs/training.md).
 """
@@ -63,6 +64,8 @@ def main(argv=None):
     ap.add_argument("--from-scratch", action="store_true",
                     help="train the first multiple's phase 1 from step 0 even when an "
                          "earlier multiple's phase-1 workdir exists")
+    ap.add_argument("--anneal", action="store_true",
+                    help="each phase 2's learning rate decays to 0 (cosine)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     a, overrides = ap.parse_known_args(argv)
     try:
@@ -76,7 +79,7 @@ def main(argv=None):
             chain.check_source(source, a.method, a.student, a.seed, sets)
         steps = plan(a.workdir, multiples, source=source, method=a.method,
                      student=a.student, seed=a.seed, photos=a.photos, split=a.split,
-                     overrides=overrides)
+                     overrides=overrides, anneal=a.anneal)
         for _, _, _, cmds in steps:
             chain.check_keys(cmds)
     except (ValueError, KeyError, FileNotFoundError) as e:

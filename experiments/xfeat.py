@@ -10,6 +10,7 @@ Variants (`:a=b,c`): `student=PRESET`, `method=NAME`, `steps=N`, `smoke` (tiny s
 `chain=1|2`: the Table-1 chain's phases (experiments/chain_xfeat.py): no validation while
 training and, for AsymLoc, every descriptor supervised by L_match (tau_desc = 0); phase 2
 at 256x256, batch 2, 1,024 positions, started from phase 1's student (`student.init`).
+`anneal` (phase 2 only): its learning rate decays to 0 on a cosine over its steps.
 """
 
 from asymloc_jax.train import config_lib
@@ -17,7 +18,7 @@ from asymloc_jax.train import config_lib
 
 def get_config(arg=None):
     a = config_lib.parse_arg(arg, smoke=False, student="xfeat-s170k", method="asymloc",
-                             steps=0, chain=0)
+                             steps=0, chain=0, anneal=False)
     c = config_lib.base_config(name="xfeat", teacher="xfeat", student=a.student,
                                method=a.method, crop=(128, 128), batch_size=4, steps=300,
                                stages="student")
@@ -37,10 +38,15 @@ def get_config(arg=None):
         c.eval.num_pairs = 0
         if a.method == "asymloc":
             c.loss.tau_desc = 0.0
+    if a.anneal and a.chain != 2:
+        raise ValueError("anneal decays phase 2's learning rate; it needs chain=2")
     if a.chain == 2:
         c.data.crop = (256, 256)
         c.data.batch_size = 2
         c.loss.num_positions = 1024
+        if a.anneal:
+            c.opt.schedule = "cosine"
+            c.opt.end_lr_frac = 0.0
     return config_lib.apply_variant(c, a, smoke_crop=(64, 64))
 
 

@@ -190,3 +190,21 @@ def test_the_curve_refuses_a_schedule_that_decays_over_each_run_s_own_steps(tmp_
     # a fixed end (the longest run's steps) or the constant rate is one run throughout
     assert cv.main([*base, "--config.opt.schedule=cosine", "--config.opt.decay_steps=96000"]) == 0
     assert cv.main([*base, "--config.opt.schedule=constant"]) == 0
+
+
+def test_anneal_decays_phase_two_only_to_zero_on_a_cosine():
+    import math
+
+    from asymloc_jax.train import config_lib, train_step
+
+    c = _module()
+    p1, p2 = c.commands("runs/l", photos="P", anneal=True)
+    c1, c2 = _config(p1), _config(p2)
+    assert c1.opt.schedule == "constant"  # phase 1 stays extendable
+    assert (c2.opt.schedule, c2.opt.end_lr_frac, c2.train.steps) == ("cosine", 0.0, 2000)
+    lr = train_step.make_schedule(c2.opt, c2.train.steps)
+    for t in (0, 500, 1000, 1999, 2000):  # lr (1 + cos(pi t / T)) / 2, by hand
+        want = 1e-3 * 0.5 * (1 + math.cos(math.pi * t / 2000))
+        assert abs(float(lr(t)) - want) < 1e-9, t
+    with pytest.raises(ValueError, match="chain=2"):
+        config_lib.load_config(f"{c.CONFIG}:chain=1,anneal")
