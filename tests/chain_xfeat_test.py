@@ -208,3 +208,12 @@ def test_anneal_decays_phase_two_only_to_zero_on_a_cosine():
         assert abs(float(lr(t)) - want) < 1e-9, t
     with pytest.raises(ValueError, match="chain=2"):
         config_lib.load_config(f"{c.CONFIG}:chain=1,anneal")
+
+
+def test_the_curve_anneals_each_second_phase_over_its_own_steps_only():
+    cv = load_experiment("curve_xfeat")
+    for m, _, _, (p1, p2) in cv.plan("w", [1, 2], photos="P", python="py", anneal=True):
+        c1, c2 = _config(p1), _config(p2)
+        assert c1.opt.schedule == "constant"  # the extended phase never decays
+        assert (c2.opt.schedule, c2.opt.decay_steps, c2.train.steps) == (
+            "cosine", 0, m * 2000)
